@@ -1,0 +1,163 @@
+"""`hp-worker`: train a DDPG+HER agent (optionally guided by the planner); `hp-worker eval`."""
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import signal
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+from agent_worker import checkpoint
+from agent_worker.config import PlannerMode, WorkerConfig
+from agent_worker.loop import Worker, default_run_dir, default_worker_id
+from agent_worker.metrics import MetricsWriter
+
+log = logging.getLogger("hp.worker")
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _setup_logging(run_dir: Path) -> None:
+    handlers = [logging.StreamHandler(sys.stderr), logging.FileHandler(run_dir / "worker.log")]
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", handlers=handlers, force=True)
+
+
+def summary_line(m: dict) -> str:
+    parts = [f"epoch {m['epoch']:3d}", f"test {m['test_success']:.2f}", f"train {m['train_success']:.2f}",
+             f"episodes {m['episodes']}", f"{m['env_steps_per_s']:.0f} steps/s", f"Q {m['q_mean']:.2f}"]
+    if "plan_share" in m:
+        parts += [f"direct {m['test_success_direct']:.2f}", f"planned {m['plan_share']:.2f}",
+                  f"reached {m['subgoals_reached']:.2f}", f"planner v{m['planner_version']}"]
+    return " | ".join(parts)
+
+
+def run(config: WorkerConfig) -> list[dict]:
+    """Train as configured; returns every epoch's metrics (also in run_dir/metrics.jsonl)."""
+    torch.set_num_threads(config.num_threads)
+    run_dir = config.run_dir or default_run_dir(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config.run_dir = run_dir
+    _setup_logging(run_dir)
+    (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
+    worker_id = config.worker_id or default_worker_id()
+
+    stop = {"requested": False}
+
+    def request_stop(signum, _frame):
+        log.info("signal %d: finishing the current cycle, then checkpointing", signum)
+        stop["requested"] = True
+
+    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    history: list[dict] = []
+    try:
+        with contextlib.ExitStack() as stack:
+            link = None
+            if config.planner is PlannerMode.ON:
+                from agent_worker.planner_link import open_planner_link  # Zenoh only when asked for
+
+                link = stack.enter_context(open_planner_link(config, worker_id))
+            worker = Worker(config, planner=link, sink=link)
+            ckpt_dir = run_dir / "checkpoint"
+            if checkpoint.has_checkpoint(ckpt_dir):
+                worker.restore(ckpt_dir)
+                log.info("resumed from %s at epoch %d (%d episodes)", ckpt_dir, worker.epoch, worker.episodes)
+            writer = MetricsWriter(run_dir, tensorboard=config.tensorboard)
+            stack.callback(writer.close)
+            log.info("worker %s: %s, planner %s, run dir %s", worker_id, config.env, config.planner.value, run_dir)
+            try:
+                while worker.epoch < config.epochs:
+                    bar = _progress(config, worker.epoch)
+
+                    def on_cycle(_cycle: int) -> None:
+                        if bar is not None:
+                            bar.update(1)
+                        if stop["requested"]:
+                            raise _Interrupted
+
+                    try:
+                        metrics = worker.train_epoch(on_cycle)
+                    finally:
+                        if bar is not None:
+                            bar.close()
+                    if link is not None:
+                        metrics["planner_queries"] = link.counters
+                    writer.write(metrics)
+                    history.append(metrics)
+                    log.info(summary_line(metrics))
+                    if worker.epoch % config.checkpoint_every == 0 or worker.epoch == config.epochs:
+                        worker.save(ckpt_dir)
+                    if stop["requested"]:
+                        raise _Interrupted
+            except _Interrupted:
+                worker.save(ckpt_dir)
+                log.info("stopped at epoch %d; checkpoint written to %s", worker.epoch, ckpt_dir)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return history
+
+
+def _progress(config: WorkerConfig, epoch: int):
+    if not config.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=config.cycles, desc=f"{config.env} epoch {epoch}", unit="cycle", leave=False, file=sys.stderr)
+
+
+@dataclass
+class EvalConfig:
+    checkpoint: Path
+    """A checkpoint directory (run_dir/checkpoint) written by hp-worker."""
+    episodes: int = 100
+    """Deterministic test episodes to run."""
+    seed: int = 1234
+    """Seed of the evaluation envs."""
+    planner: PlannerMode = PlannerMode.OFF
+    """on: evaluate with the planner's subgoals (needs a running hp-planner)."""
+    connect: list[str] | None = None
+    """Zenoh endpoints for --planner on (default: the ones the checkpoint was trained with)."""
+
+
+def evaluate(config: EvalConfig) -> dict:
+    torch.set_num_threads(1)
+    meta = checkpoint.load_meta(config.checkpoint)
+    saved = meta["config"]
+    wc = tyro.cli(WorkerConfig, args=[], default=WorkerConfig(
+        env=meta["env"], hidden=saved["hidden"], layers=saved["layers"], seed=config.seed,
+        rollouts=min(config.episodes, 10), planner=config.planner, prefix=saved["prefix"],
+        connect=config.connect or saved["connect"], buffer_size=1000, tensorboard=False,
+    ))
+    with contextlib.ExitStack() as stack:
+        link = None
+        if config.planner is PlannerMode.ON:
+            from agent_worker.planner_link import open_planner_link
+
+            link = stack.enter_context(open_planner_link(wc, f"eval-{default_worker_id()}"))
+        worker = Worker(wc, planner=link)
+        worker.agent.load_state(checkpoint.load_policy(config.checkpoint))
+        result = worker.evaluate(config.episodes, use_planner=link is not None)
+    return {"env": meta["env"], "checkpoint": str(config.checkpoint), "trained_epochs": meta["epoch"],
+            "trained_episodes": meta["episodes"], **result}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["eval"]:
+        result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval"))
+        print(json.dumps(result, indent=2))
+        return
+    run(tyro.cli(WorkerConfig, args=argv, prog="hp-worker",
+                 description="Train a DDPG+HER agent worker. `hp-worker eval --help` evaluates a checkpoint."))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""Worker checkpoints: state_dicts via torch.save, loaded with weights_only=True; the replay
+buffer as a plain .npz (allow_pickle=False). Every file is written to a temporary name and
+renamed, so a crash mid-write never leaves a torn checkpoint."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+POLICY_FILE = "policy.pt"
+TRAINING_FILE = "training.pt"
+REPLAY_FILE = "replay.npz"
+META_FILE = "meta.json"
+
+
+def _atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(
+    directory: Path,
+    meta: dict,
+    policy_state: dict,
+    training_state: dict | None = None,
+    replay_state: dict[str, np.ndarray] | None = None,
+) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    _atomic(directory / POLICY_FILE, lambda p: torch.save(policy_state, p))
+    if training_state is not None:
+        _atomic(directory / TRAINING_FILE, lambda p: torch.save(training_state, p))
+    if replay_state is not None:
+        def write_npz(p: Path) -> None:
+            with open(p, "wb") as f:
+                np.savez(f, **replay_state)
+        _atomic(directory / REPLAY_FILE, write_npz)
+    # meta last: its presence says the files beside it are complete.
+    _atomic(directory / META_FILE, lambda p: p.write_text(json.dumps(meta, indent=2, default=str)))
+
+
+def has_checkpoint(directory: Path) -> bool:
+    return (directory / META_FILE).is_file() and (directory / POLICY_FILE).is_file()
+
+
+def load_meta(directory: Path) -> dict:
+    return json.loads((directory / META_FILE).read_text())
+
+
+def load_policy(directory: Path) -> dict:
+    return torch.load(directory / POLICY_FILE, weights_only=True)
+
+
+def load_training(directory: Path) -> dict | None:
+    path = directory / TRAINING_FILE
+    return torch.load(path, weights_only=True) if path.is_file() else None
+
+
+def load_replay(directory: Path) -> dict[str, np.ndarray] | None:
+    path = directory / REPLAY_FILE
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}

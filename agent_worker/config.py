@@ -1,0 +1,99 @@
+"""The worker's one config dataclass. Field docstrings are the `hp-worker --help` text."""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agent_worker.her_buffer import GoalStrategy
+
+
+class PlannerMode(str, enum.Enum):
+    OFF = "off"  # vanilla HER: act on the final goal g, publish nothing
+    ON = "on"  # ask the planner service for subgoals, publish every finished episode
+
+
+class StoredGoal(str, enum.Enum):
+    FINAL = "final"  # transitions stored with the final goal g (the paper's Algorithm 1)
+    SUBGOAL = "subgoal"  # stored with the goal being pursued (what the authors' code does)
+
+
+@dataclass
+class WorkerConfig:
+    # --- task and run -------------------------------------------------------------------
+    env: str = "FetchReach-v4"
+    """gymnasium-robotics goal-conditioned env id (FetchReach-v4, FetchPush-v4, FetchSlide-v4,
+    FetchPickAndPlace-v4, RestrictedFetchPush-v4, Hand*/AntMaze* ids)."""
+    seed: int = 0
+    """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i)."""
+    epochs: int = 50
+    """Training epochs; each is `cycles` cycles followed by the test episodes."""
+    cycles: int = 50
+    """Cycles per epoch: one batch of rollouts, `updates` DDPG updates, one target update."""
+    rollouts: int = 2
+    """Episodes per cycle, run as that many vectorised envs inside this worker."""
+    updates: int = 40
+    """DDPG updates (gradient steps) per cycle."""
+    batch_size: int = 256
+    """Transitions per DDPG update."""
+    test_episodes: int = 10
+    """Deterministic test episodes at the end of every epoch."""
+    run_dir: Path | None = None
+    """Where metrics, checkpoints and logs go (default: runs/<env>-<planner>-s<seed>-<time>).
+    If it holds a checkpoint, training resumes from it."""
+    checkpoint_every: int = 1
+    """Write a checkpoint every this many epochs (and always after the last one)."""
+    save_replay: bool = True
+    """Include the replay buffer in checkpoints, so a resumed run continues exactly."""
+    progress: bool = True
+    """Show a progress bar per epoch."""
+    tensorboard: bool = True
+    """Also log to TensorBoard in run_dir/tb when the tensorboard package is installed."""
+    num_threads: int = 1
+    """torch threads; 1 by default because workers and the planner share the cores."""
+
+    # --- DDPG + HER (defaults of Plappert et al. 2018) ---------------------------------------
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions (stored as whole episodes)."""
+    replay_k: int = 4
+    """HER ratio: replay_k relabelled goals per real one (4 -> 80% relabelled)."""
+    goal_strategy: GoalStrategy = GoalStrategy.FUTURE
+    """HER relabelling strategy."""
+    gamma: float = 0.98
+    """Discount factor (1 - 1/T for T = 50)."""
+    polyak: float = 0.95
+    """Target networks: target <- polyak * target + (1 - polyak) * online, once per cycle."""
+    lr_actor: float = 1e-3
+    """Actor learning rate (Adam)."""
+    lr_critic: float = 1e-3
+    """Critic learning rate (Adam)."""
+    action_l2: float = 1.0
+    """Weight of the (pi / max_u)^2 penalty in the actor loss."""
+    noise_eps: float = 0.2
+    """Exploration: Gaussian action noise, std noise_eps * max_u."""
+    random_eps: float = 0.3
+    """Exploration: probability of a uniformly random action."""
+    clip_obs: float = 200.0
+    """Observations and goals are clipped to +-clip_obs before normalising."""
+    hidden: int = 256
+    """Hidden units per layer of actor and critic."""
+    layers: int = 3
+    """Hidden layers of actor and critic."""
+
+    # --- Hindsight Planner (the service is a separate process: hp-planner) -----------------
+    planner: PlannerMode = PlannerMode.OFF
+    """on: ask the planner service for subgoals and publish episodes to it; off: vanilla HER."""
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    """Zenoh endpoints of the router (the planner itself acts as one by default)."""
+    prefix: str = "hp"
+    """Zenoh key prefix shared with the planner."""
+    worker_id: str | None = None
+    """Name announced to the planner (default: <host>-<pid>)."""
+    subgoals: int | None = None
+    """Subgoals per plan, k (default: the planner's own k)."""
+    plan_timeout_s: float = 0.05
+    """Deadline of a subgoal query; past it the episode acts on g alone."""
+    subgoal_threshold_factor: float = 2.0
+    """A subgoal counts as reached within this many distance thresholds (paper: 2 x delta)."""
+    stored_goal: StoredGoal = StoredGoal.FINAL
+    """Goal the transitions are stored with before HER relabelling."""

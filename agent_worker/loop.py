@@ -1,0 +1,203 @@
+"""The training loop of the DDPG+HER reference implementations, with the planner optional.
+
+epoch = `cycles` x (collect `rollouts` episodes -> store -> update normalisers ->
+`updates` DDPG updates -> one target update), then `test_episodes` deterministic episodes.
+`Worker.train_epoch()` returns that epoch's metrics as a dict; printing, files and
+progress bars are the caller's business (`run`).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import time
+from dataclasses import asdict
+from datetime import datetime
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+import torch
+
+from agent_worker import checkpoint
+from agent_worker.config import WorkerConfig
+from agent_worker.ddpg import DDPGAgent, DDPGHyperParams
+from agent_worker.envs import env_info, make_env
+from agent_worker.her_buffer import HerReplayBuffer
+from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
+
+log = logging.getLogger("hp.worker")
+
+
+class EpisodeSink(Protocol):
+    def publish_episode(self, achieved_goals: np.ndarray, desired_goal: np.ndarray, success: bool, **extra) -> int: ...
+
+
+def default_run_dir(config: WorkerConfig) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{config.env}-{config.planner.value}-s{config.seed}-{stamp}"
+
+
+def default_worker_id() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}".replace("/", "_").replace("*", "_")
+
+
+class Worker:
+    def __init__(
+        self,
+        config: WorkerConfig,
+        planner: SubgoalSource | None = None,
+        sink: EpisodeSink | None = None,
+    ) -> None:
+        self.config = config
+        self.planner = planner
+        self.sink = sink
+        torch.manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.envs = [make_env(config.env, seed=config.seed + i) for i in range(config.rollouts)]
+        self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i) for i in range(config.rollouts)]
+        self.info = env_info(self.envs[0])
+        hp = DDPGHyperParams(
+            gamma=config.gamma, polyak=config.polyak, lr_actor=config.lr_actor, lr_critic=config.lr_critic,
+            action_l2=config.action_l2, clip_obs=config.clip_obs, hidden=config.hidden, layers=config.layers,
+        )
+        i = self.info
+        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, hp)
+        self.buffer = HerReplayBuffer(
+            config.buffer_size, i.max_episode_steps, i.obs_dim, i.goal_dim, i.action_dim,
+            i.compute_reward, config.replay_k, config.goal_strategy, seed=config.seed,
+        )
+        self.subgoal_threshold = config.subgoal_threshold_factor * i.distance_threshold
+        self.epoch = 0
+        self.episodes = 0
+        self.env_steps = 0
+        self.wall_time = 0.0
+        self.published = 0
+
+    # ---- one epoch ----------------------------------------------------------------------
+    def collect(self, explore: bool = True, use_planner: bool = True, envs=None) -> RolloutBatch:
+        c = self.config
+        return run_episodes(
+            envs if envs is not None else self.envs, self.agent, self.rng,
+            noise_eps=c.noise_eps if explore else 0.0,
+            random_eps=c.random_eps if explore else 0.0,
+            planner=self.planner if use_planner else None,
+            subgoal_threshold=self.subgoal_threshold,
+            stored_goal=c.stored_goal,
+        )
+
+    def store(self, batch: RolloutBatch) -> None:
+        for episode in batch.episodes:
+            self.buffer.add(episode)
+        # Normaliser statistics come from HER-relabelled samples of the new episodes, as in
+        # the reference, so the goal normaliser sees the goals the networks will be fed.
+        stats = self.buffer.sample_from(batch.episodes, sum(len(e) for e in batch.episodes))
+        self.agent.update_normalizers(stats["obs"], stats["goals"])
+        if self.sink is not None:
+            for episode, goal, success, reached, planned in zip(
+                batch.episodes, batch.final_goals, batch.successes, batch.subgoals_reached, batch.had_plan
+            ):
+                self.sink.publish_episode(
+                    episode.achieved_goals, goal, bool(success),
+                    had_plan=bool(planned), subgoals_reached=int(reached),
+                )
+                self.published += 1
+
+    def train_epoch(self, on_cycle: Callable[[int], None] | None = None) -> dict:
+        c = self.config
+        t0 = time.perf_counter()
+        losses: list[dict[str, float]] = []
+        successes, had_plan, reached, versions = [], [], [], []
+        steps_before = self.env_steps
+        for cycle in range(c.cycles):
+            batch = self.collect(explore=True)
+            self.store(batch)
+            self.episodes += len(batch.episodes)
+            self.env_steps += batch.env_steps
+            successes.append(batch.successes)
+            had_plan.append(batch.had_plan)
+            reached.append(batch.subgoals_reached[batch.had_plan])
+            versions += batch.plan_versions
+            for _ in range(c.updates):
+                losses.append(self.agent.update(self.buffer.sample(c.batch_size)))
+            self.agent.update_targets()
+            if on_cycle is not None:
+                on_cycle(cycle)
+        train_time = time.perf_counter() - t0
+        test = self.evaluate(c.test_episodes, use_planner=True)
+        metrics = {
+            "epoch": self.epoch,
+            "test_success": test["success_rate"],
+            "train_success": float(np.mean(np.concatenate(successes))),
+            "critic_loss": float(np.mean([m["critic_loss"] for m in losses])) if losses else float("nan"),
+            "actor_loss": float(np.mean([m["actor_loss"] for m in losses])) if losses else float("nan"),
+            "q_mean": float(np.mean([m["q_mean"] for m in losses])) if losses else float("nan"),
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "env_steps_per_s": (self.env_steps - steps_before) / train_time,
+            "buffer_episodes": self.buffer.n_episodes,
+        }
+        if self.planner is not None:
+            all_reached = np.concatenate(reached) if reached else np.zeros(0)
+            direct = self.evaluate(c.test_episodes, use_planner=False)
+            metrics.update(
+                test_success_direct=direct["success_rate"],
+                test_plan_share=test["plan_share"],
+                plan_share=float(np.mean(np.concatenate(had_plan))),
+                subgoals_reached=float(all_reached.mean()) if len(all_reached) else 0.0,
+                planner_version=max(versions) if versions else -1,
+                episodes_published=self.published,
+            )
+        self.epoch += 1
+        self.wall_time += time.perf_counter() - t0
+        metrics["epoch_time_s"] = time.perf_counter() - t0
+        metrics["wall_time_s"] = self.wall_time
+        return metrics
+
+    def evaluate(self, n_episodes: int, use_planner: bool = True) -> dict:
+        """Deterministic episodes on the test envs; success is info['is_success'] at the end."""
+        successes, had_plan = [], []
+        while len(successes) < n_episodes:
+            envs = self.test_envs[: min(len(self.test_envs), n_episodes - len(successes))]
+            batch = self.collect(explore=False, use_planner=use_planner, envs=envs)
+            successes += batch.successes.tolist()
+            had_plan += batch.had_plan.tolist()
+        return {"success_rate": float(np.mean(successes)), "plan_share": float(np.mean(had_plan)), "episodes": len(successes)}
+
+    # ---- checkpoints --------------------------------------------------------------------
+    def meta(self) -> dict:
+        return {
+            "env": self.config.env,
+            "epoch": self.epoch, "episodes": self.episodes, "env_steps": self.env_steps,
+            "wall_time_s": self.wall_time, "published": self.published,
+            "obs_dim": self.info.obs_dim, "goal_dim": self.info.goal_dim, "action_dim": self.info.action_dim,
+            "config": asdict(self.config),
+            "rng": self.rng.bit_generator.state,
+            "buffer_rng": self.buffer.rng.bit_generator.state,
+        }
+
+    def save(self, directory: Path) -> None:
+        checkpoint.save_checkpoint(
+            directory, self.meta(), self.agent.policy_state(),
+            {**self.agent.training_state(), "torch_rng": torch.get_rng_state()},
+            self.buffer.state_dict() if self.config.save_replay else None,
+        )
+
+    def restore(self, directory: Path) -> None:
+        meta = checkpoint.load_meta(directory)
+        if meta["env"] != self.config.env:
+            raise ValueError(f"checkpoint in {directory} is for {meta['env']}, not {self.config.env}")
+        training = checkpoint.load_training(directory)
+        self.agent.load_state(training if training is not None else checkpoint.load_policy(directory))
+        if training is not None and "torch_rng" in training:
+            torch.set_rng_state(training["torch_rng"])
+        replay = checkpoint.load_replay(directory)
+        if replay is not None:
+            self.buffer.load_state_dict(replay)
+        self.epoch, self.episodes, self.env_steps = meta["epoch"], meta["episodes"], meta["env_steps"]
+        self.wall_time, self.published = meta["wall_time_s"], meta.get("published", 0)
+        self.rng.bit_generator.state = meta["rng"]
+        self.buffer.rng.bit_generator.state = meta["buffer_rng"]
+        # Envs cannot be snapshotted; reseed them so a resumed run is still deterministic.
+        for i, env in enumerate(self.envs):
+            env.reset(seed=self.config.seed + 1000 * self.epoch + i)

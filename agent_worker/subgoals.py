@@ -1,0 +1,29 @@
+"""The subgoal-switching rule of Algorithm 1 (step 7), as pure numpy.
+
+The agent pursues goals[j]; when goals[j] is reached it moves on to goals[j + 1], at most
+one switch per step. The last entry is always the final goal g and is never left (the env's
+own success test, within delta, judges it). Subgoals count as reached within
+`subgoal_threshold`: the paper loosens delta to 2 x delta for them.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def goal_sequence(subgoals: np.ndarray | None, final_goal: np.ndarray) -> np.ndarray:
+    """[g_1, ..., g_k, g]: the planner's subgoals followed by the final goal, shape (k+1, d)."""
+    final_goal = np.asarray(final_goal, np.float32).reshape(1, -1)
+    if subgoals is None or len(subgoals) == 0:
+        return final_goal
+    subgoals = np.asarray(subgoals, np.float32).reshape(-1, final_goal.shape[1])
+    return np.concatenate([subgoals, final_goal], axis=0)
+
+
+def advance_subgoal(index: int, achieved_goal: np.ndarray, goals: np.ndarray, subgoal_threshold: float) -> int:
+    """Index of the goal to pursue after observing `achieved_goal`: index or index + 1."""
+    last = len(goals) - 1
+    if index >= last:
+        return last
+    if np.linalg.norm(np.asarray(achieved_goal, np.float64) - goals[index]) <= subgoal_threshold:
+        return index + 1
+    return index

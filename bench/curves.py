@@ -1,0 +1,97 @@
+"""Aggregate per-epoch metrics of several runs into curves (mean +- std) and a table.
+
+Shared by every bench script. Input: {method: [run_dir/metrics.jsonl, ...]}.
+"Episodes to reach x" is the first epoch whose test success is >= x (the epoch's
+episode count), per seed; a seed that never reaches it counts as not reached and the
+cell says how many seeds did. "Final" is the mean test success of the last 3 epochs.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+FINAL_WINDOW = 3
+
+
+def load_metrics(path: Path) -> list[dict]:
+    return [json.loads(l) for l in Path(path).read_text().splitlines() if l.strip()]
+
+
+def episodes_to_reach(episodes: np.ndarray, success: np.ndarray, level: float) -> float | None:
+    hit = np.flatnonzero(success >= level)
+    return float(episodes[hit[0]]) if len(hit) else None
+
+
+def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success") -> dict:
+    summary: dict[str, dict] = {}
+    for method, paths in runs.items():
+        curves = [load_metrics(p) for p in paths]
+        curves = [c for c in curves if c]
+        if not curves:
+            continue
+        n = min(len(c) for c in curves)
+        episodes = np.array([r["episodes"] for r in curves[0][:n]], float)
+        success = np.array([[r[key] for r in c[:n]] for c in curves], float)
+        reach = {lvl: [episodes_to_reach(episodes, s, lvl) for s in success] for lvl in (0.5, 0.9)}
+        final = success[:, -FINAL_WINDOW:].mean(axis=1)
+        speed = [np.mean([r["env_steps_per_s"] for r in c[:n]]) for c in curves]
+        summary[method] = {
+            "runs": [str(p) for p in paths], "epochs": n, "episodes": episodes.tolist(),
+            "success_mean": success.mean(0).tolist(), "success_std": success.std(0).tolist(),
+            "reach_0.5": reach[0.5], "reach_0.9": reach[0.9],
+            "final_mean": float(final.mean()), "final_std": float(final.std()),
+            "steps_per_s_mean": float(np.mean(speed)), "steps_per_s_std": float(np.std(speed)),
+        }
+    return summary
+
+
+def _reach_cell(values: list[float | None]) -> str:
+    hit = [v for v in values if v is not None]
+    if not hit:
+        return f"not reached (0/{len(values)})"
+    cell = f"{np.mean(hit):.0f} +- {np.std(hit):.0f}"
+    return cell if len(hit) == len(values) else f"{cell} ({len(hit)}/{len(values)} seeds)"
+
+
+def markdown_table(summary: dict) -> str:
+    lines = ["| method | seeds | episodes | episodes to 0.5 | episodes to 0.9 | final success | env steps/s |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for method, s in summary.items():
+        lines.append(
+            f"| {method} | {len(s['runs'])} | {s['episodes'][-1]:.0f} | {_reach_cell(s['reach_0.5'])} | "
+            f"{_reach_cell(s['reach_0.9'])} | {s['final_mean']:.2f} +- {s['final_std']:.2f} | "
+            f"{s['steps_per_s_mean']:.0f} +- {s['steps_per_s_std']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot(summary: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for method, s in summary.items():
+        x = np.array(s["episodes"])
+        m, sd = np.array(s["success_mean"]), np.array(s["success_std"])
+        ax.plot(x, m, label=f"{method} ({len(s['runs'])} seeds)")
+        ax.fill_between(x, np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1), alpha=0.2)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("test success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_report(summary: dict, out: Path, title: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot(summary, out / "curve.png", title)
+    (out / "report.md").write_text(f"## {title}\n\n{markdown_table(summary)}\n\n![curve](curve.png)\n")

@@ -1,0 +1,36 @@
+"""Env ids: the Fetch tasks out of the box, our restricted push, clear errors otherwise."""
+import numpy as np
+import pytest
+
+from agent_worker.envs import EnvSpecError, env_info, make_env
+
+
+@pytest.mark.parametrize("env_id", ["FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4"])
+def test_fetch_tasks_have_the_goal_interface(env_id):
+    info = env_info(make_env(env_id, seed=0))
+    assert info.goal_dim == 3 and info.max_episode_steps == 50 and info.distance_threshold == 0.05
+    r = info.compute_reward(np.zeros((4, 3)), np.array([[0, 0, 0.01]] * 2 + [[1, 0, 0]] * 2), None)
+    np.testing.assert_array_equal(r, [0, 0, -1, -1])
+
+
+def test_unknown_env_id_names_what_was_expected():
+    with pytest.raises(EnvSpecError, match="unknown env id 'FetchTeleport-v4'.*FetchPush-v4"):
+        make_env("FetchTeleport-v4")
+
+
+def test_env_without_goal_interface_is_rejected():
+    with pytest.raises(EnvSpecError, match="not goal-conditioned.*achieved_goal"):
+        make_env("Pendulum-v1")
+
+
+def test_restricted_push_fixed_start_goals_on_a_far_segment():
+    env = make_env("RestrictedFetchPush-v4", seed=0)
+    starts, goals = [], []
+    for _ in range(20):
+        obs, _ = env.reset()
+        starts.append(obs["achieved_goal"])
+        goals.append(obs["desired_goal"])
+    starts, goals = np.array(starts), np.array(goals)
+    assert np.ptp(starts, axis=0).max() < 1e-6  # one fixed initial object position
+    assert np.ptp(goals[:, 1]) < 1e-6 and np.ptp(goals[:, 0]) > 0.05  # a line segment along x
+    assert np.linalg.norm(goals - starts, axis=1).min() > 0.2  # several block widths (5 cm) away

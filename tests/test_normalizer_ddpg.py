@@ -1,0 +1,86 @@
+"""Normaliser statistics, polyak averaging, TD-target clipping and action bounds."""
+import numpy as np
+import pytest
+import torch
+
+from agent_worker.ddpg import DDPGAgent, DDPGHyperParams, polyak_update
+from agent_worker.normalizer import RunningNormalizer
+
+
+def test_normalizer_matches_numpy_over_several_updates():
+    rng = np.random.default_rng(0)
+    data = rng.normal([1.0, -3.0, 0.0], [2.0, 0.5, 1e-4], size=(3000, 3))
+    norm = RunningNormalizer(3, eps=0.01, clip_range=5.0)
+    for chunk in np.array_split(data, 7):
+        norm.update(chunk)
+    np.testing.assert_allclose(norm.mean, data.mean(0), rtol=1e-5, atol=1e-6)
+    # std floors at eps for the (nearly) constant third dimension
+    np.testing.assert_allclose(norm.std[:2], data.std(0)[:2], rtol=1e-4)
+    assert norm.std[2] == pytest.approx(0.01)
+    z = norm.normalize(np.array([[1.0 + 2.0 * 100, -3.0, 0.0]]))
+    assert z[0, 0] == 5.0  # clipped to +-5
+
+
+def test_normalizer_state_round_trip():
+    a = RunningNormalizer(2)
+    a.update(np.array([[1.0, 2.0], [3.0, 5.0]]))
+    b = RunningNormalizer(2)
+    b.load_state_dict(a.state_dict())
+    np.testing.assert_array_equal(a.mean, b.mean)
+    np.testing.assert_array_equal(a.std, b.std)
+    assert b.count == 2
+
+
+def test_polyak_update_is_the_weighted_average():
+    src, tgt = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    before = [p.detach().clone() for p in tgt.parameters()]
+    polyak_update(tgt, src, 0.95)
+    for b, s, t in zip(before, src.parameters(), tgt.parameters()):
+        torch.testing.assert_close(t, 0.95 * b + 0.05 * s.detach())
+
+
+def make_batch(rng, n=256, reward=-1.0):
+    return {
+        "obs": rng.standard_normal((n, 5)).astype(np.float32),
+        "next_obs": rng.standard_normal((n, 5)).astype(np.float32),
+        "goals": rng.standard_normal((n, 3)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        "rewards": np.full(n, reward, np.float32),
+    }
+
+
+def test_critic_regresses_onto_clipped_target():
+    torch.manual_seed(0)
+    agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=32, layers=2))
+    rng = np.random.default_rng(0)
+    batch = make_batch(rng, reward=0.0)
+    # Push the target critic's output far above 0: the clipped target must still be 0,
+    # so the critic learns Q ~ 0 and never a positive return.
+    with torch.no_grad():
+        agent.critic_target.net[-1].bias.fill_(100.0)
+    for _ in range(300):
+        agent.update(batch)
+    x = agent.preprocess(batch["obs"], batch["goals"])
+    q = agent.critic(x, torch.as_tensor(batch["actions"])).detach()
+    assert q.abs().max() < 0.5
+
+
+def test_actions_respect_bounds_with_and_without_noise():
+    agent = DDPGAgent(5, 3, 2, max_u=0.5, hp=DDPGHyperParams(hidden=16, layers=1))
+    rng = np.random.default_rng(1)
+    obs, goals = rng.standard_normal((500, 5)) * 10, rng.standard_normal((500, 3))
+    for noise, rand in ((0.0, 0.0), (0.2, 0.3), (5.0, 1.0)):
+        u = agent.act(obs, goals, rng, noise, rand)
+        assert u.shape == (500, 2) and np.abs(u).max() <= 0.5
+    np.testing.assert_array_equal(agent.act(obs, goals, rng), agent.act(obs, goals, rng))  # test policy
+
+
+def test_update_changes_actor_and_critic_but_not_targets():
+    agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=16, layers=2))
+    tgt = [p.clone() for p in agent.critic_target.parameters()]
+    actor = [p.clone() for p in agent.actor.parameters()]
+    m = agent.update(make_batch(np.random.default_rng(2)))
+    assert set(m) == {"critic_loss", "actor_loss", "q_mean"}
+    assert all(torch.equal(a, b) for a, b in zip(tgt, agent.critic_target.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(actor, agent.actor.parameters()))
+    assert all(p.requires_grad for p in agent.critic.parameters())

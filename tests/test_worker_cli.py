@@ -1,0 +1,64 @@
+"""hp-worker end to end on FetchReach with tiny epochs: metrics files, checkpoints, resume,
+eval, repeatable seeds, --help."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from agent_worker.__main__ import EvalConfig, evaluate, run
+from agent_worker.config import WorkerConfig
+from agent_worker.metrics import read_metrics
+
+TINY = dict(env="FetchReach-v4", cycles=2, updates=5, batch_size=32, test_episodes=2, progress=False,
+            tensorboard=False, hidden=32, buffer_size=10_000)
+
+EXPECTED_KEYS = {"epoch", "test_success", "train_success", "critic_loss", "actor_loss", "q_mean", "episodes",
+                 "env_steps", "wall_time_s", "env_steps_per_s", "epoch_time_s"}
+
+
+def test_help_documents_every_flag():
+    out = subprocess.run([sys.executable, "-m", "agent_worker", "--help"], capture_output=True, text=True, check=True).stdout
+    for flag in ("--env", "--seed", "--epochs", "--cycles", "--rollouts", "--updates", "--batch-size", "--replay-k",
+                 "--noise-eps", "--random-eps", "--planner", "--run-dir", "--test-episodes", "--gamma", "--polyak"):
+        assert flag in out
+    out = subprocess.run([sys.executable, "-m", "agent_worker", "eval", "--help"], capture_output=True, text=True, check=True).stdout
+    assert "--checkpoint" in out and "--episodes" in out
+
+
+def test_metrics_checkpoint_resume_and_eval(tmp_path):
+    run_dir = tmp_path / "run"
+    history = run(WorkerConfig(epochs=2, run_dir=run_dir, **TINY))
+    assert [m["epoch"] for m in history] == [0, 1]
+    assert EXPECTED_KEYS <= set(history[-1])
+    assert history[-1]["episodes"] == 2 * 2 * 2 and history[-1]["env_steps"] == 8 * 50
+    rows = read_metrics(run_dir / "metrics.jsonl")
+    assert [r["epoch"] for r in rows] == [0, 1]
+    assert (run_dir / "metrics.csv").read_text().count("\n") == 3
+    meta = json.loads((run_dir / "checkpoint" / "meta.json").read_text())
+    assert meta["epoch"] == 2 and meta["episodes"] == 8
+
+    # Same run dir, more epochs: resumes at epoch 2 with its counters, not from scratch.
+    more = run(WorkerConfig(epochs=3, run_dir=run_dir, **TINY))
+    assert [m["epoch"] for m in more] == [2]
+    assert more[0]["episodes"] == 12
+    assert [r["epoch"] for r in read_metrics(run_dir / "metrics.jsonl")] == [0, 1, 2]
+
+    result = evaluate(EvalConfig(checkpoint=run_dir / "checkpoint", episodes=3))
+    assert result["episodes"] == 3 and 0.0 <= result["success_rate"] <= 1.0 and result["trained_epochs"] == 3
+
+
+def test_same_seed_same_run(tmp_path):
+    a = run(WorkerConfig(epochs=1, seed=7, run_dir=tmp_path / "a", **TINY))
+    b = run(WorkerConfig(epochs=1, seed=7, run_dir=tmp_path / "b", **TINY))
+    c = run(WorkerConfig(epochs=1, seed=8, run_dir=tmp_path / "c", **TINY))
+    keys = ("critic_loss", "actor_loss", "q_mean", "train_success", "test_success")
+    assert [a[0][k] for k in keys] == [b[0][k] for k in keys]
+    assert a[0]["critic_loss"] != c[0]["critic_loss"]
+
+
+def test_unknown_env_fails_with_clear_message(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "agent_worker", "--env", "FetchFly-v4", "--run-dir", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0
+    assert "unknown env id 'FetchFly-v4'" in proc.stderr
