@@ -6,10 +6,10 @@ import json
 import logging
 import signal
 import sys
+import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 import tyro
 
@@ -19,6 +19,10 @@ from agent_worker.loop import Worker, default_run_dir, default_worker_id
 from agent_worker.metrics import MetricsWriter
 
 log = logging.getLogger("hp.worker")
+
+
+# Enum flags take their values (--planner on), not their Python names (--planner ON).
+CLI_STYLE = (tyro.conf.EnumChoicesFromValues,)
 
 
 class _Interrupted(Exception):
@@ -42,12 +46,14 @@ def summary_line(m: dict) -> str:
 def run(config: WorkerConfig) -> list[dict]:
     """Train as configured; returns every epoch's metrics (also in run_dir/metrics.jsonl)."""
     torch.set_num_threads(config.num_threads)
-    run_dir = config.run_dir or default_run_dir(config)
+    worker_id = config.worker_id or default_worker_id()
+    if config.seed < 0:
+        config.seed = zlib.crc32(worker_id.encode()) % 100_000
+    run_dir = config.run_dir or default_run_dir(config, worker_id)
     run_dir.mkdir(parents=True, exist_ok=True)
     config.run_dir = run_dir
     _setup_logging(run_dir)
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
-    worker_id = config.worker_id or default_worker_id()
 
     stop = {"requested": False}
 
@@ -152,10 +158,10 @@ def evaluate(config: EvalConfig) -> dict:
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["eval"]:
-        result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval"))
+        result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
         print(json.dumps(result, indent=2))
         return
-    run(tyro.cli(WorkerConfig, args=argv, prog="hp-worker",
+    run(tyro.cli(WorkerConfig, args=argv, prog="hp-worker", config=CLI_STYLE,
                  description="Train a DDPG+HER agent worker. `hp-worker eval --help` evaluates a checkpoint."))
 
 

@@ -25,7 +25,8 @@ class WorkerConfig:
     """gymnasium-robotics goal-conditioned env id (FetchReach-v4, FetchPush-v4, FetchSlide-v4,
     FetchPickAndPlace-v4, RestrictedFetchPush-v4, Hand*/AntMaze* ids)."""
     seed: int = 0
-    """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i)."""
+    """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i);
+    -1 derives one from the worker id (for replicas started with identical flags)."""
     epochs: int = 50
     """Training epochs; each is `cycles` cycles followed by the test episodes."""
     cycles: int = 50
@@ -39,7 +40,7 @@ class WorkerConfig:
     test_episodes: int = 10
     """Deterministic test episodes at the end of every epoch."""
     run_dir: Path | None = None
-    """Where metrics, checkpoints and logs go (default: runs/<env>-<planner>-s<seed>-<time>).
+    """Where metrics, checkpoints and logs go (default: runs/<env>-<planner>-s<seed>-<worker id>-<time>).
     If it holds a checkpoint, training resumes from it."""
     checkpoint_every: int = 1
     """Write a checkpoint every this many epochs (and always after the last one)."""

@@ -33,9 +33,9 @@ class EpisodeSink(Protocol):
     def publish_episode(self, achieved_goals: np.ndarray, desired_goal: np.ndarray, success: bool, **extra) -> int: ...
 
 
-def default_run_dir(config: WorkerConfig) -> Path:
+def default_run_dir(config: WorkerConfig, worker_id: str) -> Path:
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{config.env}-{config.planner.value}-s{config.seed}-{stamp}"
+    return Path("runs") / f"{config.env}-{config.planner.value}-s{config.seed}-{worker_id}-{stamp}"
 
 
 def default_worker_id() -> str:
