@@ -63,7 +63,8 @@ def run_episodes(
     schedules = [goal_sequence(p.subgoals if p is not None else None, g) for p, g in zip(plans, final_goals)]
     index = np.zeros(n, np.int64)
 
-    obs_hist, ag_hist = [[o] for o in obs], [[a] for a in ag]
+    # Copies: obs and ag are overwritten in place at every step.
+    obs_hist, ag_hist = [[o.copy()] for o in obs], [[a.copy()] for a in ag]
     goal_hist: list[list[np.ndarray]] = [[] for _ in range(n)]
     act_hist: list[list[np.ndarray]] = [[] for _ in range(n)]
     active = np.ones(n, bool)
