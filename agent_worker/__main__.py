@@ -155,14 +155,18 @@ def evaluate(config: EvalConfig) -> dict:
             "trained_episodes": meta["episodes"], **result}
 
 
+def parse_args(argv: list[str]) -> WorkerConfig:
+    return tyro.cli(WorkerConfig, args=argv, prog="hp-worker", config=CLI_STYLE,
+                    description="Train a DDPG+HER agent worker. `hp-worker eval --help` evaluates a checkpoint.")
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["eval"]:
         result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
         print(json.dumps(result, indent=2))
         return
-    run(tyro.cli(WorkerConfig, args=argv, prog="hp-worker", config=CLI_STYLE,
-                 description="Train a DDPG+HER agent worker. `hp-worker eval --help` evaluates a checkpoint."))
+    run(parse_args(argv))
 
 
 if __name__ == "__main__":

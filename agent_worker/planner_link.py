@@ -37,7 +37,9 @@ class PlannerLink:
 
 @contextlib.contextmanager
 def open_planner_link(config: WorkerConfig, worker_id: str) -> Iterator[PlannerLink]:
-    settings = ZenohSettings(mode="client", connect=list(config.connect))
+    # Peer mode with retries: the worker may start before the planner (its router) and must
+    # ride out planner restarts; until connected, queries simply get no reply.
+    settings = ZenohSettings(mode="peer", connect=list(config.connect), retry_connect=True)
     with zenoh.open(make_zenoh_config(settings)) as session:
         client = PlannerClient(session, config.env, prefix=config.prefix, worker_id=worker_id, timeout_s=config.plan_timeout_s)
         try:

@@ -1,0 +1,109 @@
+"""Paired experiments of the paper's Sec. 5 on our system (issue 5).
+
+Every method runs on the same seeds through the same code path: `hp-run` with the planner
+off (HER) or on (HP with time- or route-sample, k subgoals). Each (task, method, seed) has
+its own run directory; a finished one is skipped and an interrupted one resumes from its
+checkpoints, so the script can be stopped and started again at will. Results are
+aggregated into success-vs-episodes curves (mean +- one std over seeds) and a table.
+
+    python bench/experiments.py --tasks RestrictedFetchPush-v4 FetchPush-v4 --seeds 0 1 2 --epochs 30
+    python bench/experiments.py --ablation-k --tasks FetchPush-v4 --seeds 0 1 2
+    python bench/experiments.py --aggregate-only
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from curves import aggregate_runs, write_report  # noqa: E402
+
+
+@dataclass
+class Args:
+    tasks: list[str] = field(default_factory=lambda: ["RestrictedFetchPush-v4", "FetchPush-v4", "FetchReach-v4",
+                                                      "FetchPickAndPlace-v4"])
+    """Tasks, run in this order."""
+    methods: list[str] = field(default_factory=lambda: ["her", "hp-time", "hp-route"])
+    """Methods: her, hp-time, hp-route (k = --k)."""
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """The same seeds for every method."""
+    epochs: int = 30
+    """Epochs per run."""
+    cycles: int = 50
+    """Cycles per epoch."""
+    workers: int = 1
+    """Agent workers per run (each an independent learner sharing the planner)."""
+    k: int = 4
+    """Subgoals for the hp-* methods."""
+    warmup_episodes: int = 500
+    """Planner warm-up (qualified episodes before it plans)."""
+    ablation_k: bool = False
+    """Run the k ablation instead (k = 0..5 with time-sample; k = 0 is HER)."""
+    out: Path = Path("bench/results/experiments")
+    """Where every run directory and the aggregated reports go."""
+    aggregate_only: bool = False
+    """Only aggregate what is already there."""
+
+
+def method_flags(method: str, k: int) -> list[str]:
+    if method == "her" or (method.startswith("hp-") and k == 0):
+        return ["--planner", "off"]
+    strategy = method.split("-", 1)[1]
+    return ["--planner", "on", "--strategy", strategy, "--k", str(k)]
+
+
+def runs_for(args: Args) -> list[tuple[str, str, int, list[str]]]:
+    plan = []
+    for task in args.tasks:
+        if args.ablation_k:
+            for k in range(6):
+                for seed in args.seeds:
+                    plan.append((task, f"k{k}", seed, method_flags("hp-time", k)))
+        else:
+            for method in args.methods:
+                for seed in args.seeds:
+                    plan.append((task, method, seed, method_flags(method, args.k)))
+    return plan
+
+
+def finished(run_dir: Path, epochs: int, workers: int) -> bool:
+    for i in range(workers):
+        f = run_dir / f"worker-{i}" / "metrics.jsonl"
+        if not f.is_file() or len(f.read_text().splitlines()) < epochs:
+            return False
+    return True
+
+
+def main(args: Args) -> None:
+    plan = runs_for(args)
+    if not args.aggregate_only:
+        for task, method, seed, flags in plan:
+            run_dir = args.out / task / method / f"seed{seed}"
+            if finished(run_dir, args.epochs, args.workers):
+                continue
+            cmd = [sys.executable, "-m", "agent_worker.launcher", "--env", task, "--workers", str(args.workers),
+                   "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),
+                   "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
+            print("running:", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=False)
+    for task in args.tasks:
+        methods = sorted({m for t, m, _, _ in plan if t == task})
+        runs = {m: sorted((args.out / task / m).glob("seed*/worker-*/metrics.jsonl")) for m in methods}
+        runs = {m: r for m, r in runs.items() if r}
+        if not runs:
+            continue
+        summary = aggregate_runs(runs)
+        name = f"{task}-k-ablation" if args.ablation_k else task
+        write_report(summary, args.out / name, title=f"{name}: test success (mean +- std over seeds)")
+        print((args.out / name / "report.md").read_text())
+        (args.out / name / "command.json").write_text(json.dumps(sys.argv))
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,84 @@
+"""Where a worker's time goes: one cycle split into env stepping, acting, replay sampling
+and DDPG updates, with the reference settings (2 rollouts x 50 steps, 40 updates of batch
+256 per cycle). Prints a markdown table for docs/results.md.
+
+    python bench/profile_worker.py --env FetchPush-v4 --cycles 10
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import tyro
+
+from agent_worker.config import WorkerConfig
+from agent_worker.ddpg import DDPGAgent
+from agent_worker.loop import Worker
+
+
+@dataclass
+class Args:
+    env: str = "FetchPush-v4"
+    """Env id."""
+    cycles: int = 10
+    """Cycles to time (after 2 warm-up cycles)."""
+    updates: int = 40
+    """DDPG updates per cycle."""
+    batch_size: int = 256
+    """Batch per update."""
+
+
+class Timed:
+    def __init__(self):
+        self.total = {}
+
+    def wrap(self, name, fn):
+        def timed(*a, **kw):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - t
+        return timed
+
+
+def main(args: Args) -> None:
+    torch.set_num_threads(1)
+    w = Worker(WorkerConfig(env=args.env, updates=args.updates, batch_size=args.batch_size, progress=False,
+                            tensorboard=False))
+    timer = Timed()
+    for env in w.envs:
+        env.step = timer.wrap("env.step", env.step)
+        env.reset = timer.wrap("env.reset", env.reset)
+    w.agent.act = timer.wrap("actor (acting)", w.agent.act)
+    w.buffer.sample = timer.wrap("replay sample + HER + reward", w.buffer.sample)
+    update = timer.wrap("DDPG update", DDPGAgent.update)
+    w.agent.update = lambda batch: update(w.agent, batch)
+
+    def cycle():
+        batch = w.collect()
+        timer.wrap("store + normaliser", w.store)(batch)
+        for _ in range(args.updates):
+            w.agent.update(w.buffer.sample(args.batch_size))
+        timer.wrap("target update", w.agent.update_targets)()
+        return batch.env_steps
+
+    for _ in range(2):
+        cycle()
+    timer.total.clear()
+    t0 = time.perf_counter()
+    steps = sum(cycle() for _ in range(args.cycles))
+    wall = time.perf_counter() - t0
+    print(f"| part | ms per cycle | share |\n| --- | --- | --- |")
+    for name, total in sorted(timer.total.items(), key=lambda kv: -kv[1]):
+        print(f"| {name} | {1000 * total / args.cycles:.1f} | {total / wall:.0%} |")
+    other = wall - sum(timer.total.values())
+    print(f"| other (loop, bookkeeping) | {1000 * other / args.cycles:.1f} | {other / wall:.0%} |")
+    print(f"\n{steps / wall:.0f} env steps/s with {args.updates} updates of batch {args.batch_size} per "
+          f"{steps // args.cycles} env steps; one update = {1000 * timer.total['DDPG update'] / (args.cycles * args.updates):.2f} ms")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,38 @@
+"""Save/restore a task's planner (and the service's per-stream seen-seq tracking). Safe formats only:
+torch.save of tensors/primitive containers, loaded with ``weights_only=True``; written atomically."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+FILE_NAME = "planner.pt"
+
+
+def task_dir(root: str | Path, task: str) -> Path:
+    return Path(root) / task
+
+
+def save(root: str | Path, task: str, state: dict) -> Path:
+    d = task_dir(root, task)
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / FILE_NAME
+    tmp = d / f".{FILE_NAME}.tmp.{os.getpid()}"
+    torch.save(state, tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load(path: str | Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def list_tasks(root: str | Path) -> list[str]:
+    r = Path(root)
+    if not r.is_dir():
+        return []
+    return sorted(p.name for p in r.iterdir() if (p / FILE_NAME).is_file())

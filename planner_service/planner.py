@@ -1,0 +1,250 @@
+"""One task's planner: buffer, normaliser, model, optimiser, train_step(), plan(). No Zenoh.
+
+Thread-safety: ``ingest`` (the ingest thread), ``train_step`` (the training thread) and ``plan`` (Zenoh query
+callbacks) may run concurrently. Buffer and normaliser are guarded by ``self.lock``; gradient steps run outside
+it on a sampled copy. Inference uses a frozen numpy snapshot of the weights and of the normaliser, swapped in
+atomically every ``publish_every`` train steps; ``model_version`` is the train step count of that snapshot.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from planner_service import waypoints as wp
+from planner_service.model import NumpyPlanner, Seq2SeqPlanner
+
+
+@dataclass
+class PlannerSettings:
+    goal_dim: int
+    k: int = 4
+    strategy: str = "time"
+    hidden_size: int = 64
+    buffer_episodes: int = 10_000
+    batch_size: int = 128
+    lr: float = 1e-3
+    updates_per_episode: int = 20
+    warmup_episodes: int = 500
+    min_train_steps: int = 1
+    reverse_decoding: bool = False
+    rho_weighting: bool = False
+    distance_threshold: float = 0.05
+    qualify_factor: float = 2.0
+    clip: float = 5.0
+    max_backlog: int = 20_000
+    publish_every: int = 10
+    seed: int = 0
+
+    @property
+    def has_quaternion(self) -> bool:
+        return self.goal_dim == 7
+
+
+class Normalizer:
+    """Running mean/std over goal vectors (shared by start, destination and subgoals), clipped to +-clip."""
+
+    def __init__(self, d: int, eps: float = 1e-2, clip: float = 5.0):
+        self.sum = np.zeros(d, np.float64)
+        self.sumsq = np.zeros(d, np.float64)
+        self.count = 0.0
+        self.eps, self.clip = eps, clip
+        self.mean = np.zeros(d, np.float32)
+        self.std = np.ones(d, np.float32)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64).reshape(-1, self.sum.shape[0])
+        self.sum += x.sum(0)
+        self.sumsq += (x * x).sum(0)
+        self.count += x.shape[0]
+        mean = self.sum / self.count
+        var = np.maximum(self.eps ** 2, self.sumsq / self.count - mean ** 2)
+        self.mean, self.std = mean.astype(np.float32), np.sqrt(var).astype(np.float32)
+
+    def normalize(self, x, mean=None, std=None):
+        mean = self.mean if mean is None else mean
+        std = self.std if std is None else std
+        return np.clip((x - mean) / std, -self.clip, self.clip).astype(np.float32)
+
+    def state(self) -> dict:
+        return {"sum": torch.from_numpy(self.sum.copy()), "sumsq": torch.from_numpy(self.sumsq.copy()),
+                "count": float(self.count)}
+
+    def load(self, st: dict) -> None:
+        self.sum = st["sum"].numpy().astype(np.float64).copy()
+        self.sumsq = st["sumsq"].numpy().astype(np.float64).copy()
+        self.count = float(st["count"])
+        if self.count > 0:
+            self.update(np.zeros((0, self.sum.shape[0])))
+
+
+class _Snapshot:
+    __slots__ = ("net", "mean", "std", "version")
+
+    def __init__(self, net, mean, std, version):
+        self.net, self.mean, self.std, self.version = net, mean, std, version
+
+
+class TaskPlanner:
+    def __init__(self, s: PlannerSettings):
+        self.s = s
+        d, n = s.goal_dim, s.buffer_episodes
+        torch.manual_seed(s.seed)
+        self.rng = np.random.default_rng(s.seed)
+        self.model = Seq2SeqPlanner(d, s.hidden_size)
+        self.optim = torch.optim.Adam(self.model.parameters(), lr=s.lr)
+        self.norm = Normalizer(d, clip=s.clip)
+        self.labels = np.zeros((n, s.k + 2, d), np.float32)
+        self.rhos = np.zeros(n, np.float32)
+        self.filled = 0
+        self.ptr = 0
+        self.lock = threading.Lock()
+        self.train_steps = 0
+        self.last_loss = float("nan")
+        self.budget = 0
+        self.counters = {"received": 0, "qualified": 0, "unqualified": 0}
+        self._snap: _Snapshot | None = None
+
+    # ------------------------------------------------------------ data
+    def ingest(self, achieved_goals: np.ndarray) -> bool:
+        """Add one episode; returns whether it qualified (and so entered the buffer)."""
+        s = self.s
+        ag = np.asarray(achieved_goals, np.float32)
+        if ag.ndim != 2 or ag.shape[1] != s.goal_dim or ag.shape[0] < 2:
+            raise ValueError(f"achieved_goals must be (T+1>=2, {s.goal_dim}), got {ag.shape}")
+        pos_dims = 3 if s.has_quaternion else None
+        q = wp.is_qualified(ag, s.distance_threshold, s.qualify_factor, position_dims=pos_dims)
+        with self.lock:
+            self.counters["received"] += 1
+            if not q:
+                self.counters["unqualified"] += 1
+                return False
+            row = wp.label_row(ag, s.k, s.strategy)
+            self.labels[self.ptr] = row
+            self.rhos[self.ptr] = wp.rho(ag)
+            self.ptr = (self.ptr + 1) % s.buffer_episodes
+            self.filled = min(self.filled + 1, s.buffer_episodes)
+            self.norm.update(row)
+            self.counters["qualified"] += 1
+            self.budget = min(self.budget + s.updates_per_episode, s.max_backlog)
+        return True
+
+    @property
+    def qualified(self) -> int:
+        return self.counters["qualified"]
+
+    def take_budget(self, n: int) -> int:
+        with self.lock:
+            got = min(n, self.budget)
+            self.budget -= got
+            return got
+
+    # ------------------------------------------------------------ training
+    def _batch(self):
+        with self.lock:
+            if self.filled == 0:
+                return None
+            idx = self.rng.integers(0, self.filled, size=self.s.batch_size)  # only filled rows
+            rows = self.labels[idx].copy()
+            rho = self.rhos[idx].copy()
+            rows_n = self.norm.normalize(rows)
+        return rows_n, rho
+
+    def train_step(self) -> float | None:
+        b = self._batch()
+        if b is None:
+            return None
+        rows_n, rho = b
+        s = self.s
+        start = torch.from_numpy(rows_n[:, 0])
+        dest = torch.from_numpy(rows_n[:, 1])
+        target = torch.from_numpy(rows_n[:, 2:])
+        if s.reverse_decoding:
+            target = target.flip(1)
+        weight = None
+        if s.rho_weighting:
+            r = torch.from_numpy(rho).double()
+            weight = (r / r.mean().clamp_min(1e-8)).float()  # normalised to mean 1 over the batch
+        mean = self.model(start, dest, s.k, teacher=target)
+        loss = self.model.nll(mean, target, weight)
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        self.train_steps += 1
+        self.last_loss = float(loss.detach())
+        if self.train_steps % s.publish_every == 0 or self._snap is None:
+            self.publish()
+        return self.last_loss
+
+    def publish(self) -> None:
+        """Swap in a fresh inference snapshot (numpy weights + normaliser)."""
+        with self.lock:
+            mean, std = self.norm.mean.copy(), self.norm.std.copy()
+        self._snap = _Snapshot(NumpyPlanner(self.model), mean, std, self.train_steps)
+
+    # ------------------------------------------------------------ inference
+    @property
+    def ready(self) -> bool:
+        snap = self._snap
+        return (self.qualified >= self.s.warmup_episodes and snap is not None
+                and snap.version >= self.s.min_train_steps)
+
+    @property
+    def model_version(self) -> int:
+        return self._snap.version if self._snap is not None else 0
+
+    def plan(self, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, int] | None:
+        """(k, d) float32 subgoal means and the model version, or None while not ready."""
+        snap = self._snap
+        if snap is None or not self.ready:
+            return None
+        clip = self.s.clip
+        st = np.clip((np.asarray(start, np.float32) - snap.mean) / snap.std, -clip, clip)[None]
+        gl = np.clip((np.asarray(goal, np.float32) - snap.mean) / snap.std, -clip, clip)[None]
+        out = snap.net(st, gl, self.s.k)[0]
+        if self.s.reverse_decoding:
+            out = out[::-1]
+        out = out * snap.std + snap.mean
+        if self.s.has_quaternion:
+            q = out[:, 3:]
+            n = np.linalg.norm(q, axis=-1, keepdims=True)
+            out[:, 3:] = np.where(n > 1e-8, q / np.maximum(n, 1e-8), np.array([1, 0, 0, 0], np.float32))
+        return np.ascontiguousarray(out, dtype=np.float32), snap.version
+
+    # ------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        with self.lock:
+            return {
+                "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
+                "model": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
+                "optim": self.optim.state_dict(),
+                "norm": self.norm.state(),
+                "labels": torch.from_numpy(self.labels[: self.s.buffer_episodes].copy()),
+                "rhos": torch.from_numpy(self.rhos.copy()),
+                "filled": int(self.filled), "ptr": int(self.ptr),
+                "train_steps": int(self.train_steps), "last_loss": float(self.last_loss),
+                "budget": int(self.budget), "counters": dict(self.counters),
+            }
+
+    def load_state_dict(self, st: dict) -> None:
+        if int(st["settings_goal_dim"]) != self.s.goal_dim or int(st["settings_k"]) != self.s.k:
+            raise ValueError(f"checkpoint is for goal_dim={st['settings_goal_dim']}, k={st['settings_k']}; "
+                             f"this planner has goal_dim={self.s.goal_dim}, k={self.s.k}")
+        with self.lock:
+            self.model.load_state_dict(st["model"])
+            self.optim.load_state_dict(st["optim"])
+            self.norm.load(st["norm"])
+            labels = st["labels"].numpy()
+            n = min(labels.shape[0], self.s.buffer_episodes)
+            self.labels[:n] = labels[:n]
+            self.rhos[:n] = st["rhos"].numpy()[:n]
+            self.filled = min(int(st["filled"]), self.s.buffer_episodes)
+            self.ptr = int(st["ptr"]) % self.s.buffer_episodes
+            self.train_steps = int(st["train_steps"])
+            self.last_loss = float(st["last_loss"])
+            self.budget = int(st["budget"])
+            self.counters.update({k: int(v) for k, v in st["counters"].items()})
+        self.publish()

@@ -1,0 +1,73 @@
+"""Hindsight waypoint sampling (paper Sec. 3.2.2) and the qualified-trajectory filter. Pure numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def time_sample_indices(T: int, k: int) -> np.ndarray:
+    """Indices of k waypoints at equal time intervals T/(k+1), excluding the start (0) and the end (T)."""
+    if T < 1 or k < 1:
+        raise ValueError(f"need T >= 1 and k >= 1, got T={T}, k={k}")
+    idx = np.floor(np.arange(1, k + 1) * T / (k + 1) + 1e-9).astype(np.int64)
+    return np.clip(idx, 0, T)
+
+
+def time_sample(achieved_goals: np.ndarray, k: int) -> np.ndarray:
+    """(k, d) waypoints from an (T+1, d) achieved-goal sequence, at equal time intervals."""
+    ag = np.asarray(achieved_goals)
+    return ag[time_sample_indices(ag.shape[0] - 1, k)]
+
+
+def route_sample_indices(achieved_goals: np.ndarray, k: int) -> np.ndarray:
+    """Cut the goal-space path length into k+1 equal parts; for each of the k inner cuts take the first step
+    whose cumulative path length reaches it. A path of zero length gives time-sample indices."""
+    ag = np.asarray(achieved_goals, dtype=np.float64)
+    T = ag.shape[0] - 1
+    if T < 1 or k < 1:
+        raise ValueError(f"need T >= 1 and k >= 1, got T={T}, k={k}")
+    seg = np.linalg.norm(np.diff(ag, axis=0), axis=-1)  # (T,) delta_t credited to action t
+    cum = np.concatenate([[0.0], np.cumsum(seg)])  # cum[i] = path length from step 0 to step i
+    total = cum[-1]
+    if total <= 0.0:
+        return time_sample_indices(T, k)
+    cuts = total * np.arange(1, k + 1) / (k + 1)
+    idx = np.searchsorted(cum, cuts - 1e-12 * total, side="left")  # first i with cum[i] >= cut
+    return np.clip(idx, 0, T).astype(np.int64)
+
+
+def route_sample(achieved_goals: np.ndarray, k: int) -> np.ndarray:
+    ag = np.asarray(achieved_goals)
+    return ag[route_sample_indices(ag, k)]
+
+
+def sample_waypoints(achieved_goals: np.ndarray, k: int, strategy: str) -> np.ndarray:
+    if strategy == "time":
+        return time_sample(achieved_goals, k)
+    if strategy == "route":
+        return route_sample(achieved_goals, k)
+    raise ValueError(f"unknown waypoint strategy {strategy!r} (time or route)")
+
+
+def label_row(achieved_goals: np.ndarray, k: int, strategy: str) -> np.ndarray:
+    """(k+2, d) training row: [start = ag[0], destination = ag[-1], k waypoints]."""
+    ag = np.asarray(achieved_goals, dtype=np.float32)
+    return np.concatenate([ag[:1], ag[-1:], sample_waypoints(ag, k, strategy).astype(np.float32)], axis=0)
+
+
+def is_qualified(achieved_goals: np.ndarray, distance_threshold: float, factor: float = 2.0,
+                 position_dims: int | None = None) -> bool:
+    """True when the achieved goal moved more than factor x distance_threshold away from its start at some step.
+    ``position_dims`` restricts the distance to the first dims (e.g. 3 for a 7-D position+quaternion goal)."""
+    ag = np.asarray(achieved_goals, dtype=np.float64)
+    if position_dims is not None:
+        ag = ag[:, :position_dims]
+    dist = np.linalg.norm(ag - ag[:1], axis=-1)
+    return bool(dist.max() > factor * distance_threshold)
+
+
+def rho(achieved_goals: np.ndarray) -> float:
+    """Eq. 6 weight: straight-line distance start -> end over the number of steps taken."""
+    ag = np.asarray(achieved_goals, dtype=np.float64)
+    T = ag.shape[0] - 1
+    return float(np.linalg.norm(ag[-1] - ag[0]) / max(T, 1))

@@ -1,0 +1,198 @@
+"""PlannerClient: ask the planner for subgoals with a deadline, publish finished episodes.
+
+Delivery of episodes (see PROTOCOL.md, "Delivery guarantee"): each client keeps its last
+``episode_cache_size`` encoded episodes in memory and answers replay queries on
+``{prefix}/{task}/replay/{worker_id}``; the planner asks live workers (found by their liveliness token) to
+resend what it has not seen, and deduplicates by (worker_id, stream, seq).
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from protocol import codec, keys
+from protocol import messages as m
+
+log = logging.getLogger("hp.client")
+
+
+@dataclass(frozen=True)
+class Plan:
+    subgoals: np.ndarray  # (k, goal_dim) float32
+    model_version: int
+    train_steps: int
+
+
+class PlannerClient:
+    def __init__(self, session: zenoh.Session, task: str, *, prefix: str = "hp", worker_id: str | None = None,
+                 timeout_s: float = 0.05, episode_cache_size: int = 10_000,
+                 max_payload_bytes: int = codec.DEFAULT_MAX_PAYLOAD_BYTES):
+        self.session = session
+        self.task = keys.check_chunk(task, "task")
+        self.prefix = keys.check_prefix(prefix)
+        self.timeout_s = float(timeout_s)
+        self.max_payload_bytes = max_payload_bytes
+        self.stream = secrets.token_hex(4)  # one per client instance: a restarted worker starts a new stream
+        self.counters: dict[str, int] = {"ok": 0, "not_ready": 0, "timeout": 0, "error": 0, "no_reply": 0,
+                                         "published": 0, "replayed": 0}
+        self.last_error: m.ErrorReply | None = None
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._cache: deque[tuple[int, bytes]] = deque(maxlen=max(1, int(episode_cache_size)))
+        self._subgoals_key = keys.subgoals_key(self.prefix, self.task)
+        self._publisher = None
+        self._token = None
+        self._replay_q = None
+        self.worker_id: str | None = None
+        if worker_id is not None:
+            self._announce(keys.check_chunk(worker_id, "worker id"))
+
+    # ------------------------------------------------------------ presence + replay
+    def _announce(self, worker_id: str) -> None:
+        self.worker_id = worker_id
+        self._token = self.session.liveliness().declare_token(
+            keys.worker_presence_key(self.prefix, self.task, worker_id))
+        self._replay_q = self.session.declare_queryable(keys.replay_key(self.prefix, self.task, worker_id),
+                                                        self._on_replay)
+
+    def _on_replay(self, query: zenoh.Query) -> None:
+        try:
+            req = codec.decode_replay_request(query.payload.to_bytes() if query.payload is not None else b"")
+            with self._lock:
+                items = list(self._cache)
+            from_seq = req.from_seq if req.stream == self.stream else 0
+            n = 0
+            for seq, data in items:
+                if seq >= from_seq:
+                    query.reply(query.key_expr, data)
+                    n += 1
+                    if n >= req.max_count:
+                        break
+            self.counters["replayed"] += n
+        except m.ProtocolError as e:
+            query.reply_err(codec.error_bytes(e.code, e.message))
+        except Exception as e:  # never raise into Zenoh
+            log.warning("replay query failed: %s", e)
+
+    # ------------------------------------------------------------ subgoals
+    def plan(self, start: np.ndarray, goal: np.ndarray, k: int | None = None,
+             timeout_s: float | None = None) -> Plan | None:
+        return self.plan_many(np.asarray(start)[None], np.asarray(goal)[None], k=k, timeout_s=timeout_s)[0]
+
+    def plan_many(self, starts: np.ndarray, goals: np.ndarray, k: int | None = None,
+                  timeout_s: float | None = None) -> list[Plan | None]:
+        starts = np.atleast_2d(np.asarray(starts, np.float32))
+        goals = np.atleast_2d(np.asarray(goals, np.float32))
+        if starts.shape != goals.shape:
+            raise ValueError(f"starts {starts.shape} and goals {goals.shape} differ")
+        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
+        t0 = time.monotonic()
+        handlers = []
+        for s, g in zip(starts, goals):
+            payload = codec.encode(m.SubgoalRequest(task=self.task, start=s, goal=g, k=k))
+            try:
+                handlers.append(self.session.get(self._subgoals_key, payload=payload, timeout=max(timeout, 1e-3)))
+            except Exception as e:
+                log.debug("get failed: %s", e)
+                handlers.append(None)
+        return [self._collect(h, t0, timeout) for h in handlers]
+
+    def _collect(self, handler, t0: float, timeout: float) -> Plan | None:
+        if handler is None:
+            self.counters["error"] += 1
+            return None
+        result: Plan | None = None
+        outcome = None
+        try:
+            for reply in handler:
+                if outcome is not None:
+                    continue
+                if reply.ok is not None:
+                    payload = reply.ok.payload.to_bytes()
+                else:
+                    payload = reply.err.payload.to_bytes()
+                try:
+                    msg = codec.decode_reply(payload, max_payload_bytes=self.max_payload_bytes)
+                except m.ProtocolError as e:
+                    if reply.err is not None:  # e.g. Zenoh's own "Timeout" error reply
+                        outcome = "timeout" if b"imeout" in payload else "error"
+                    else:
+                        outcome = "error"
+                        self.last_error = m.ErrorReply(code=e.code, message=e.message)
+                    continue
+                if isinstance(msg, m.ErrorReply):
+                    outcome, self.last_error = "error", msg
+                elif not msg.ready:
+                    outcome = "not_ready"
+                else:
+                    outcome = "ok"
+                    result = Plan(subgoals=msg.subgoals, model_version=msg.model_version, train_steps=msg.train_steps)
+        except Exception as e:
+            log.debug("reply handling failed: %s", e)
+            outcome = outcome or "error"
+        if outcome is None:
+            outcome = "timeout" if time.monotonic() - t0 >= 0.9 * timeout else "no_reply"
+        self.counters[outcome] += 1
+        return result
+
+    # ------------------------------------------------------------ episodes
+    def publish_episode(self, achieved_goals: np.ndarray, desired_goal: np.ndarray, success: bool, **extra) -> int:
+        if self.worker_id is None:
+            self._announce("anon-" + secrets.token_hex(4))
+        for k, v in extra.items():
+            if not isinstance(v, (str, int, float, bool)):
+                raise ValueError(f"extra field {k!r} must be a scalar (str, int, float, bool), got {type(v).__name__}")
+        ag = np.asarray(achieved_goals, np.float32)
+        if ag.ndim != 2 or ag.shape[0] < 2:
+            raise ValueError(f"achieved_goals must be (T+1 >= 2, goal_dim), got {ag.shape}")
+        with self._lock:
+            seq = self._seq
+            self._seq += 1
+            msg = m.EpisodeMsg(task=self.task, worker_id=self.worker_id, seq=seq, achieved_goals=ag,
+                               desired_goal=np.asarray(desired_goal, np.float32), success=bool(success),
+                               length=ag.shape[0] - 1, stream=self.stream, info=dict(extra))
+            data = codec.encode(msg)
+            if len(data) > self.max_payload_bytes:
+                raise ValueError(f"episode of {len(data)} bytes exceeds max_payload_bytes={self.max_payload_bytes}")
+            self._cache.append((seq, data))
+            if self._publisher is None:
+                self._publisher = self.session.declare_publisher(
+                    keys.episodes_key(self.prefix, self.task), congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE)
+        self._publisher.put(data)
+        self.counters["published"] += 1
+        return seq
+
+    # ------------------------------------------------------------ status
+    def status(self, timeout_s: float = 1.0) -> dict | None:
+        try:
+            for reply in self.session.get(keys.status_key(self.prefix), timeout=timeout_s):
+                if reply.ok is not None:
+                    return codec.decode_status(reply.ok.payload.to_bytes()).to_dict()
+        except Exception as e:
+            log.debug("status failed: %s", e)
+        return None
+
+    # ------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        for obj in (self._replay_q, self._token, self._publisher):
+            if obj is not None:
+                try:
+                    obj.undeclare()
+                except Exception:
+                    pass
+        self._replay_q = self._token = self._publisher = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,65 @@
+"""Shared fixtures for the planner/protocol tests: free loopback ports and real Zenoh sessions."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import pytest
+import torch
+
+# The service runs torch single-threaded by default; do the same in tests (2-core machines).
+torch.set_num_threads(1)
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def wait_for(pred, timeout_s: float = 10.0, interval_s: float = 0.02) -> bool:
+    """Poll ``pred`` until it is true or the timeout passes (behaviour, not timing, is asserted)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(interval_s)
+    return bool(pred())
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def client_session_factory():
+    """Open client-mode Zenoh sessions to 127.0.0.1:port (multicast off); all closed at teardown."""
+    import zenoh
+
+    from protocol.zenoh_config import ZenohSettings, make_zenoh_config
+
+    opened = []
+
+    def _open(port: int):
+        end = time.monotonic() + 10
+        while True:
+            try:
+                s = zenoh.open(make_zenoh_config(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"])))
+                break
+            except Exception:
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.05)
+        opened.append(s)
+        return s
+
+    yield _open
+    for s in opened:
+        try:
+            s.close()
+        except Exception:
+            pass

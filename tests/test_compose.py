@@ -1,0 +1,64 @@
+"""docker-compose.yml and the Dockerfile, checked statically (no Docker engine here):
+every service command is a real invocation of our CLIs with flags they accept, the
+router image is pinned to our Zenoh wheel, and the image's entry points exist."""
+import importlib
+import importlib.metadata
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+PARSERS = {"hp-worker": "agent_worker.__main__", "hp-planner": "planner_service.__main__"}
+
+
+def interpolate(value: str) -> str:
+    """Compose's ${VAR:-default} with no variables set."""
+    return re.sub(r"\$\{(\w+):-([^}]*)\}", lambda m: m.group(2), str(value))
+
+
+def test_router_pinned_to_our_zenoh_version_with_multicast_off():
+    router = COMPOSE["services"]["router"]
+    assert router["image"] == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
+    assert "--no-multicast-scouting" in router["command"]
+    assert any(str(c).startswith("tcp/") for c in router["command"])
+
+
+@pytest.mark.parametrize("service", ["planner", "agent"])
+def test_service_commands_parse_with_our_clis(service):
+    spec = COMPOSE["services"][service]
+    argv = [interpolate(a) for a in spec["command"]]
+    program, args = argv[0], argv[1:]
+    assert program in SCRIPTS, f"{program} is not a console script of ours"
+    module, func = SCRIPTS[program].split(":")
+    assert callable(getattr(importlib.import_module(module), func))
+    config = importlib.import_module(PARSERS[program]).parse_args(args)  # raises SystemExit on a bad flag
+    connect = getattr(config, "connect", None) or getattr(getattr(config, "zenoh", None), "connect", None)
+    assert connect == ["tcp/router:7447"]
+    assert "router" in spec["depends_on"]
+
+
+def test_bad_flag_is_rejected_by_the_parser():
+    with pytest.raises(SystemExit):
+        importlib.import_module("agent_worker.__main__").parse_args(["--no-such-flag"])
+
+
+def test_agents_scale_without_colliding():
+    agent = COMPOSE["services"]["agent"]
+    argv = [interpolate(a) for a in agent["command"]]
+    assert argv[argv.index("--seed") + 1] == "-1"  # seed derived from the replica's worker id
+    assert "container_name" not in agent and "ports" not in agent  # --scale agent=N must work
+    assert "--run-dir" not in argv  # default run dir includes the worker id
+
+
+def test_dockerfile_installs_the_project_and_copies_every_package():
+    text = (ROOT / "Dockerfile").read_text()
+    for package in ("protocol", "planner_service", "agent_worker"):
+        assert f"COPY {package} ./{package}" in text
+    assert "pip install torch==2.13.0" in text and "pip install ." in text
+    volumes = {v.split(":")[1] for s in ("planner", "agent") for v in COMPOSE["services"][s]["volumes"]}
+    assert volumes <= {"/data", "/runs"}

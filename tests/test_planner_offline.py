@@ -1,0 +1,167 @@
+"""The planner without Zenoh: learning an L-shaped corridor, inference copy, checkpoints, options."""
+
+import numpy as np
+import pytest
+import torch
+
+from planner_service import checkpoint as ckpt
+from planner_service.model import NumpyPlanner, Seq2SeqPlanner
+from planner_service.planner import PlannerSettings, TaskPlanner
+
+# L-shaped corridor: leg A along y = 0.1 (x in [0, 0.9]), leg B along x = 0.9 (y in [0.1, 1.0]); width 0.2.
+CORNER = np.array([0.9, 0.1])
+
+
+def in_corridor(p, margin=0.05):
+    x, y = p
+    leg_a = -margin <= x <= 1.0 + margin and 0.0 - margin <= y <= 0.2 + margin
+    leg_b = 0.8 - margin <= x <= 1.0 + margin and -margin <= y <= 1.0 + margin
+    return leg_a or leg_b
+
+
+def corridor_episode(rng, T=50):
+    start = np.array([rng.uniform(0.0, 0.4), 0.1 + rng.uniform(-0.05, 0.05)])
+    goal = np.array([0.9 + rng.uniform(-0.05, 0.05), rng.uniform(0.6, 1.0)])
+    corner = CORNER + rng.uniform(-0.03, 0.03, 2)
+    l1, l2 = np.linalg.norm(corner - start), np.linalg.norm(goal - corner)
+    s = np.linspace(0, l1 + l2, T + 1)
+    pts = np.where(s[:, None] <= l1, start + (corner - start) * (s[:, None] / l1),
+                   corner + (goal - corner) * ((s[:, None] - l1) / l2))
+    return (pts + rng.normal(0, 0.005, pts.shape)).astype(np.float32)
+
+
+def small_settings(**kw):
+    base = dict(goal_dim=2, k=3, buffer_episodes=2000, batch_size=64, lr=3e-3, warmup_episodes=50, updates_per_episode=2,
+                publish_every=10, seed=0, distance_threshold=0.05)
+    base.update(kw)
+    return PlannerSettings(**base)
+
+
+def train(p: TaskPlanner, n_eps=300, steps=300, seed=0):
+    rng = np.random.default_rng(seed)
+    for _ in range(n_eps):
+        assert p.ingest(corridor_episode(rng))
+    for _ in range(steps):
+        p.train_step()
+    p.publish()
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("strategy,reverse", [("time", False), ("route", True)])
+def test_l_corridor_subgoals_follow_the_corridor(strategy, reverse):
+    p = TaskPlanner(small_settings(strategy=strategy, reverse_decoding=reverse))
+    train(p)
+    start, goal = np.array([0.1, 0.1], np.float32), np.array([0.9, 0.9], np.float32)
+    out = p.plan(start, goal)
+    assert out is not None
+    sg, version = out
+    assert sg.shape == (3, 2) and version == p.train_steps
+    for q in sg:
+        assert in_corridor(q), f"subgoal {q} outside the corridor: {sg}"
+    # the middle subgoal is near the corner, far from the straight line through the wall
+    assert np.linalg.norm(sg[1] - CORNER) < 0.15, sg
+    mid = (start + goal) / 2
+    assert np.linalg.norm(sg[1] - mid) > 0.35
+    # ordered from start to goal along the path
+    assert sg[0][0] < sg[1][0] + 0.05 and sg[2][1] > sg[1][1]
+
+
+def test_numpy_inference_matches_torch():
+    torch.manual_seed(1)
+    net = Seq2SeqPlanner(7, 64)
+    s, g = torch.randn(4, 7), torch.randn(4, 7)
+    with torch.no_grad():
+        ref = net(s, g, 5).numpy()
+    np.testing.assert_allclose(NumpyPlanner(net)(s.numpy(), g.numpy(), 5), ref, atol=1e-5)
+
+
+def test_not_ready_until_warmup_and_training():
+    p = TaskPlanner(small_settings(warmup_episodes=10))
+    rng = np.random.default_rng(0)
+    assert p.plan(np.zeros(2), np.ones(2)) is None
+    for _ in range(9):
+        p.ingest(corridor_episode(rng))
+    p.train_step()
+    assert not p.ready and p.plan(np.zeros(2), np.ones(2)) is None
+    p.ingest(corridor_episode(rng))
+    assert p.ready and p.plan(np.zeros(2), np.ones(2)) is not None
+
+
+def test_unqualified_episodes_stay_out_of_the_buffer():
+    p = TaskPlanner(small_settings())
+    still = np.zeros((51, 2), np.float32)
+    still[:, 0] = np.linspace(0, 0.05, 51)  # moved only 1 x delta
+    assert not p.ingest(still)
+    assert p.filled == 0 and p.budget == 0 and p.counters["unqualified"] == 1
+    assert p.train_step() is None  # nothing to sample
+
+
+def test_only_filled_rows_are_sampled_and_budget_is_capped():
+    p = TaskPlanner(small_settings(buffer_episodes=100, max_backlog=5, updates_per_episode=2))
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        p.ingest(corridor_episode(rng))
+    assert p.budget == 5  # capped backlog
+    rows_n, _ = p._batch()
+    assert rows_n.shape == (64, 5, 2)
+    filled_n = p.norm.normalize(p.labels[:3])
+    # every sampled row is one of the three filled ones (never an all-zero empty row)
+    for r in rows_n:
+        assert min(np.abs(r - f).max() for f in filled_n) < 1e-6
+    assert p.take_budget(100) == 5 and p.take_budget(100) == 0
+
+
+def test_ring_buffer_wraps():
+    p = TaskPlanner(small_settings(buffer_episodes=4))
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        p.ingest(corridor_episode(rng))
+    assert p.filled == 4 and p.ptr == 2
+
+
+def test_quaternion_part_is_renormalised():
+    p = TaskPlanner(PlannerSettings(goal_dim=7, k=2, warmup_episodes=1, buffer_episodes=10, batch_size=8))
+    rng = np.random.default_rng(0)
+    ag = np.zeros((11, 7), np.float32)
+    ag[:, 0] = np.linspace(0, 0.5, 11)
+    ag[:, 3:] = rng.normal(size=(11, 4))
+    assert p.ingest(ag)
+    p.train_step()
+    sg, _ = p.plan(ag[0], ag[-1])
+    np.testing.assert_allclose(np.linalg.norm(sg[:, 3:], axis=1), 1.0, atol=1e-5)
+
+
+def test_rho_weighting_trains():
+    p = TaskPlanner(small_settings(rho_weighting=True))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        p.ingest(corridor_episode(rng, T=int(rng.integers(20, 80))))
+    losses = [p.train_step() for _ in range(50)]
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+
+
+def test_checkpoint_round_trip_gives_same_plans(tmp_path):
+    p = TaskPlanner(small_settings())
+    train(p, n_eps=100, steps=30)
+    ckpt.save(tmp_path, "Corridor-v0", {"planner": p.state_dict()})
+    files = list((tmp_path / "Corridor-v0").iterdir())
+    assert [f.name for f in files] == ["planner.pt"]  # no temp file left behind
+    st = ckpt.load(tmp_path / "Corridor-v0" / "planner.pt")["planner"]
+    q = TaskPlanner(small_settings(seed=123))
+    q.load_state_dict(st)
+    assert q.filled == p.filled and q.train_steps == p.train_steps
+    a, b = p.plan(np.zeros(2), np.ones(2)), q.plan(np.zeros(2), np.ones(2))
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1] == b[1]
+    # training continues identically-shaped (optimiser state restored)
+    assert q.train_step() is not None
+    with pytest.raises(ValueError):
+        TaskPlanner(small_settings(goal_dim=3)).load_state_dict(st)
+
+
+def test_checkpoint_loader_refuses_pickled_objects(tmp_path):
+    import fractions
+    path = tmp_path / "evil.pt"
+    torch.save({"x": fractions.Fraction(1, 3)}, path)  # an arbitrary (non-allowlisted) Python object
+    with pytest.raises(Exception):
+        ckpt.load(path)

@@ -1,0 +1,319 @@
+"""Component tests of the planner service with real Zenoh sessions on 127.0.0.1 (multicast off)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from conftest import free_port, wait_for
+from planner_service.config import PlannerServiceConfig
+from planner_service.service import PlannerService, run
+from protocol import codec, keys
+from protocol import messages as m
+from protocol.client import PlannerClient
+from protocol.zenoh_config import ZenohSettings
+
+TASK = "FetchPush-v4"
+pytestmark = pytest.mark.timeout(120)
+
+
+def service_config(port, **kw) -> PlannerServiceConfig:
+    base = dict(zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]), warmup_episodes=10,
+                updates_per_episode=2, batch_size=32, repair_interval_s=0.3, status_log_interval_s=1.0,
+                checkpoint_every=10_000)
+    base.update(kw)
+    return PlannerServiceConfig(**base)
+
+
+def traj(rng, T=20, d=3):
+    start = rng.uniform(-1, 1, d)
+    end = start + rng.uniform(0.2, 0.5, d)
+    return np.linspace(start, end, T + 1).astype(np.float32)
+
+
+def task_stats(svc, task=TASK):
+    ts = svc.tasks.get(task)
+    return ts.stats() if ts else {}
+
+
+def wait_idle(svc, task=TASK):
+    assert wait_for(lambda: svc.queue.empty() and task_stats(svc, task).get("pending_updates", 1) == 0
+                    and task_stats(svc, task).get("model_version") == task_stats(svc, task).get("train_steps"), 30)
+
+
+def raw_query(session, key, payload, timeout=2.0):
+    out = []
+    for r in session.get(key, payload=payload, timeout=timeout):
+        out.append(("ok", r.ok.payload.to_bytes()) if r.ok is not None else ("err", r.err.payload.to_bytes()))
+    return out
+
+
+def test_publish_query_status_and_presence(port, client_session_factory):
+    with PlannerService(service_config(port)) as svc:
+        s1, s2 = client_session_factory(port), client_session_factory(port)
+        worker = PlannerClient(s1, TASK, worker_id="w0", timeout_s=1.0)
+        ctl = PlannerClient(s2, TASK, timeout_s=1.0)
+        assert ctl.plan(np.zeros(3), np.ones(3)) is None  # no episodes yet -> unknown_task error reply
+        assert ctl.counters["error"] == 1 and ctl.last_error.code == "unknown_task"
+        rng = np.random.default_rng(0)
+        seqs = [worker.publish_episode(traj(rng), np.ones(3), bool(i % 2), epoch=0) for i in range(5)]
+        assert seqs == [0, 1, 2, 3, 4]
+        assert wait_for(lambda: task_stats(svc).get("episodes_received") == 5)
+        assert ctl.plan(np.zeros(3), np.ones(3)) is None and ctl.counters["not_ready"] == 1
+        for _ in range(25):
+            worker.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: task_stats(svc).get("ready"), 30)
+        plan = ctl.plan(np.zeros(3), np.ones(3))
+        assert plan is not None and plan.subgoals.shape == (4, 3) and plan.subgoals.dtype == np.float32
+        assert plan.model_version >= 1 and ctl.counters["ok"] == 1
+        plans = ctl.plan_many(np.zeros((3, 3)), np.ones((3, 3)))
+        assert all(p is not None for p in plans)
+        wait_idle(svc)
+        st = ctl.status()
+        t = st["tasks"][TASK]
+        assert t["episodes_received"] == 30 and t["qualified"] == 30 and t["buffer_fill"] == 30
+        assert t["duplicates"] >= 0 and t["missing"] == 0 and t["rejected_total"] == 0
+        assert t["train_steps"] == 60 and t["ready"] is True and t["goal_dim"] == 3
+        assert st["workers"] == [f"{TASK}/w0"]
+        worker.close()
+        assert wait_for(lambda: ctl.status()["workers"] == [])
+
+
+def test_bad_inputs_get_error_codes_and_service_keeps_serving(port, client_session_factory):
+    with PlannerService(service_config(port, max_payload_bytes=8192, warmup_episodes=1)) as svc:
+        s = client_session_factory(port)
+        worker = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
+        rng = np.random.default_rng(0)
+        worker.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: task_stats(svc).get("ready"), 30)
+        key = keys.subgoals_key("hp", TASK)
+        good = codec.encode(m.SubgoalRequest(TASK, np.zeros(3), np.ones(3)))
+        d = msgpack.unpackb(good, raw=False)
+
+        def pk(**over):
+            x = dict(d)
+            x.update(over)
+            return msgpack.packb({k: v for k, v in x.items() if v is not None}, use_bin_type=True)
+
+        cases = {
+            "not_msgpack": b"\xc1\xc1",
+            "bad_version": pk(v=99),
+            "bad_field": pk(task=None),
+            "bad_shape": pk(goal=codec.encode_array(np.zeros((2, 3)))),
+            "non_finite": pk(goal=codec.encode_array([0, np.nan, 0])),
+            "too_large": b"\x00" * 9000,
+            "goal_size_mismatch": codec.encode(m.SubgoalRequest(TASK, np.zeros(2), np.ones(2))),
+            "bad_k": pk(k=3),
+            "bad_type": codec.encode(m.ErrorReply("x", "y")),
+        }
+        for code, payload in cases.items():
+            replies = raw_query(s, key, payload)
+            assert len(replies) == 1 and replies[0][0] == "err", code
+            err = codec.decode_error(replies[0][1])
+            assert err.code == code, (code, err)
+        other = keys.subgoals_key("hp", "Nope-v0")
+        replies = raw_query(s, other, codec.encode(m.SubgoalRequest("Nope-v0", np.zeros(3), np.ones(3))))
+        assert codec.decode_error(replies[0][1]).code == "unknown_task"
+        replies = raw_query(s, key, None)
+        assert codec.decode_error(replies[0][1]).code == "bad_field"
+        # the service still answers a good query
+        assert codec.decode_reply(raw_query(s, key, good)[0][1]).ready
+
+        # bad episodes: counted per code, never stored
+        ek = keys.episodes_key("hp", TASK)
+        ep = msgpack.unpackb(codec.encode(m.EpisodeMsg(TASK, "raw", 0, traj(rng), np.ones(3), True, 20)), raw=False)
+
+        def ek_payload(**over):
+            x = dict(ep)
+            x.update(over)
+            return msgpack.packb({k: v for k, v in x.items() if v is not None}, use_bin_type=True)
+
+        bad_eps = {
+            "not_msgpack": b"nope",
+            "bad_version": ek_payload(v=0),
+            "bad_field": ek_payload(seq=None),
+            "bad_shape": ek_payload(desired_goal=codec.encode_array(np.zeros(5))),
+            "non_finite": ek_payload(achieved_goals=codec.encode_array(np.full((3, 3), np.inf))),
+            "empty_episode": ek_payload(achieved_goals=codec.encode_array(np.zeros((1, 3))), length=0),
+            "too_large": b"\x00" * 9000,
+            "goal_size_mismatch": codec.encode(m.EpisodeMsg(TASK, "raw", 1, traj(rng, d=2), np.ones(2), True, 20)),
+        }
+        for payload in bad_eps.values():
+            s.put(ek, payload)
+        assert wait_for(lambda: sum(task_stats(svc)["rejected"].values()) == len(bad_eps))
+        assert task_stats(svc)["rejected"] == {code: 1 for code in bad_eps}
+        assert task_stats(svc)["buffer_fill"] == 1 and task_stats(svc)["episodes_received"] == 1
+        # an episode under a key that is not a task at all counts as invalid
+        s.put("hp/a/b/episodes", b"x")
+        # a foreign controller's plain put of a valid episode is ingested
+        s.put(ek, ek_payload(worker_id="foreign", seq=0))
+        assert wait_for(lambda: task_stats(svc)["episodes_received"] == 2)
+        assert codec.decode_reply(raw_query(s, key, good)[0][1]).ready
+
+
+def test_restart_from_checkpoint_same_subgoals_and_buffer(port, client_session_factory, tmp_path):
+    cfg = service_config(port, checkpoint_dir=str(tmp_path))
+    rng = np.random.default_rng(1)
+    with PlannerService(cfg) as svc:
+        s = client_session_factory(port)
+        w = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
+        for _ in range(40):
+            w.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: task_stats(svc).get("episodes_received") == 40)
+        wait_idle(svc)
+        before = w.plan(np.zeros(3), np.ones(3))
+        st_before = task_stats(svc)
+        w.close()
+    assert (tmp_path / TASK / "planner.pt").is_file()
+    with PlannerService(cfg) as svc2:
+        s2 = client_session_factory(port)
+        ctl = PlannerClient(s2, TASK, timeout_s=1.0)
+        plans = []  # the new session's routes may take a moment to propagate: ask until answered
+        assert wait_for(lambda: plans.append(ctl.plan(np.zeros(3), np.ones(3))) or plans[-1] is not None)
+        after = plans[-1]
+        st_after = task_stats(svc2)
+    assert before is not None and after is not None
+    np.testing.assert_array_equal(before.subgoals, after.subgoals)
+    assert before.model_version == after.model_version
+    for k in ("buffer_fill", "episodes_received", "qualified", "train_steps"):
+        assert st_after[k] == st_before[k], k
+
+
+def test_episodes_published_while_planner_is_down_are_recovered(port, client_session_factory, tmp_path):
+    cfg = service_config(port, checkpoint_dir=str(tmp_path), warmup_episodes=10_000)
+    svc = PlannerService(cfg)
+    svc.start()
+    s = client_session_factory(port)
+    w = PlannerClient(s, TASK, worker_id="w0", episode_cache_size=10_000)
+    rng = np.random.default_rng(2)
+    stop = threading.Event()
+    sent = []
+
+    def publisher():
+        while not stop.is_set():
+            sent.append(w.publish_episode(traj(rng, T=10), np.ones(3), False))
+            time.sleep(0.002)
+
+    t = threading.Thread(target=publisher)
+    t.start()
+    try:
+        assert wait_for(lambda: task_stats(svc).get("episodes_received", 0) >= 50)
+        svc.shutdown()  # the planner goes away (checkpoint written) while the worker keeps publishing
+        n_down = len(sent)
+        assert wait_for(lambda: len(sent) >= n_down + 100)
+        svc = PlannerService(cfg)
+        svc.start()
+        assert wait_for(lambda: task_stats(svc).get("episodes_received", 0) >= len(sent) - 5, 30)
+    finally:
+        stop.set()
+        t.join()
+    total = len(sent)
+    assert sent == list(range(total))
+    try:
+        assert wait_for(lambda: task_stats(svc).get("episodes_received") == total, 30), task_stats(svc)
+        st = task_stats(svc)
+        assert st["missing"] == 0 and st["rejected_total"] == 0
+        assert svc.tasks[TASK].tracker.streams[("w0", w.stream)].hi == total  # every seq 0..total-1 seen once
+    finally:
+        w.close()
+        svc.shutdown()
+
+
+def test_run_in_thread_and_hp_query(port, client_session_factory, capsys):
+    from protocol.query_cli import QueryConfig, main_config
+
+    stop = threading.Event()
+    th = threading.Thread(target=run, args=(service_config(port, warmup_episodes=1), stop))
+    th.start()
+    try:
+        s = client_session_factory(port)
+        w = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
+        rng = np.random.default_rng(0)
+        w.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: (w.status() or {}).get("tasks", {}).get(TASK, {}).get("ready"), 30)
+        qc = QueryConfig(task=TASK, start=[0, 0, 0], goal=[1, 1, 1], connect=[f"tcp/127.0.0.1:{port}"])
+        assert main_config(qc) == 0
+        out = capsys.readouterr().out
+        assert out.count("subgoal ") == 4
+        assert main_config(QueryConfig(task=TASK, status=True, connect=[f"tcp/127.0.0.1:{port}"])) == 0
+        assert '"episodes_received": 1' in capsys.readouterr().out
+        assert main_config(QueryConfig(task="Other-v0", start=[0.0], goal=[1.0], connect=[f"tcp/127.0.0.1:{port}"])) == 1
+        w.close()
+    finally:
+        stop.set()
+        th.join(30)
+    assert not th.is_alive()
+
+
+def test_hp_planner_sigterm_writes_checkpoint_and_exits_0(port, client_session_factory, tmp_path):
+    cmd = [sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}", "--warmup-episodes", "1",
+           "--checkpoint-dir", str(tmp_path), "--updates-per-episode", "2", "--batch-size", "16"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    try:
+        s = client_session_factory(port)  # retries until the planner listens
+        w = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
+        w.publish_episode(traj(np.random.default_rng(0)), np.ones(3), True)
+        assert wait_for(lambda: (w.status() or {}).get("tasks", {}).get(TASK, {}).get("train_steps", 0) >= 2, 30)
+        w.close()
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert (tmp_path / TASK / "planner.pt").is_file()
+    assert "stopped" in out
+
+
+def test_client_never_raises_without_a_planner_or_with_a_slow_one(port, client_session_factory):
+    import zenoh
+
+    from protocol.zenoh_config import make_zenoh_config
+
+    router = zenoh.open(make_zenoh_config(ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"])))
+    try:
+        s = client_session_factory(port)
+        c = PlannerClient(s, TASK, timeout_s=0.2)
+        assert c.plan(np.zeros(3), np.ones(3)) is None
+        assert c.counters["no_reply"] == 1
+        assert c.status(timeout_s=0.2) is None
+        held = []  # a "planner" that never answers: keep the queries alive until the deadline passes
+        qa = router.declare_queryable(keys.subgoals_key("hp", TASK), lambda q: held.append(q))
+        assert wait_for(lambda: (c.plan(np.zeros(3), np.ones(3)) is None) and c.counters["timeout"] >= 1, 10)
+        res = c.plan_many(np.zeros((2, 3)), np.ones((2, 3)), timeout_s=0.1)
+        assert res == [None, None]
+        qa.undeclare()
+        held.clear()
+    finally:
+        router.close()
+
+
+def test_an_invalid_episode_in_a_stream_is_not_refetched_forever(port, client_session_factory):
+    with PlannerService(service_config(port)) as svc:
+        s = client_session_factory(port)
+        w = PlannerClient(s, TASK, worker_id="w0")
+        rng = np.random.default_rng(0)
+        w.publish_episode(traj(rng), np.ones(3), True)
+        bad = traj(rng)
+        bad[3, 0] = np.nan  # the client does not validate values; the planner rejects it (non_finite)
+        w.publish_episode(bad, np.ones(3), True)
+        for _ in range(3):
+            w.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: task_stats(svc).get("episodes_received") == 4)
+        assert task_stats(svc)["rejected"] == {"non_finite": 1}
+        # the hole at seq 1 is given up after a few replays and reported as missing
+        assert wait_for(lambda: task_stats(svc)["missing"] == 1 and
+                        svc.tasks[TASK].tracker.streams[("w0", w.stream)].hi == 5, 20)
+        assert task_stats(svc)["rejected"] == {"non_finite": 1}  # replays are not counted again
+        w.close()

@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+
+from planner_service import waypoints as wp
+
+
+def test_time_sample_equal_intervals_excluding_ends():
+    assert wp.time_sample_indices(50, 4).tolist() == [10, 20, 30, 40]
+    assert wp.time_sample_indices(10, 1).tolist() == [5]
+    idx = wp.time_sample_indices(7, 3)
+    assert idx.tolist() == [1, 3, 5]  # floor(7/4 * i)
+    assert (idx > 0).all() and (idx < 7).all()
+
+
+def test_time_sample_picks_those_rows():
+    ag = np.arange(51, dtype=np.float32)[:, None].repeat(3, 1)
+    assert wp.time_sample(ag, 4)[:, 0].tolist() == [10, 20, 30, 40]
+
+
+def test_route_sample_straight_line_constant_speed_is_equally_spaced():
+    T, k = 100, 4
+    ag = np.stack([np.linspace(0, 1, T + 1), np.zeros(T + 1)], 1)
+    idx = wp.route_sample_indices(ag, k)
+    assert idx.tolist() == [20, 40, 60, 80]  # the reference's off-by-one would give 19, 39, ...
+    pts = wp.route_sample(ag, k)
+    np.testing.assert_allclose(pts[:, 0], [0.2, 0.4, 0.6, 0.8], atol=1e-6)
+
+
+def test_route_sample_unaffected_by_a_pause():
+    # Move 0 -> 1 along x in 50 steps, pause 100 steps at x=0.5 in the middle.
+    first = np.linspace(0, 0.5, 26)
+    pause = np.full(100, 0.5)
+    second = np.linspace(0.5, 1.0, 26)[1:]
+    x = np.concatenate([first, pause, second])
+    ag = np.stack([x, np.zeros_like(x)], 1)
+    pts = wp.route_sample(ag, 4)
+    np.testing.assert_allclose(pts[:, 0], [0.2, 0.4, 0.6, 0.8], atol=1e-6)
+    # time-sample, in contrast, is dominated by the pause
+    assert np.sum(np.isclose(wp.time_sample(ag, 4)[:, 0], 0.5)) >= 2
+
+
+def test_route_sample_first_reaching_index():
+    # Path lengths per step: 1, 1, 1, 1 -> total 4, k=1 -> cut at 2 -> first index with cum >= 2 is 2.
+    ag = np.array([[0.0], [1.0], [2.0], [3.0], [4.0]])
+    assert wp.route_sample_indices(ag, 1).tolist() == [2]
+    # Uneven: one big jump at step 0 -> cut at half reached right after the jump.
+    ag = np.array([[0.0], [3.0], [3.5], [4.0]])
+    assert wp.route_sample_indices(ag, 1).tolist() == [1]
+
+
+def test_route_sample_zero_length_falls_back_to_time():
+    ag = np.zeros((21, 3))
+    assert wp.route_sample_indices(ag, 4).tolist() == wp.time_sample_indices(20, 4).tolist()
+
+
+def test_label_row_layout():
+    ag = np.arange(11, dtype=np.float32)[:, None]
+    row = wp.label_row(ag, 4, "time")
+    assert row.shape == (6, 1)
+    assert row[:, 0].tolist() == [0, 10, 2, 4, 6, 8]
+
+
+def test_qualified_filter():
+    still = np.zeros((51, 3))
+    assert not wp.is_qualified(still, 0.05)
+    small = still.copy()
+    small[10:, 0] = 0.09  # moved less than 2 x 0.05
+    assert not wp.is_qualified(small, 0.05)
+    big = still.copy()
+    big[30, 1] = 0.11  # moved away and back: the max distance counts
+    assert wp.is_qualified(big, 0.05)
+    assert not wp.is_qualified(big, 0.05, factor=3.0)
+    quat = np.zeros((5, 7))
+    quat[:, 3] = 1.0
+    quat[2, 4:] = 5.0  # a huge "distance" in the quaternion part only
+    assert not wp.is_qualified(quat, 0.05, position_dims=3)
+
+
+def test_rho():
+    ag = np.stack([np.linspace(0, 1, 11), np.zeros(11)], 1)
+    assert wp.rho(ag) == pytest.approx(0.1)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError):
+        wp.time_sample_indices(0, 4)
+    with pytest.raises(ValueError):
+        wp.sample_waypoints(np.zeros((5, 2)), 2, "bogus")
