@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import enum
 import json
+import shlex
 import signal
 import socket
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
 
@@ -61,10 +62,10 @@ class RunConfig:
     """TCP port on 127.0.0.1 where the planner listens as the Zenoh router (0: pick a free one)."""
     run_dir: Path | None = None
     """Run directory (default runs/hp-<env>-<time>)."""
-    worker_args: list[str] = field(default_factory=list)
-    """Extra flags for every hp-worker, e.g. --worker-args --test-episodes 20."""
-    planner_args: list[str] = field(default_factory=list)
-    """Extra flags for hp-planner."""
+    worker_args: str = ""
+    """Extra flags for every hp-worker, one string: --worker-args="--test-episodes 20 --updates 40"."""
+    planner_args: str = ""
+    """Extra flags for hp-planner, one string: --planner-args="--qualify-factor 1.0"."""
     stop_timeout_s: float = 60.0
     """How long to wait for processes to checkpoint and exit before killing them."""
 
@@ -78,14 +79,14 @@ def free_port() -> int:
 def planner_command(c: RunConfig, endpoint: str, run_dir: Path) -> list[str]:
     return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", endpoint,
             "--k", str(c.k), "--strategy", c.strategy.value, "--warmup-episodes", str(c.warmup_episodes),
-            "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *c.planner_args]
+            "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *shlex.split(c.planner_args)]
 
 
 def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path) -> list[str]:
     return [sys.executable, "-m", "agent_worker", "--env", c.env, "--seed", str(c.seed + i),
             "--epochs", str(c.epochs), "--cycles", str(c.cycles), "--planner", c.planner.value,
             "--connect", endpoint, "--worker-id", f"worker-{i}", "--run-dir", str(run_dir / f"worker-{i}"),
-            "--no-progress", *c.worker_args]
+            "--no-progress", *shlex.split(c.worker_args)]
 
 
 def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:

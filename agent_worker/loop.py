@@ -151,6 +151,7 @@ class Worker:
         self.epoch += 1
         self.wall_time += time.perf_counter() - t0
         metrics["epoch_time_s"] = time.perf_counter() - t0
+        metrics["time"] = time.time()  # wall clock at the end of the epoch, to line up processes
         metrics["wall_time_s"] = self.wall_time
         return metrics
 
