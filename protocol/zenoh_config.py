@@ -40,6 +40,10 @@ def make_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
             raise ValueError("retry_connect needs mode peer: a client session cannot open without a router")
         cfg.insert_json5("connect/exit_on_failure", "false")
         cfg.insert_json5("connect/timeout_ms", "-1")
+        # Zenoh's default backoff grows to 4 s between tries; a restarted planner should get
+        # its workers back within about a second.
+        cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
+                                                      "period_increase_factor": 2}))
     # A client whose router goes away keeps reconnecting (measured with zenoh 1.10.2); opening a client
     # session with no router reachable fails at once with zenoh.ZError.
     return cfg

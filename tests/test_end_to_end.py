@@ -17,7 +17,7 @@ from protocol.zenoh_config import ZenohSettings, make_zenoh_config
 from tests.conftest import free_port, wait_for
 
 TASK = "FetchReach-v4"
-EPOCHS = 8
+EPOCHS = 10
 
 
 def start(cmd, log_path):
