@@ -20,24 +20,37 @@ TASK = "FetchReach-v4"
 EPOCHS = 10
 
 
-def start(cmd, log_path):
-    return subprocess.Popen(cmd, stdout=open(log_path, "a"), stderr=subprocess.STDOUT)
+def start(cmd, log_path, processes):
+    proc = subprocess.Popen(cmd, stdout=open(log_path, "a"), stderr=subprocess.STDOUT)
+    processes.append(proc)
+    return proc
+
+
+@pytest.fixture
+def processes():
+    """Every process a test starts is killed at teardown, pass or fail."""
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 @pytest.mark.timeout(600)
-def test_planner_and_two_workers_survive_a_planner_kill(tmp_path):
+def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     cfg = RunConfig(env=TASK, workers=2, epochs=EPOCHS, cycles=4, warmup_episodes=6, port=port, run_dir=tmp_path,
                     worker_args="--updates 4 --batch-size 64 --hidden 64 --test-episodes 2",
                     planner_args="--qualify-factor 0.5 --updates-per-episode 4 --checkpoint-every 1000000")
     (tmp_path / "planner").mkdir()
-    planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log")
+    planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log", processes)
     wait_for_port(port, 60, planner)
     workers = []
     for i in range(2):
         (tmp_path / f"worker-{i}").mkdir()
-        workers.append(start(worker_command(cfg, i, endpoint, tmp_path), tmp_path / f"worker-{i}" / "stdout.log"))
+        workers.append(start(worker_command(cfg, i, endpoint, tmp_path), tmp_path / f"worker-{i}" / "stdout.log", processes))
     metrics = [tmp_path / f"worker-{i}" / "metrics.jsonl" for i in range(2)]
 
     # The test's own session rides out the planner's restart like a worker does.
@@ -63,7 +76,7 @@ def test_planner_and_two_workers_survive_a_planner_kill(tmp_path):
         down = [r for m in metrics for r in read_metrics(m) if r["time"] > killed_at]
         assert down and all(r["episodes_published"] > 0 for r in down)
         # Phase 3: restart; it has no checkpoint, so everything must come back from the workers.
-        planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log")
+        planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log", processes)
         restarted_at = time.time()
         for w in workers:
             assert w.wait(timeout=300) == 0
