@@ -4,6 +4,7 @@ torch.save of tensors/primitive containers, loaded with ``weights_only=True``; w
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import torch
@@ -36,3 +37,16 @@ def list_tasks(root: str | Path) -> list[str]:
     if not r.is_dir():
         return []
     return sorted(p.name for p in r.iterdir() if (p / FILE_NAME).is_file())
+
+
+def keep_snapshot(path: Path, train_steps: int) -> Path:
+    """Copy a just-written checkpoint to <task>/snapshots/step-<N>.pt (figures over training)."""
+    d = path.parent / "snapshots"
+    d.mkdir(exist_ok=True)
+    dest = d / f"step-{train_steps:09d}.pt"
+    shutil.copyfile(path, dest)
+    return dest
+
+
+def list_snapshots(root: str | Path, task: str) -> list[Path]:
+    return sorted((task_dir(root, task) / "snapshots").glob("step-*.pt"))

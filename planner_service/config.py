@@ -59,6 +59,8 @@ class PlannerServiceConfig:
     """Train steps between refreshes of the inference copy of the weights (model_version = its train steps)."""
     checkpoint_dir: str | None = None
     """Directory for per-task checkpoints (restored at start); none = no checkpoints."""
+    keep_snapshots: bool = False
+    """Also keep every periodic checkpoint as <task>/snapshots/step-<N>.pt (for figures of the planner over training)."""
     checkpoint_every: int = 1000
     """Write a task's checkpoint every this many of its train steps (and always on shutdown)."""
     seed: int = 0

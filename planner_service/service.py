@@ -137,8 +137,10 @@ class PlannerService:
         with self.ingest_lock:
             state = {"planner": ts.planner.state_dict(), "tracker": ts.tracker.state(), "received": ts.received,
                      "duplicates": ts.duplicates, "rejected": dict(ts.rejected), "task": ts.task}
-        ckpt.save(self.cfg.checkpoint_dir, ts.task, state)
+        path = ckpt.save(self.cfg.checkpoint_dir, ts.task, state)
         ts.last_ckpt_step = state["planner"]["train_steps"]
+        if self.cfg.keep_snapshots:
+            ckpt.keep_snapshot(path, ts.last_ckpt_step)
         log.info("checkpoint %s at train step %d", ts.task, ts.last_ckpt_step)
 
     # ------------------------------------------------------------ episodes (callback: decode, validate, enqueue)

@@ -1,0 +1,100 @@
+"""The planner's subgoals over training (paper Fig. 4), drawn in goal space.
+
+Loads planner snapshots (`hp-planner --keep-snapshots` writes <checkpoint-dir>/<task>/snapshots/
+step-<N>.pt), asks each for subgoals for one fixed set of (start, goal) pairs taken from the
+env's own resets, and draws one panel per snapshot: start (black), final goal (red star),
+subgoals in order (brown, yellow, green, blue, ...), joined by a line; x-y plane of the goal
+space (for Fetch: the table seen from above).
+
+    python bench/visualize_subgoals.py --checkpoint-dir runs/<run>/planner --task FetchPush-v4 --panels 4
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from agent_worker.envs import make_env
+from planner_service import checkpoint as ckpt
+from planner_service.planner import PlannerSettings, TaskPlanner
+
+ORDER_COLORS = ["#8c510a", "#dfc27d", "#35978f", "#2166ac", "#762a83", "#1b7837"]
+
+
+@dataclass
+class Args:
+    checkpoint_dir: Path
+    """The planner's --checkpoint-dir."""
+    task: str = "FetchPush-v4"
+    """Task (env id) whose snapshots to draw; also samples the start/goal pairs."""
+    panels: int = 4
+    """Snapshots to draw, spread evenly from the first to the last."""
+    pairs: int = 6
+    """Start/goal pairs per panel."""
+    seed: int = 0
+    """Seed of the env resets that give the pairs."""
+    reverse_decoding: bool = False
+    """Set if the planner was run with --reverse-decoding."""
+    out: Path | None = None
+    """PNG to write (default <checkpoint-dir>/<task>-subgoals.png)."""
+
+
+def load_planner(path: Path, reverse: bool) -> TaskPlanner:
+    state = ckpt.load(path)["planner"]
+    hidden = int(state["model"]["encoder.weight_hh"].shape[1])  # LSTMCell: (4 * hidden, hidden)
+    planner = TaskPlanner(PlannerSettings(goal_dim=int(state["settings_goal_dim"]), k=int(state["settings_k"]),
+                                          hidden_size=hidden, buffer_episodes=len(state["labels"]),
+                                          warmup_episodes=0, min_train_steps=0, reverse_decoding=reverse))
+    planner.load_state_dict(state)
+    return planner
+
+
+def sample_pairs(task: str, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    env = make_env(task, seed=seed)
+    starts, goals = [], []
+    for _ in range(n):
+        obs, _ = env.reset()
+        starts.append(obs["achieved_goal"])
+        goals.append(obs["desired_goal"])
+    return np.array(starts, np.float32), np.array(goals, np.float32)
+
+
+def main(args: Args) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    snaps = ckpt.list_snapshots(args.checkpoint_dir, args.task)
+    if not snaps:
+        raise SystemExit(f"no snapshots under {args.checkpoint_dir}/{args.task}/snapshots (run hp-planner --keep-snapshots)")
+    picks = [snaps[i] for i in sorted(set(np.linspace(0, len(snaps) - 1, min(args.panels, len(snaps))).round().astype(int)))]
+    starts, goals = sample_pairs(args.task, args.pairs, args.seed)
+    fig, axes = plt.subplots(1, len(picks), figsize=(3.2 * len(picks), 3.4), dpi=120, squeeze=False)
+    for ax, path in zip(axes[0], picks):
+        planner = load_planner(path, args.reverse_decoding)
+        for s, g in zip(starts, goals):
+            subgoals, version = planner.plan(s, g)
+            route = np.concatenate([s[None], subgoals, g[None]])
+            ax.plot(route[:, 0], route[:, 1], "-", color="0.7", lw=0.8, zorder=1)
+            ax.scatter(*s[:2], c="k", s=14, zorder=3)
+            ax.scatter(*g[:2], c="r", marker="*", s=60, zorder=3)
+            for j, sg in enumerate(subgoals):
+                ax.scatter(*sg[:2], color=ORDER_COLORS[j % len(ORDER_COLORS)], s=22, zorder=2)
+        ax.set_title(f"train step {planner.train_steps}", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{args.task}: planned subgoals (black start, red goal, colours in order)", fontsize=10)
+    fig.tight_layout()
+    out = args.out or args.checkpoint_dir / f"{args.task}-subgoals.png"
+    fig.savefig(out)
+    plt.close(fig)
+    print(out)
+    return out
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
