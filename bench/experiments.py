@@ -55,7 +55,9 @@ def method_flags(method: str, k: int) -> list[str]:
     if method == "her" or (method.startswith("hp-") and k == 0):
         return ["--planner", "off"]
     strategy = method.split("-", 1)[1]
-    return ["--planner", "on", "--strategy", strategy, "--k", str(k)]
+    # Snapshots of the planner every 2,000 train steps feed bench/visualize_subgoals.py (Fig. 4).
+    return ["--planner", "on", "--strategy", strategy, "--k", str(k),
+            "--planner-args=--keep-snapshots --checkpoint-every 2000"]
 
 
 def runs_for(args: Args) -> list[tuple[str, str, int, list[str]]]:
