@@ -17,7 +17,7 @@ from protocol.zenoh_config import ZenohSettings, make_zenoh_config
 from tests.conftest import free_port, wait_for
 
 TASK = "FetchReach-v4"
-EPOCHS = 10
+EPOCHS = 1000  # never reached: the test stops the workers itself
 
 
 def start(cmd, log_path, processes):
@@ -78,20 +78,22 @@ def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
         # Phase 3: restart; it has no checkpoint, so everything must come back from the workers.
         planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log", processes)
         restarted_at = time.time()
+        # Plans resume: each worker finishes an epoch after the restart in which it used plans.
+        assert wait_for(lambda: all(any(r["time"] > restarted_at and r["plan_share"] > 0 for r in read_metrics(m))
+                                    for m in metrics), timeout_s=240), [read_metrics(m)[-1] for m in metrics]
+        # Stop the workers the way hp-run does: SIGTERM, they finish the cycle and checkpoint.
         for w in workers:
-            assert w.wait(timeout=300) == 0
-        final = [read_metrics(m) for m in metrics]
-        assert all(len(rows) == EPOCHS for rows in final)
-        published = sum(rows[-1]["episodes_published"] for rows in final)
-        assert published == 2 * EPOCHS * 4 * 2
+            w.send_signal(signal.SIGTERM)
+        for w in workers:
+            assert w.wait(timeout=120) == 0
+        metas = [json.loads((tmp_path / f"worker-{i}" / "checkpoint" / "meta.json").read_text()) for i in range(2)]
+        assert all(meta["published"] == meta["episodes"] > 0 for meta in metas)  # every episode was published
+        published = sum(meta["published"] for meta in metas)
         # Every episode reached the planner exactly once, none missing.
         assert wait_for(lambda: task_status()[0].get("episodes_received") == published, timeout_s=60), task_status()
         stats, live = task_status()
         assert stats["missing"] == 0 and stats["rejected_total"] == 0
-        assert live == []  # both workers exited: their liveliness tokens are gone
-        # Plans resumed after the restart: some epoch that ended after it used plans again.
-        after = [r for rows in final for r in rows if r["time"] > restarted_at]
-        assert any(r["plan_share"] > 0 for r in after), [(r["epoch"], r["plan_share"]) for r in after]
+        assert wait_for(lambda: task_status()[1] == [], timeout_s=30)  # the workers' liveliness tokens are gone
     planner.send_signal(signal.SIGTERM)
     assert planner.wait(timeout=60) == 0
     assert (tmp_path / "planner" / TASK).is_dir()  # shutdown wrote the checkpoint
