@@ -15,6 +15,7 @@ import tyro
 
 from agent_worker import checkpoint
 from agent_worker.config import PlannerMode, WorkerConfig
+from agent_worker.envs import EnvSpecError
 from agent_worker.loop import Worker, default_run_dir, default_worker_id
 from agent_worker.metrics import MetricsWriter
 
@@ -166,7 +167,11 @@ def main(argv: list[str] | None = None) -> None:
         result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
         print(json.dumps(result, indent=2))
         return
-    run(parse_args(argv))
+    try:
+        run(parse_args(argv))
+    except EnvSpecError as exc:  # a user error, not a crash: one clear line, exit code 2
+        print(f"hp-worker: {exc}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 """Making goal-conditioned envs by id, and checking they really are goal-conditioned."""
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass
 from typing import Callable
 
@@ -19,7 +21,10 @@ def register_envs() -> None:
     global _REGISTERED
     if _REGISTERED:
         return
-    import gymnasium_robotics
+    # gymnasium-robotics prints a notice about its Adroit envs on import (which we do not
+    # use) to stderr; keep it out of every worker's log.
+    with contextlib.redirect_stderr(io.StringIO()):
+        import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
     from agent_worker import restricted_push  # noqa: F401  (registers RestrictedFetchPush-v4)

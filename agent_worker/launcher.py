@@ -29,6 +29,7 @@ from pathlib import Path
 import tyro
 
 from agent_worker.config import PlannerMode
+from agent_worker.envs import EnvSpecError, make_env
 from agent_worker.metrics import read_metrics
 from agent_worker.plots import plot_learning_curves
 
@@ -115,6 +116,11 @@ def stop(procs: list[subprocess.Popen], timeout_s: float) -> None:
 
 
 def main(c: RunConfig) -> int:
+    try:  # fail before starting anything if the env id is wrong
+        make_env(c.env).close()
+    except EnvSpecError as exc:
+        print(f"hp-run: {exc}", file=sys.stderr)
+        return 2
     run_dir = c.run_dir or Path("runs") / f"hp-{c.env}-{datetime.now():%Y%m%d-%H%M%S}"
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "run_config.json").write_text(json.dumps(asdict(c), indent=2, default=str))
@@ -175,6 +181,10 @@ def main(c: RunConfig) -> int:
     summary = {name: (read_metrics(f) or [{}])[-1] for name, f in files.items()}
     summary["exit_codes"] = {f"worker-{i}": w.returncode for i, w in enumerate(workers)}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    for i, w in enumerate(workers):
+        if w.returncode != 0:  # say why, so nobody has to go looking
+            tail = (run_dir / f"worker-{i}" / "stdout.log").read_text().strip().splitlines()[-5:]
+            print(f"hp-run: worker-{i} exited with code {w.returncode}:\n  " + "\n  ".join(tail), flush=True)
     print(f"hp-run: done; curves in {run_dir / 'learning_curves.png'}", flush=True)
     return 0 if all(w.returncode == 0 for w in workers) else 1
 
