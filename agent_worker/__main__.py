@@ -15,6 +15,7 @@ import tyro
 
 from agent_worker import checkpoint
 from agent_worker.config import PlannerMode, WorkerConfig
+from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError
 from agent_worker.loop import Worker, default_run_dir, default_worker_id
 from agent_worker.metrics import MetricsWriter
@@ -139,7 +140,7 @@ def evaluate(config: EvalConfig) -> dict:
     meta = checkpoint.load_meta(config.checkpoint)
     saved = meta["config"]
     wc = tyro.cli(WorkerConfig, args=[], default=WorkerConfig(
-        env=meta["env"], hidden=saved["hidden"], layers=saved["layers"], seed=config.seed,
+        env=meta["env"], ddpg=DDPGHyperParams(**saved["ddpg"]), seed=config.seed,
         rollouts=min(config.episodes, 10), planner=config.planner, prefix=saved["prefix"],
         connect=config.connect or saved["connect"], buffer_size=1000, tensorboard=False,
     ))

@@ -4,6 +4,11 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from agent_worker.ddpg import DDPGHyperParams
 
 from agent_worker.her_buffer import GoalStrategy
 
@@ -60,26 +65,12 @@ class WorkerConfig:
     """HER ratio: replay_k relabelled goals per real one (4 -> 80% relabelled)."""
     goal_strategy: GoalStrategy = GoalStrategy.FUTURE
     """HER relabelling strategy."""
-    gamma: float = 0.98
-    """Discount factor (1 - 1/T for T = 50)."""
-    polyak: float = 0.95
-    """Target networks: target <- polyak * target + (1 - polyak) * online, once per cycle."""
-    lr_actor: float = 1e-3
-    """Actor learning rate (Adam)."""
-    lr_critic: float = 1e-3
-    """Critic learning rate (Adam)."""
-    action_l2: float = 1.0
-    """Weight of the (pi / max_u)^2 penalty in the actor loss."""
+    ddpg: Annotated[DDPGHyperParams, tyro.conf.OmitArgPrefixes] = field(default_factory=DDPGHyperParams)
+    """DDPG: discount, target averaging, learning rates, network size."""
     noise_eps: float = 0.2
     """Exploration: Gaussian action noise, std noise_eps * max_u."""
     random_eps: float = 0.3
     """Exploration: probability of a uniformly random action."""
-    clip_obs: float = 200.0
-    """Observations and goals are clipped to +-clip_obs before normalising."""
-    hidden: int = 256
-    """Hidden units per layer of actor and critic."""
-    layers: int = 3
-    """Hidden layers of actor and critic."""
 
     # --- Hindsight Planner (the service is a separate process: hp-planner) -----------------
     planner: PlannerMode = PlannerMode.OFF

@@ -18,16 +18,29 @@ from agent_worker.normalizer import RunningNormalizer
 
 @dataclass
 class DDPGHyperParams:
+    """DDPG's settings; the defaults are those of Plappert et al. (2018). Part of WorkerConfig,
+    where each field is a flag of its own (--gamma, --hidden, ...)."""
+
     gamma: float = 0.98
+    """Discount factor (1 - 1/T for T = 50)."""
     polyak: float = 0.95
+    """Target networks: target <- polyak * target + (1 - polyak) * online, once per cycle."""
     lr_actor: float = 1e-3
+    """Actor learning rate (Adam)."""
     lr_critic: float = 1e-3
+    """Critic learning rate (Adam)."""
     action_l2: float = 1.0
+    """Weight of the (pi / max_u)^2 penalty in the actor loss."""
     clip_obs: float = 200.0
+    """Observations and goals are clipped to +-clip_obs before normalising."""
     clip_norm: float = 5.0
+    """Normalised inputs are clipped to +-clip_norm."""
     norm_eps: float = 0.01
+    """Smallest standard deviation the normalisers divide by."""
     hidden: int = 256
+    """Hidden units per layer of actor and critic."""
     layers: int = 3
+    """Hidden layers of actor and critic."""
 
 
 @torch.no_grad()

@@ -21,7 +21,7 @@ import torch
 
 from agent_worker import checkpoint
 from agent_worker.config import WorkerConfig
-from agent_worker.ddpg import DDPGAgent, DDPGHyperParams
+from agent_worker.ddpg import DDPGAgent
 from agent_worker.envs import env_info, make_env
 from agent_worker.her_buffer import HerReplayBuffer
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
@@ -57,12 +57,8 @@ class Worker:
         self.envs = [make_env(config.env, seed=config.seed + i) for i in range(config.rollouts)]
         self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i) for i in range(config.rollouts)]
         self.info = env_info(self.envs[0])
-        hp = DDPGHyperParams(
-            gamma=config.gamma, polyak=config.polyak, lr_actor=config.lr_actor, lr_critic=config.lr_critic,
-            action_l2=config.action_l2, clip_obs=config.clip_obs, hidden=config.hidden, layers=config.layers,
-        )
         i = self.info
-        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, hp)
+        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, config.ddpg)
         self.buffer = HerReplayBuffer(
             config.buffer_size, i.max_episode_steps, i.obs_dim, i.goal_dim, i.action_dim,
             i.compute_reward, config.replay_k, config.goal_strategy, seed=config.seed,

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from agent_worker.config import StoredGoal, WorkerConfig
+from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.loop import Worker
 from agent_worker.rollout import run_episodes
 
@@ -39,7 +40,7 @@ class RecordingSink:
         return len(self.episodes) - 1
 
 
-TINY = dict(env="FetchReach-v4", cycles=1, updates=2, batch_size=16, test_episodes=2, hidden=16,
+TINY = dict(env="FetchReach-v4", cycles=1, updates=2, batch_size=16, test_episodes=2, ddpg=DDPGHyperParams(hidden=16),
             buffer_size=5_000, progress=False, tensorboard=False)
 
 

@@ -8,10 +8,11 @@ import pytest
 
 from agent_worker.__main__ import EvalConfig, evaluate, run
 from agent_worker.config import WorkerConfig
+from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.metrics import read_metrics
 
 TINY = dict(env="FetchReach-v4", cycles=2, updates=5, batch_size=32, test_episodes=2, progress=False,
-            tensorboard=False, hidden=32, buffer_size=10_000)
+            tensorboard=False, ddpg=DDPGHyperParams(hidden=32), buffer_size=10_000)
 
 EXPECTED_KEYS = {"epoch", "test_success", "train_success", "critic_loss", "actor_loss", "q_mean", "episodes",
                  "env_steps", "wall_time_s", "env_steps_per_s", "epoch_time_s"}
