@@ -10,6 +10,12 @@ space (for Fetch: the table seen from above).
 """
 from __future__ import annotations
 
+import os
+
+# Offscreen rendering on a machine without a display: EGL works here, OSMesa does not. Set
+# before anything imports mujoco.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +45,9 @@ class Args:
     """Set if the planner was run with --reverse-decoding."""
     out: Path | None = None
     """PNG to write (default <checkpoint-dir>/<task>-subgoals.png)."""
+    render: bool = True
+    """Also render one episode start per snapshot in MuJoCo with the subgoals as spheres
+    (<task>-subgoals-render.png; needs offscreen rendering: MUJOCO_GL=egl)."""
 
 
 def load_planner(path: Path, reverse: bool) -> TaskPlanner:
@@ -93,6 +102,42 @@ def main(args: Args) -> Path:
     fig.savefig(out)
     plt.close(fig)
     print(out)
+    if args.render:
+        print(render_panels(args, picks, out.with_name(out.stem + "-render.png")))
+    return out
+
+
+def render_panels(args: Args, picks: list[Path], out: Path) -> Path:
+    """The scene at one episode start, per snapshot, with the planned subgoals as spheres."""
+    import matplotlib.pyplot as plt
+    import mujoco
+    from matplotlib.colors import to_rgba
+
+    env = make_env(args.task, render_mode="rgb_array")
+    images, titles = [], []
+    for path in picks:
+        planner = load_planner(path, args.reverse_decoding)
+        obs, _ = env.reset(seed=args.seed)
+        subgoals, _ = planner.plan(obs["achieved_goal"], obs["desired_goal"])
+        viewer = env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
+        viewer.cam.lookat[:] = obs["achieved_goal"][:3] + (obs["desired_goal"][:3] - obs["achieved_goal"][:3]) / 2
+        viewer.cam.distance, viewer.cam.elevation, viewer.cam.azimuth = 0.9, -45.0, 150.0
+        for j, sg in enumerate(subgoals):
+            viewer.add_marker(pos=np.asarray(sg[:3], np.float64), size=np.full(3, 0.015), label="",
+                              rgba=np.array(to_rgba(ORDER_COLORS[j % len(ORDER_COLORS)])),
+                              type=mujoco.mjtGeom.mjGEOM_SPHERE)
+        images.append(env.render())
+        titles.append(f"train step {planner.train_steps}")
+    env.close()
+    fig, axes = plt.subplots(1, len(images), figsize=(3.2 * len(images), 3.4), dpi=120, squeeze=False)
+    for ax, image, title in zip(axes[0], images, titles):
+        ax.imshow(image)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.suptitle(f"{args.task}: subgoals as spheres (brown, yellow, green, blue in order; red: goal)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
     return out
 
 
