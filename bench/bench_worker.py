@@ -6,6 +6,9 @@ success, final success, and training throughput (env steps/s including the updat
 
     python bench/bench_worker.py --env FetchPush-v4 --seeds 0 1 2 --epochs 100 --parallel 2
     python bench/bench_worker.py --aggregate-only --out bench/results/worker-FetchPush-v4
+
+Running the same command again resumes unfinished runs from their checkpoints (replay
+buffer included) and extends finished ones when --epochs is raised.
 """
 from __future__ import annotations
 
@@ -49,9 +52,11 @@ def main(args: Args) -> None:
         while pending or running:
             while pending and len(running) < args.parallel:
                 seed = pending.pop(0)
+                # Checkpoints keep the replay buffer, so an interrupted run resumes exactly
+                # where it stopped when the same command is run again.
                 cmd = [sys.executable, "-m", "agent_worker", "--env", args.env, "--seed", str(seed),
                        "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--no-progress",
-                       "--no-save-replay", "--run-dir", str(out / f"seed{seed}"), *args.extra]
+                       "--run-dir", str(out / f"seed{seed}"), *args.extra]
                 print("running:", " ".join(cmd), flush=True)
                 running.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / f"seed{seed}.log", "a")))
             running[0].wait()
