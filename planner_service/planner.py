@@ -142,6 +142,16 @@ class TaskPlanner:
             self.budget -= got
             return got
 
+    def available_budget(self, n: int) -> int:
+        """Up to n pending updates, left pending until spend_budget() (so the status never
+        shows 0 pending while updates are still running)."""
+        with self.lock:
+            return min(n, self.budget)
+
+    def spend_budget(self, n: int = 1) -> None:
+        with self.lock:
+            self.budget = max(0, self.budget - n)
+
     # ------------------------------------------------------------ training
     def _batch(self):
         with self.lock:

@@ -216,9 +216,10 @@ class PlannerService:
                 p = ts.planner
                 if p is None:
                     continue
-                n = p.take_budget(chunk)
+                n = p.available_budget(chunk)
                 for _ in range(n):
                     p.train_step()
+                    p.spend_budget(1)
                 worked = worked or n > 0
                 if n == 0 and p.filled and p.model_version != p.train_steps:
                     p.publish()  # idle: let the inference copy catch up with the latest weights
