@@ -48,13 +48,7 @@ class BenchConfig:
     """Internal: port for --role echo."""
 
 
-def free_port() -> int:
-    import socket
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
+from agent_worker.launcher import free_port  # noqa: E402
 
 
 def echo_main(port: int) -> None:

@@ -8,6 +8,8 @@ update budget; one repair thread asks live workers to replay episodes the servic
 
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 import math
 import queue
@@ -100,14 +102,11 @@ class PlannerService:
         return st
 
     def _settings(self, goal_dim: int) -> PlannerSettings:
-        c = self.cfg
-        return PlannerSettings(goal_dim=goal_dim, k=c.k, strategy=c.strategy.value if hasattr(c.strategy, "value") else str(c.strategy),
-                               hidden_size=c.hidden_size, buffer_episodes=c.buffer_episodes, batch_size=c.batch_size,
-                               lr=c.lr, updates_per_episode=c.updates_per_episode, warmup_episodes=c.warmup_episodes,
-                               min_train_steps=c.min_train_steps, reverse_decoding=c.reverse_decoding,
-                               rho_weighting=c.rho_weighting, distance_threshold=c.distance_threshold,
-                               qualify_factor=c.qualify_factor, max_backlog=c.max_backlog,
-                               publish_every=c.publish_every, seed=c.seed)
+        """A task's planner settings: every PlannerSettings field the service config also has."""
+        shared = {f.name: getattr(self.cfg, f.name) for f in dataclasses.fields(PlannerSettings)
+                  if f.name != "goal_dim" and hasattr(self.cfg, f.name)}
+        shared["strategy"] = getattr(shared["strategy"], "value", shared["strategy"])  # Enum -> "time"/"route"
+        return PlannerSettings(goal_dim=goal_dim, **shared)
 
     def restore(self) -> None:
         root = self.cfg.checkpoint_dir

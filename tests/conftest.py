@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import socket
 import time
 
 import pytest
 import torch
 
+from agent_worker.launcher import free_port  # noqa: F401  (one definition, shared with hp-run)
+
 # The service runs torch single-threaded by default; do the same in tests (2-core machines).
 torch.set_num_threads(1)
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def wait_for(pred, timeout_s: float = 10.0, interval_s: float = 0.02) -> bool:
