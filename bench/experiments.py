@@ -8,6 +8,7 @@ aggregated into success-vs-episodes curves (mean +- one std over seeds) and a ta
 
     python bench/experiments.py --tasks RestrictedFetchPush-v4 FetchPush-v4 --seeds 0 1 2 --epochs 30
     python bench/experiments.py --ablation-k --tasks FetchPush-v4 --seeds 0 1 2
+    python bench/experiments.py --tasks RestrictedFetchPush-v4 --methods her hp-time --seeds 0 --parallel 2
     python bench/experiments.py --aggregate-only
 """
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,6 +51,8 @@ class Args:
     """Where every run directory and the aggregated reports go."""
     aggregate_only: bool = False
     """Only aggregate what is already there."""
+    parallel: int = 1
+    """Runs at once. Each run is a planner plus --workers worker processes; give each worker a core."""
 
 
 def method_flags(method: str, k: int) -> list[str]:
@@ -82,18 +86,33 @@ def finished(run_dir: Path, epochs: int, workers: int) -> bool:
     return True
 
 
+def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Path) -> list[str]:
+    # --port 0: every run gets its own free router port, so runs can share the machine.
+    return [sys.executable, "-m", "agent_worker.launcher", "--env", task, "--workers", str(args.workers),
+            "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),
+            "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
+
+
 def main(args: Args) -> None:
     plan = runs_for(args)
     if not args.aggregate_only:
+        commands = []
         for task, method, seed, flags in plan:
             run_dir = args.out / task / method / f"seed{seed}"
-            if finished(run_dir, args.epochs, args.workers):
-                continue
-            cmd = [sys.executable, "-m", "agent_worker.launcher", "--env", task, "--workers", str(args.workers),
-                   "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),
-                   "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
+            if not finished(run_dir, args.epochs, args.workers):
+                commands.append(run_command(args, task, seed, flags, run_dir))
+
+        def run(cmd: list[str]) -> int:
             print("running:", " ".join(cmd), flush=True)
-            subprocess.run(cmd, check=False)
+            # hp-run prints every worker's epochs; with several runs at once that is noise, and
+            # each run keeps its own logs in its run directory anyway.
+            quiet = subprocess.DEVNULL if args.parallel > 1 else None
+            return subprocess.run(cmd, check=False, stdout=quiet).returncode
+
+        with ThreadPoolExecutor(max_workers=max(1, args.parallel)) as pool:
+            for cmd, rc in zip(commands, pool.map(run, commands)):
+                if rc != 0:
+                    print(f"exit {rc}: {' '.join(cmd)}", flush=True)
     for task in args.tasks:
         methods = sorted({m for t, m, _, _ in plan if t == task})
         runs = {m: sorted((args.out / task / m).glob("seed*/worker-*/metrics.jsonl")) for m in methods}

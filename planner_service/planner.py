@@ -8,6 +8,8 @@ atomically every ``publish_every`` train steps; ``model_version`` is the train s
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import threading
 from dataclasses import dataclass
 
@@ -18,26 +20,63 @@ from planner_service import waypoints as wp
 from planner_service.model import NumpyPlanner, Seq2SeqPlanner
 
 
+class Strategy(str, enum.Enum):
+    """How hindsight waypoints are picked from a trajectory (Sec. 3.1)."""
+
+    time = "time"
+    route = "route"
+
+
 @dataclass
-class PlannerSettings:
-    goal_dim: int
+class PlannerHyperParams:
+    """What a task's planner learns and how; the field docstrings are hp-planner's --help."""
+
     k: int = 4
-    strategy: str = "time"
-    hidden_size: int = 64
-    buffer_episodes: int = 10_000
-    batch_size: int = 128
-    lr: float = 1e-3
-    updates_per_episode: int = 20
+    """Number of subgoals the planner learns and returns."""
+    strategy: Strategy = Strategy.time
+    """Hindsight waypoint strategy: time (equal time intervals) or route (equal path-length intervals)."""
     warmup_episodes: int = 500
+    """Qualified episodes a task's planner needs before it answers with subgoals (the reference's 500)."""
     min_train_steps: int = 1
-    reverse_decoding: bool = False
-    rho_weighting: bool = False
-    distance_threshold: float = 0.05
-    qualify_factor: float = 2.0
-    clip: float = 5.0
+    """Train steps a task's planner needs (besides the warm-up episodes) before it answers."""
+    updates_per_episode: int = 20
+    """Planner updates per ingested qualified episode (the reference: 40 updates per 2 episodes)."""
     max_backlog: int = 20_000
+    """Cap on pending planner updates: if ingestion outpaces training, training lags by at most this many."""
+    batch_size: int = 128
+    """Planner minibatch size."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    hidden_size: int = 64
+    """LSTM hidden size of encoder and decoder."""
+    buffer_episodes: int = 10_000
+    """Planner buffer size per task (a ring of episodes)."""
+    reverse_decoding: bool = False
+    """Decode subgoals nearest-to-destination first (the authors' code), then flip them."""
+    rho_weighting: bool = False
+    """Weight each episode's likelihood by rho = |end - start| / steps (Eq. 6), normalised to batch mean 1."""
+    qualify_factor: float = 2.0
+    """An episode qualifies when its achieved goal moves more than qualify_factor x distance_threshold."""
+    distance_threshold: float = 0.05
+    """The environment's success distance threshold delta (0.05 for Fetch)."""
+    clip: float = 5.0
+    """Normalised goals are clipped to +-clip."""
     publish_every: int = 10
+    """Train steps between refreshes of the inference copy of the weights (model_version = its train steps)."""
     seed: int = 0
+    """Random seed (torch and numpy)."""
+
+
+@dataclass(kw_only=True)
+class PlannerSettings(PlannerHyperParams):
+    """One task's planner: the service-wide hyperparameters plus the task's goal size (inferred from its first
+    episode)."""
+
+    goal_dim: int
+
+    @classmethod
+    def for_task(cls, params: PlannerHyperParams, goal_dim: int) -> "PlannerSettings":
+        return cls(goal_dim=goal_dim, **dataclasses.asdict(params))
 
     @property
     def has_quaternion(self) -> bool:

@@ -8,7 +8,6 @@ update budget; one repair thread asks live workers to replay episodes the servic
 
 from __future__ import annotations
 
-import dataclasses
 
 import logging
 import math
@@ -102,11 +101,7 @@ class PlannerService:
         return st
 
     def _settings(self, goal_dim: int) -> PlannerSettings:
-        """A task's planner settings: every PlannerSettings field the service config also has."""
-        shared = {f.name: getattr(self.cfg, f.name) for f in dataclasses.fields(PlannerSettings)
-                  if f.name != "goal_dim" and hasattr(self.cfg, f.name)}
-        shared["strategy"] = getattr(shared["strategy"], "value", shared["strategy"])  # Enum -> "time"/"route"
-        return PlannerSettings(goal_dim=goal_dim, **shared)
+        return PlannerSettings.for_task(self.cfg.planner, goal_dim)
 
     def restore(self) -> None:
         root = self.cfg.checkpoint_dir
@@ -197,7 +192,7 @@ class PlannerService:
                 return
             if ts.planner is None:
                 ts.planner = TaskPlanner(self._settings(d))
-                log.info("new task %s: goal size %d, k %d", msg.task, d, self.cfg.k)
+                log.info("new task %s: goal size %d, k %d", msg.task, d, self.cfg.planner.k)
             ts.received += 1
             q = ts.planner.ingest(msg.achieved_goals)
         if q:
@@ -393,8 +388,8 @@ class PlannerService:
             t.start()
             self._threads.append(t)
         log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %d, strategy %s, warm-up %d",
-                 self.cfg.zenoh.mode, self.cfg.zenoh.listen, self.cfg.zenoh.connect, p, self.cfg.k,
-                 getattr(self.cfg.strategy, "value", self.cfg.strategy), self.cfg.warmup_episodes)
+                 self.cfg.zenoh.mode, self.cfg.zenoh.listen, self.cfg.zenoh.connect, p, self.cfg.planner.k,
+                 self.cfg.planner.strategy.value, self.cfg.planner.warmup_episodes)
 
     def _ingest_loop(self) -> None:
         while True:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 import signal
@@ -17,6 +18,7 @@ import pytest
 
 from conftest import free_port, wait_for
 from planner_service.config import PlannerServiceConfig
+from planner_service.planner import PlannerHyperParams
 from planner_service.service import PlannerService, run
 from protocol import codec, keys
 from protocol import messages as m
@@ -28,10 +30,13 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def service_config(port, **kw) -> PlannerServiceConfig:
-    base = dict(zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]), warmup_episodes=10,
-                updates_per_episode=2, batch_size=32, repair_interval_s=0.3, status_log_interval_s=1.0,
-                checkpoint_every=10_000)
-    base.update(kw)
+    """A small, fast service on loopback; keyword arguments may be service or planner fields."""
+    planner_fields = {f.name for f in dataclasses.fields(PlannerHyperParams)}
+    planner = dict(warmup_episodes=10, updates_per_episode=2, batch_size=32)
+    planner.update({k: v for k, v in kw.items() if k in planner_fields})
+    base = dict(zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]), repair_interval_s=0.3,
+                status_log_interval_s=1.0, checkpoint_every=10_000, planner=PlannerHyperParams(**planner))
+    base.update({k: v for k, v in kw.items() if k not in planner_fields})
     return PlannerServiceConfig(**base)
 
 
