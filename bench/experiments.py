@@ -51,6 +51,10 @@ class Args:
     """Where every run directory and the aggregated reports go."""
     aggregate_only: bool = False
     """Only aggregate what is already there."""
+    her_runs_from: Path | None = None
+    """Take the HER arm from bench_worker.py runs in this folder (seed<N>/metrics.jsonl) instead of running it:
+    a lone hp-worker and `hp-run --planner off` with the same seed produce identical learning metrics, so the
+    issue-2 benchmark of a task is also its HER arm here. Applies to the first task in --tasks."""
     parallel: int = 1
     """Runs at once. Each run is a planner plus --workers worker processes; give each worker a core."""
 
@@ -93,13 +97,20 @@ def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Pat
             "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
 
 
+def reused_her_run(args: Args, task: str, method: str, seed: int) -> Path | None:
+    if args.her_runs_from is None or method != "her" or task != args.tasks[0]:
+        return None
+    path = args.her_runs_from / f"seed{seed}" / "metrics.jsonl"
+    return path if path.is_file() else None
+
+
 def main(args: Args) -> None:
     plan = runs_for(args)
     if not args.aggregate_only:
         commands = []
         for task, method, seed, flags in plan:
             run_dir = args.out / task / method / f"seed{seed}"
-            if not finished(run_dir, args.epochs, args.workers):
+            if reused_her_run(args, task, method, seed) is None and not finished(run_dir, args.epochs, args.workers):
                 commands.append(run_command(args, task, seed, flags, run_dir))
 
         def run(cmd: list[str]) -> int:
@@ -116,6 +127,9 @@ def main(args: Args) -> None:
     for task in args.tasks:
         methods = sorted({m for t, m, _, _ in plan if t == task})
         runs = {m: sorted((args.out / task / m).glob("seed*/worker-*/metrics.jsonl")) for m in methods}
+        reused = [reused_her_run(args, t, m, s) for t, m, s, _ in plan if t == task]
+        if any(reused):
+            runs["her"] = [r for r in reused if r is not None]
         runs = {m: r for m, r in runs.items() if r}
         if not runs:
             continue

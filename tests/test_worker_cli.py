@@ -63,3 +63,22 @@ def test_unknown_env_fails_with_clear_message(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode != 0
     assert "unknown env id 'FetchFly-v4'" in proc.stderr
+
+
+def test_hp_run_without_planner_is_the_lone_worker(tmp_path):
+    """bench/experiments.py reuses the issue-2 worker benchmark as its HER arm: that is only honest if a
+    worker started by `hp-run --planner off` learns exactly like a lone `hp-worker` with the same seed."""
+    from agent_worker.__main__ import parse_args
+    from agent_worker.config import PlannerMode
+    from agent_worker.launcher import RunConfig, free_port, worker_command
+
+    tiny = "--cycles 2 --updates 5 --batch-size 32 --test-episodes 2 --hidden 32 --buffer-size 10000 --no-tensorboard"
+    hp_run = RunConfig(env="FetchReach-v4", workers=1, epochs=1, cycles=2, seed=3, planner=PlannerMode.OFF,
+                       worker_args=tiny)
+    argv = worker_command(hp_run, 0, f"tcp/127.0.0.1:{free_port()}", tmp_path / "hp-run")
+    assert argv[1:3] == ["-m", "agent_worker"]
+    lone = parse_args(["--env", "FetchReach-v4", "--seed", "3", "--epochs", "1", "--run-dir", str(tmp_path / "lone"),
+                       "--no-progress", *tiny.split()])
+    a, b = run(parse_args(argv[3:])), run(lone)
+    keys = ("critic_loss", "actor_loss", "q_mean", "train_success", "test_success", "episodes")
+    assert [a[0][k] for k in keys] == [b[0][k] for k in keys]
