@@ -3,7 +3,8 @@
 Shared by every bench script. Input: {method: [run_dir/metrics.jsonl, ...]}.
 "Episodes to reach x" is the first epoch whose test success is >= x (the epoch's
 episode count), per seed; a seed that never reaches it counts as not reached and the
-cell says how many seeds did. "Final" is the mean test success of the last 3 epochs.
+cell says how many seeds did. "Final" is the mean test success of each seed's last 3 epochs. Runs of different lengths are fine:
+the table's episodes column then gives the shortest and the longest.
 """
 from __future__ import annotations
 
@@ -25,22 +26,32 @@ def episodes_to_reach(episodes: np.ndarray, success: np.ndarray, level: float) -
 
 
 def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success") -> dict:
+    """Per method: the mean +- std curve over seeds, and per seed the episodes to 0.5 / 0.9 and the final success.
+
+    Runs may differ in length (one stopped early, one still going): each seed's figures come from its own whole
+    run, and the curve at an epoch is over the seeds that got that far (``seeds_per_epoch``)."""
     summary: dict[str, dict] = {}
     for method, paths in runs.items():
-        curves = [load_metrics(p) for p in paths]
-        curves = [c for c in curves if c]
+        curves = [(p, load_metrics(p)) for p in paths]
+        curves = [(p, c) for p, c in curves if c]
         if not curves:
             continue
-        n = min(len(c) for c in curves)
-        episodes = np.array([r["episodes"] for r in curves[0][:n]], float)
-        success = np.array([[r[key] for r in c[:n]] for c in curves], float)
-        reach = {lvl: [episodes_to_reach(episodes, s, lvl) for s in success] for lvl in (0.5, 0.9)}
-        final = success[:, -FINAL_WINDOW:].mean(axis=1)
-        speed = [np.mean([r["env_steps_per_s"] for r in c[:n]]) for c in curves]
+        longest = max((c for _, c in curves), key=len)
+        episodes = np.array([r["episodes"] for r in longest], float)
+        for p, c in curves:  # same epoch size for every seed, or the curves cannot be averaged
+            if [r["episodes"] for r in c] != episodes[:len(c)].tolist():
+                raise ValueError(f"{p}: its epochs do not match the other runs' episode counts")
+        per_seed = [np.array([r[key] for r in c], float) for _, c in curves]
+        at = [np.array([s[i] for s in per_seed if len(s) > i]) for i in range(len(episodes))]
+        final = np.array([s[-FINAL_WINDOW:].mean() for s in per_seed])
+        speed = [np.mean([r["env_steps_per_s"] for r in c]) for _, c in curves]
         summary[method] = {
-            "runs": [str(p) for p in paths], "epochs": n, "episodes": episodes.tolist(),
-            "success_mean": success.mean(0).tolist(), "success_std": success.std(0).tolist(),
-            "reach_0.5": reach[0.5], "reach_0.9": reach[0.9],
+            "runs": [str(p) for p, _ in curves], "epochs": len(episodes), "episodes": episodes.tolist(),
+            "episodes_per_run": [float(episodes[len(s) - 1]) for s in per_seed],
+            "seeds_per_epoch": [len(a) for a in at],
+            "success_mean": [float(a.mean()) for a in at], "success_std": [float(a.std()) for a in at],
+            "reach_0.5": [episodes_to_reach(episodes[:len(s)], s, 0.5) for s in per_seed],
+            "reach_0.9": [episodes_to_reach(episodes[:len(s)], s, 0.9) for s in per_seed],
             "final_mean": float(final.mean()), "final_std": float(final.std()),
             "steps_per_s_mean": float(np.mean(speed)), "steps_per_s_std": float(np.std(speed)),
         }
@@ -59,8 +70,10 @@ def markdown_table(summary: dict) -> str:
     lines = ["| method | seeds | episodes | episodes to 0.5 | episodes to 0.9 | final success | env steps/s |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for method, s in summary.items():
+        lo, hi = min(s["episodes_per_run"]), max(s["episodes_per_run"])
+        episodes = f"{hi:.0f}" if lo == hi else f"{lo:.0f}-{hi:.0f}"
         lines.append(
-            f"| {method} | {len(s['runs'])} | {s['episodes'][-1]:.0f} | {_reach_cell(s['reach_0.5'])} | "
+            f"| {method} | {len(s['runs'])} | {episodes} | {_reach_cell(s['reach_0.5'])} | "
             f"{_reach_cell(s['reach_0.9'])} | {s['final_mean']:.2f} +- {s['final_std']:.2f} | "
             f"{s['steps_per_s_mean']:.0f} +- {s['steps_per_s_std']:.0f} |"
         )

@@ -136,8 +136,9 @@ def main(args: Args) -> None:
         summary = aggregate_runs(runs)
         name = f"{task}-k-ablation" if args.ablation_k else task
         write_report(summary, args.out / name, title=f"{name}: test success (mean +- std over seeds)")
+        if not args.aggregate_only:  # keep the record of the command that ran the runs
+            (args.out / name / "command.json").write_text(json.dumps(sys.argv))
         print((args.out / name / "report.md").read_text())
-        (args.out / name / "command.json").write_text(json.dumps(sys.argv))
 
 
 if __name__ == "__main__":

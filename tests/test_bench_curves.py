@@ -1,0 +1,38 @@
+"""bench/curves.py: episodes-to-threshold and curves over seeds, including runs of different lengths."""
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from curves import aggregate_runs, markdown_table  # noqa: E402
+
+
+def write_run(path: Path, successes: list[float], per_epoch: int = 100) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = [{"epoch": i, "episodes": (i + 1) * per_epoch, "test_success": s, "env_steps_per_s": 100.0}
+            for i, s in enumerate(successes)]
+    path.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    return path
+
+
+def test_runs_of_different_lengths_keep_their_own_figures(tmp_path):
+    full = write_run(tmp_path / "a.jsonl", [0.0, 0.2, 0.6, 0.8, 0.9, 1.0])
+    stopped = write_run(tmp_path / "b.jsonl", [0.1, 0.5, 0.9, 0.9])  # stopped once it had reached 0.9
+    never = write_run(tmp_path / "c.jsonl", [0.0, 0.0, 0.1, 0.3, 0.4, 0.4])
+    s = aggregate_runs({"her": [full, stopped, never]})["her"]
+    assert s["reach_0.5"] == [300.0, 200.0, None]
+    assert s["reach_0.9"] == [500.0, 300.0, None]
+    assert s["seeds_per_epoch"] == [3, 3, 3, 3, 2, 2]
+    assert s["success_mean"][4] == pytest.approx((0.9 + 0.4) / 2)
+    assert s["final_mean"] == pytest.approx(((0.8 + 0.9 + 1.0) / 3 + (0.5 + 0.9 + 0.9) / 3 + (0.3 + 0.4 + 0.4) / 3) / 3)
+    row = markdown_table({"her": s}).splitlines()[-1]
+    assert "| 400-600 |" in row and "400 +- 100 (2/3 seeds)" in row
+
+
+def test_mismatched_epoch_sizes_are_refused(tmp_path):
+    a = write_run(tmp_path / "a.jsonl", [0.0, 0.5], per_epoch=100)
+    b = write_run(tmp_path / "b.jsonl", [0.0, 0.5], per_epoch=20)
+    with pytest.raises(ValueError, match="episode counts"):
+        aggregate_runs({"her": [a, b]})
