@@ -81,7 +81,7 @@ def main(args: Args) -> Path:
         raise SystemExit(f"no snapshots under {args.checkpoint_dir}/{args.task}/snapshots (run hp-planner --keep-snapshots)")
     picks = [snaps[i] for i in sorted(set(np.linspace(0, len(snaps) - 1, min(args.panels, len(snaps))).round().astype(int)))]
     starts, goals = sample_pairs(args.task, args.pairs, args.seed)
-    fig, axes = plt.subplots(1, len(picks), figsize=(3.2 * len(picks), 3.4), dpi=120, squeeze=False)
+    fig, axes = plt.subplots(1, len(picks), figsize=(max(3.2 * len(picks), 6.4), 3.6), dpi=120, squeeze=False)
     for ax, path in zip(axes[0], picks):
         planner = load_planner(path, args.reverse_decoding)
         for s, g in zip(starts, goals):
@@ -129,7 +129,7 @@ def render_panels(args: Args, picks: list[Path], out: Path) -> Path:
         images.append(env.render())
         titles.append(f"train step {planner.train_steps}")
     env.close()
-    fig, axes = plt.subplots(1, len(images), figsize=(3.2 * len(images), 3.4), dpi=120, squeeze=False)
+    fig, axes = plt.subplots(1, len(images), figsize=(max(3.2 * len(images), 6.4), 3.6), dpi=120, squeeze=False)
     for ax, image, title in zip(axes[0], images, titles):
         ax.imshow(image)
         ax.set_title(title, fontsize=9)
