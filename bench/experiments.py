@@ -54,7 +54,8 @@ class Args:
     her_runs_from: Path | None = None
     """Take the HER arm from bench_worker.py runs in this folder (seed<N>/metrics.jsonl) instead of running it:
     a lone hp-worker and `hp-run --planner off` with the same seed produce identical learning metrics, so the
-    issue-2 benchmark of a task is also its HER arm here. Applies to the first task in --tasks."""
+    issue-2 benchmark of a task is also its HER arm here (and k = 0 of the k ablation). Applies to the first
+    task in --tasks."""
     parallel: int = 1
     """Runs at once. Each run is a planner plus --workers worker processes; give each worker a core."""
 
@@ -98,7 +99,7 @@ def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Pat
 
 
 def reused_her_run(args: Args, task: str, method: str, seed: int) -> Path | None:
-    if args.her_runs_from is None or method != "her" or task != args.tasks[0]:
+    if args.her_runs_from is None or method not in ("her", "k0") or task != args.tasks[0]:
         return None
     path = args.her_runs_from / f"seed{seed}" / "metrics.jsonl"
     return path if path.is_file() else None
@@ -127,9 +128,10 @@ def main(args: Args) -> None:
     for task in args.tasks:
         methods = sorted({m for t, m, _, _ in plan if t == task})
         runs = {m: sorted((args.out / task / m).glob("seed*/worker-*/metrics.jsonl")) for m in methods}
-        reused = [reused_her_run(args, t, m, s) for t, m, s, _ in plan if t == task]
-        if any(reused):
-            runs["her"] = [r for r in reused if r is not None]
+        for method in methods:
+            reused = [reused_her_run(args, t, m, s) for t, m, s, _ in plan if t == task and m == method]
+            if any(reused):
+                runs[method] = [r for r in reused if r is not None]
         runs = {m: r for m, r in runs.items() if r}
         if not runs:
             continue
