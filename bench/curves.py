@@ -49,6 +49,7 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success") -> di
             "runs": [str(p) for p, _ in curves], "epochs": len(episodes), "episodes": episodes.tolist(),
             "episodes_per_run": [float(episodes[len(s) - 1]) for s in per_seed],
             "seeds_per_epoch": [len(a) for a in at],
+            "success_per_run": [x.tolist() for x in per_seed],
             "success_mean": [float(a.mean()) for a in at], "success_std": [float(a.std()) for a in at],
             "reach_0.5": [episodes_to_reach(episodes[:len(s)], s, 0.5) for s in per_seed],
             "reach_0.9": [episodes_to_reach(episodes[:len(s)], s, 0.9) for s in per_seed],
@@ -90,8 +91,10 @@ def plot(summary: dict, path: Path, title: str) -> None:
     for method, s in summary.items():
         x = np.array(s["episodes"])
         m, sd = np.array(s["success_mean"]), np.array(s["success_std"])
-        ax.plot(x, m, label=f"{method} ({len(s['runs'])} seeds)")
-        ax.fill_between(x, np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1), alpha=0.2)
+        (line,) = ax.plot(x, m, label=f"{method} ({len(s['runs'])} seeds)")
+        ax.fill_between(x, np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1), alpha=0.2, color=line.get_color())
+        for run in s.get("success_per_run", []):  # thin lines: a mean over 3 seeds can hide a seed that fails
+            ax.plot(x[:len(run)], run, lw=0.6, alpha=0.45, color=line.get_color())
     ax.set_xlabel("training episodes")
     ax.set_ylabel("test success rate")
     ax.set_ylim(-0.02, 1.02)
