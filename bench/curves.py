@@ -3,8 +3,9 @@
 Shared by every bench script. Input: {method: [run_dir/metrics.jsonl, ...]}.
 "Episodes to reach x" is the first epoch whose test success is >= x (the epoch's
 episode count), per seed; a seed that never reaches it counts as not reached and the
-cell says how many seeds did. "Final" is the mean test success of each seed's last 3 epochs. Runs of different lengths are fine:
-the table's episodes column then gives the shortest and the longest.
+cell says how many seeds did. "Final" is the mean test success of each seed's last 3
+epochs. Runs may differ in length; the table's episodes column then gives the shortest
+and the longest.
 """
 from __future__ import annotations
 

@@ -8,7 +8,6 @@ update budget; one repair thread asks live workers to replay episodes the servic
 
 from __future__ import annotations
 
-
 import logging
 import math
 import queue
