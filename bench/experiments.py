@@ -14,8 +14,10 @@ aggregated into success-vs-episodes curves (mean +- one std over seeds) and a ta
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +60,24 @@ class Args:
     task in --tasks."""
     parallel: int = 1
     """Runs at once. Each run is a planner plus --workers worker processes; give each worker a core."""
+    stop_at_success: float | None = None
+    """Stop a run early once every worker's test success is >= this for --stop-patience epochs in a row
+    (frees the core once a run has clearly learnt; its episodes to 0.5 / 0.9 are unaffected, but its final
+    success then describes only the stopping point). Off by default."""
+    stop_patience: int = 3
+    """Epochs in a row for --stop-at-success."""
+
+
+DEFAULT_WARMUP_EPISODES = 500  # the reference's; a run with another warm-up is a variant with its own label
+
+
+def method_label(method: str, warmup_episodes: int) -> str:
+    """The run directory's name for a method: HP runs with a non-default warm-up get a `-w<N>` suffix, so
+    that variants never resume or overwrite each other's runs."""
+    plans = method.startswith("hp-") or (method.startswith("k") and method != "k0")
+    if plans and warmup_episodes != DEFAULT_WARMUP_EPISODES:
+        return f"{method}-w{warmup_episodes}"
+    return method
 
 
 def method_flags(method: str, k: int) -> list[str]:
@@ -75,15 +95,21 @@ def runs_for(args: Args) -> list[tuple[str, str, int, list[str]]]:
         if args.ablation_k:
             for k in range(6):
                 for seed in args.seeds:
-                    plan.append((task, f"k{k}", seed, method_flags("hp-time", k)))
+                    plan.append((task, method_label(f"k{k}", args.warmup_episodes), seed, method_flags("hp-time", k)))
         else:
             for method in args.methods:
                 for seed in args.seeds:
-                    plan.append((task, method, seed, method_flags(method, args.k)))
+                    plan.append((task, method_label(method, args.warmup_episodes), seed,
+                                 method_flags(method, args.k)))
     return plan
 
 
+STOPPED_EARLY = "stopped_early.json"
+
+
 def finished(run_dir: Path, epochs: int, workers: int) -> bool:
+    if (run_dir / STOPPED_EARLY).is_file():
+        return True
     for i in range(workers):
         f = run_dir / f"worker-{i}" / "metrics.jsonl"
         if not f.is_file() or len(f.read_text().splitlines()) < epochs:
@@ -96,6 +122,36 @@ def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Pat
     return [sys.executable, "-m", "agent_worker.launcher", "--env", task, "--workers", str(args.workers),
             "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),
             "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
+
+
+def met_stop_rule(run_dir: Path, workers: int, threshold: float, patience: int) -> dict | None:
+    """The last epoch of each worker when every worker's last `patience` test successes are >= threshold."""
+    last = {}
+    for i in range(workers):
+        f = run_dir / f"worker-{i}" / "metrics.jsonl"
+        rows = [json.loads(line) for line in f.read_text().splitlines()] if f.is_file() else []
+        if len(rows) < patience or any(r["test_success"] < threshold for r in rows[-patience:]):
+            return None
+        last[f"worker-{i}"] = {"epoch": rows[-1]["epoch"], "episodes": rows[-1]["episodes"]}
+    return last
+
+
+def run_until_done(args: Args, cmd: list[str], run_dir: Path) -> int:
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL if args.parallel > 1 else None)
+    while proc.poll() is None:
+        time.sleep(10)
+        if args.stop_at_success is None:
+            continue
+        met = met_stop_rule(run_dir, args.workers, args.stop_at_success, args.stop_patience)
+        if met is not None:
+            # hp-run stops on SIGTERM like on Ctrl-C: workers finish their cycle and checkpoint.
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait()
+            (run_dir / STOPPED_EARLY).write_text(json.dumps(
+                {"rule": f"test_success >= {args.stop_at_success} for {args.stop_patience} epochs in a row",
+                 "met_at": met, "exit_code": rc}, indent=1))
+            return rc
+    return proc.returncode
 
 
 def reused_her_run(args: Args, task: str, method: str, seed: int) -> Path | None:
@@ -112,17 +168,16 @@ def main(args: Args) -> None:
         for task, method, seed, flags in plan:
             run_dir = args.out / task / method / f"seed{seed}"
             if reused_her_run(args, task, method, seed) is None and not finished(run_dir, args.epochs, args.workers):
-                commands.append(run_command(args, task, seed, flags, run_dir))
+                commands.append((run_command(args, task, seed, flags, run_dir), run_dir))
 
-        def run(cmd: list[str]) -> int:
-            print("running:", " ".join(cmd), flush=True)
+        def run(job: tuple[list[str], Path]) -> int:
             # hp-run prints every worker's epochs; with several runs at once that is noise, and
             # each run keeps its own logs in its run directory anyway.
-            quiet = subprocess.DEVNULL if args.parallel > 1 else None
-            return subprocess.run(cmd, check=False, stdout=quiet).returncode
+            print("running:", " ".join(job[0]), flush=True)
+            return run_until_done(args, *job)
 
         with ThreadPoolExecutor(max_workers=max(1, args.parallel)) as pool:
-            for cmd, rc in zip(commands, pool.map(run, commands)):
+            for (cmd, _), rc in zip(commands, pool.map(run, commands)):
                 if rc != 0:
                     print(f"exit {rc}: {' '.join(cmd)}", flush=True)
     for task in args.tasks:

@@ -1,0 +1,91 @@
+"""When would the planner start? Qualified episodes over a HER run, read back from its replay.
+
+The planner learns only from "qualified" episodes (the achieved goal moved more than
+2 x distance_threshold from its start) and plans only after --warmup-episodes of them. Until
+then an HP worker acts on the final goal, and its training is the HER run of the same seed
+step for step (a worker whose queries get no plan follows the `--planner off` code path). So a
+HER run's replay tells, without running HP at all, at which episode an HP run of the same
+seed would get its first plan for any warm-up: the episode of its W-th qualified episode.
+
+Reads <run>/checkpoint/replay.npz (bench_worker.py keeps the replay in its checkpoints), which
+holds every episode in order as long as the run fitted in the buffer.
+
+    python bench/planner_start.py bench/results/worker-FetchPush-v4/seed* --warmups 20 50 100 200 500
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from agent_worker.checkpoint import load_replay
+from planner_service.waypoints import is_qualified
+
+
+@dataclass
+class Args:
+    runs: tyro.conf.Positional[list[Path]]
+    """bench_worker.py run directories (each with checkpoint/replay.npz)."""
+    warmups: list[int] = field(default_factory=lambda: [20, 50, 100, 200, 500])
+    """Warm-ups (qualified episodes) to report the planner's start for."""
+    distance_threshold: float = 0.05
+    """The task's success radius (0.05 for every Fetch task)."""
+    window: int = 1000
+    """Episodes per row of the qualified-rate table."""
+    out: Path | None = None
+    """Also write the figures as JSON here."""
+
+
+def episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Achieved goals and lengths of every episode the run played, oldest first.
+    Refuses a replay that has wrapped, because its first episodes are gone."""
+    next_row, n_episodes, episodes_stored = (int(x) for x in replay["counters"])
+    if episodes_stored > n_episodes:
+        raise ValueError(f"the replay wrapped ({episodes_stored} episodes played, {n_episodes} kept): "
+                         "its first episodes are gone")
+    return replay["achieved_goals"][:n_episodes], replay["lengths"][:n_episodes]
+
+
+def qualified_flags(achieved_goals: np.ndarray, lengths: np.ndarray, distance_threshold: float) -> np.ndarray:
+    return np.array([is_qualified(ag[: n + 1], distance_threshold) for ag, n in zip(achieved_goals, lengths)])
+
+
+def planner_start_episode(qualified: np.ndarray, warmup: int) -> int | None:
+    """The number of episodes played when the warmup-th qualified episode arrives (None: never)."""
+    hits = np.flatnonzero(qualified)
+    return int(hits[warmup - 1]) + 1 if len(hits) >= warmup else None
+
+
+def main(args: Args) -> dict:
+    report = {}
+    for run in args.runs:
+        replay = load_replay(run / "checkpoint")
+        if replay is None:
+            raise SystemExit(f"{run}: no checkpoint/replay.npz")
+        ag, lengths = episodes_in_order(replay)
+        qualified = qualified_flags(ag, lengths, args.distance_threshold)
+        report[str(run)] = {
+            "episodes": len(qualified),
+            "qualified": int(qualified.sum()),
+            "start_episode": {w: planner_start_episode(qualified, w) for w in args.warmups},
+            "qualified_per_window": [int(qualified[i:i + args.window].sum())
+                                     for i in range(0, len(qualified), args.window)],
+        }
+    head = "| run | episodes | qualified | " + " | ".join(f"start, W={w}" for w in args.warmups) + " |"
+    print(head + "\n|" + " --- |" * (3 + len(args.warmups)))
+    for run, r in report.items():
+        starts = " | ".join("never" if s is None else f"{s:,}" for s in r["start_episode"].values())
+        print(f"| {run} | {r['episodes']:,} | {r['qualified']:,} | {starts} |")
+    print(f"\nqualified episodes per {args.window} episodes:")
+    for run, r in report.items():
+        print(f"  {run}: {r['qualified_per_window']}")
+    if args.out is not None:
+        args.out.write_text(json.dumps(report, indent=1))
+    return report
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,67 @@
+"""bench/experiments.py's run bookkeeping and bench/planner_start.py's replay reading (no training)."""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from experiments import STOPPED_EARLY, Args, finished, met_stop_rule, method_label, runs_for  # noqa: E402
+from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
+
+
+def write_metrics(run_dir: Path, worker: int, successes: list[float]) -> None:
+    f = run_dir / f"worker-{worker}" / "metrics.jsonl"
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text("".join(json.dumps({"epoch": i, "episodes": 100 * (i + 1), "test_success": s}) + "\n"
+                         for i, s in enumerate(successes)))
+
+
+def test_a_warmup_variant_gets_its_own_run_directories():
+    assert method_label("her", 50) == "her"  # no planner, so the warm-up is irrelevant
+    assert method_label("k0", 50) == "k0"
+    assert method_label("hp-time", 500) == "hp-time"
+    assert method_label("hp-time", 50) == "hp-time-w50"
+    assert method_label("k3", 50) == "k3-w50"
+    plan = runs_for(Args(tasks=["FetchPush-v4"], methods=["her", "hp-route"], seeds=[0], warmup_episodes=20))
+    assert [m for _, m, _, _ in plan] == ["her", "hp-route-w20"]
+
+
+def test_stop_rule_needs_every_worker_above_threshold_for_patience_epochs(tmp_path):
+    write_metrics(tmp_path, 0, [0.2, 0.9, 0.95, 1.0])
+    write_metrics(tmp_path, 1, [0.2, 0.9, 0.8, 1.0])
+    assert met_stop_rule(tmp_path, workers=1, threshold=0.9, patience=3) == {"worker-0": {"epoch": 3, "episodes": 400}}
+    assert met_stop_rule(tmp_path, workers=1, threshold=0.9, patience=4) is None
+    assert met_stop_rule(tmp_path, workers=2, threshold=0.9, patience=3) is None  # worker 1 dipped to 0.8
+    assert met_stop_rule(tmp_path, workers=3, threshold=0.9, patience=1) is None  # worker 2 has no metrics yet
+
+
+def test_a_run_stopped_early_counts_as_finished(tmp_path):
+    write_metrics(tmp_path, 0, [0.9, 0.9, 0.9])
+    assert not finished(tmp_path, epochs=100, workers=1)
+    (tmp_path / STOPPED_EARLY).write_text("{}")
+    assert finished(tmp_path, epochs=100, workers=1)
+
+
+def test_planner_start_is_the_episode_of_the_warmup_th_qualified_one():
+    # Episode 0 stays put, 1 moves 0.2 then comes back (qualified: the farthest point counts),
+    # 2 moves 0.08 (< 2 x 0.05), 3 moves 0.3.
+    ag = np.zeros((4, 3, 3))
+    ag[1, 1, 0] = 0.2
+    ag[2, 1:, 0] = 0.08
+    ag[3, 2, 1] = 0.3
+    qualified = qualified_flags(ag, np.full(4, 2), distance_threshold=0.05)
+    assert qualified.tolist() == [False, True, False, True]
+    assert planner_start_episode(qualified, 1) == 2
+    assert planner_start_episode(qualified, 2) == 4
+    assert planner_start_episode(qualified, 3) is None
+
+
+def test_a_wrapped_replay_is_refused():
+    replay = {"achieved_goals": np.zeros((2, 3, 3)), "lengths": np.full(2, 2), "counters": np.array([1, 2, 3])}
+    with pytest.raises(ValueError, match="wrapped"):
+        episodes_in_order(replay)
+    replay["counters"] = np.array([0, 2, 2])
+    ag, lengths = episodes_in_order(replay)
+    assert ag.shape == (2, 3, 3) and lengths.tolist() == [2, 2]
