@@ -10,6 +10,7 @@ space (for Fetch: the table seen from above).
 """
 from __future__ import annotations
 
+import json
 import os
 
 # Offscreen rendering on a machine without a display: EGL works here, OSMesa does not. Set
@@ -45,6 +46,9 @@ class Args:
     """Set if the planner was run with --reverse-decoding."""
     out: Path | None = None
     """PNG to write (default <checkpoint-dir>/<task>-subgoals.png)."""
+    worker_metrics: Path | None = None
+    """A worker's metrics.jsonl from the same run: titles then also say after how many of its
+    episodes the worker first got plans from that snapshot's model (or a newer one)."""
     render: bool = True
     """Also render one episode start per snapshot in MuJoCo with the subgoals as spheres
     (<task>-subgoals-render.png; needs offscreen rendering: MUJOCO_GL=egl)."""
@@ -58,6 +62,23 @@ def load_planner(path: Path, reverse: bool) -> TaskPlanner:
                                           warmup_episodes=0, min_train_steps=0, reverse_decoding=reverse))
     planner.load_state_dict(state)
     return planner
+
+
+def episodes_at_train_step(metrics: list[dict], train_step: int) -> int | None:
+    """Episodes the worker had played by the end of the first epoch whose plans came from a model
+    at least `train_step` train steps old (`planner_version` is the model's train step count)."""
+    for row in metrics:
+        if row.get("planner_version", -1) >= train_step:
+            return int(row["episodes"])
+    return None
+
+
+def panel_title(train_steps: int, metrics: list[dict] | None) -> str:
+    title = f"train step {train_steps:,}"
+    if metrics is not None:
+        episodes = episodes_at_train_step(metrics, train_steps)
+        title += f"\n(in use by episode {episodes:,})" if episodes is not None else "\n(after the last epoch)"
+    return title
 
 
 def sample_pairs(task: str, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -81,7 +102,10 @@ def main(args: Args) -> Path:
         raise SystemExit(f"no snapshots under {args.checkpoint_dir}/{args.task}/snapshots (run hp-planner --keep-snapshots)")
     picks = [snaps[i] for i in sorted(set(np.linspace(0, len(snaps) - 1, min(args.panels, len(snaps))).round().astype(int)))]
     starts, goals = sample_pairs(args.task, args.pairs, args.seed)
-    fig, axes = plt.subplots(1, len(picks), figsize=(max(3.2 * len(picks), 6.4), 3.6), dpi=120, squeeze=False)
+    metrics = None
+    if args.worker_metrics is not None:
+        metrics = [json.loads(line) for line in args.worker_metrics.read_text().splitlines() if line.strip()]
+    fig, axes = plt.subplots(1, len(picks), figsize=(max(3.2 * len(picks), 6.4), 3.9), dpi=120, squeeze=False)
     for ax, path in zip(axes[0], picks):
         planner = load_planner(path, args.reverse_decoding)
         for s, g in zip(starts, goals):
@@ -92,22 +116,22 @@ def main(args: Args) -> Path:
             ax.scatter(*g[:2], c="r", marker="*", s=60, zorder=3)
             for j, sg in enumerate(subgoals):
                 ax.scatter(*sg[:2], color=ORDER_COLORS[j % len(ORDER_COLORS)], s=22, zorder=2)
-        ax.set_title(f"train step {planner.train_steps}", fontsize=9)
+        ax.set_title(panel_title(planner.train_steps, metrics), fontsize=9)
         ax.set_aspect("equal", adjustable="datalim")
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
     fig.suptitle(f"{args.task}: planned subgoals (black start, red goal, colours in order)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.94))  # room for the suptitle above two-line titles
     out = args.out or args.checkpoint_dir / f"{args.task}-subgoals.png"
     fig.savefig(out)
     plt.close(fig)
     print(out)
     if args.render:
-        print(render_panels(args, picks, out.with_name(out.stem + "-render.png")))
+        print(render_panels(args, picks, out.with_name(out.stem + "-render.png"), metrics))
     return out
 
 
-def render_panels(args: Args, picks: list[Path], out: Path) -> Path:
+def render_panels(args: Args, picks: list[Path], out: Path, metrics: list[dict] | None = None) -> Path:
     """The scene at one episode start, per snapshot, with the planned subgoals as spheres."""
     import matplotlib.pyplot as plt
     import mujoco
@@ -127,15 +151,15 @@ def render_panels(args: Args, picks: list[Path], out: Path) -> Path:
                               rgba=np.array(to_rgba(ORDER_COLORS[j % len(ORDER_COLORS)])),
                               type=mujoco.mjtGeom.mjGEOM_SPHERE)
         images.append(env.render())
-        titles.append(f"train step {planner.train_steps}")
+        titles.append(panel_title(planner.train_steps, metrics))
     env.close()
-    fig, axes = plt.subplots(1, len(images), figsize=(max(3.2 * len(images), 6.4), 3.6), dpi=120, squeeze=False)
+    fig, axes = plt.subplots(1, len(images), figsize=(max(3.2 * len(images), 6.4), 3.9), dpi=120, squeeze=False)
     for ax, image, title in zip(axes[0], images, titles):
         ax.imshow(image)
         ax.set_title(title, fontsize=9)
         ax.axis("off")
     fig.suptitle(f"{args.task}: subgoals as spheres (brown, yellow, green, blue in order; red: goal)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.94))  # room for the suptitle above two-line titles
     fig.savefig(out)
     plt.close(fig)
     return out

@@ -65,3 +65,15 @@ def test_a_wrapped_replay_is_refused():
     replay["counters"] = np.array([0, 2, 2])
     ag, lengths = episodes_in_order(replay)
     assert ag.shape == (2, 3, 3) and lengths.tolist() == [2, 2]
+
+
+def test_subgoal_panels_say_when_the_worker_first_used_that_model():
+    from visualize_subgoals import episodes_at_train_step, panel_title
+
+    metrics = [{"episodes": 100, "planner_version": -1}, {"episodes": 200, "planner_version": 1500},
+               {"episodes": 300, "planner_version": 4100}]
+    assert episodes_at_train_step(metrics, 1000) == 200
+    assert episodes_at_train_step(metrics, 2000) == 300
+    assert episodes_at_train_step(metrics, 5000) is None
+    assert panel_title(2000, metrics) == "train step 2,000\n(in use by episode 300)"
+    assert panel_title(2000, None) == "train step 2,000"
