@@ -11,7 +11,7 @@ import logging
 import os
 import socket
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Callable, Protocol
@@ -42,6 +42,23 @@ def default_worker_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}".replace("/", "_").replace("*", "_")
 
 
+@dataclass
+class EpochProgress:
+    """What the current epoch has done so far. It is checkpointed, so a run stopped mid-epoch
+    resumes inside that epoch: every epoch keeps exactly `cycles` x `rollouts` episodes, and
+    its metrics still cover all of them."""
+    cycle: int = 0
+    env_steps: int = 0
+    train_time_s: float = 0.0
+    successes: list[float] = field(default_factory=list)
+    had_plan: list[bool] = field(default_factory=list)
+    subgoals_reached: list[int] = field(default_factory=list)  # of the episodes that had a plan
+    plan_versions: list[int] = field(default_factory=list)
+    critic_loss: list[float] = field(default_factory=list)
+    actor_loss: list[float] = field(default_factory=list)
+    q_mean: list[float] = field(default_factory=list)
+
+
 class Worker:
     def __init__(
         self,
@@ -69,6 +86,7 @@ class Worker:
         self.env_steps = 0
         self.wall_time = 0.0
         self.published = 0
+        self.progress = EpochProgress()
 
     # ---- one epoch ----------------------------------------------------------------------
     def collect(self, explore: bool = True, use_planner: bool = True, envs=None) -> RolloutBatch:
@@ -100,53 +118,69 @@ class Worker:
                 self.published += 1
 
     def train_epoch(self, on_cycle: Callable[[int], None] | None = None) -> dict:
+        """Runs the rest of the current epoch and returns its metrics. `on_cycle(cycle)` is called
+        after every cycle; if it raises, the epoch stops there with its progress kept in
+        `self.progress`, so a checkpoint written then resumes inside the epoch."""
         c = self.config
-        t0 = time.perf_counter()
-        losses: list[dict[str, float]] = []
-        successes, had_plan, reached, versions = [], [], [], []
-        steps_before = self.env_steps
-        for cycle in range(c.cycles):
-            batch = self.collect(explore=True)
-            self.store(batch)
-            self.episodes += len(batch.episodes)
-            self.env_steps += batch.env_steps
-            successes.append(batch.successes)
-            had_plan.append(batch.had_plan)
-            reached.append(batch.subgoals_reached[batch.had_plan])
-            versions += batch.plan_versions
-            for _ in range(c.updates):
-                losses.append(self.agent.update(self.buffer.sample(c.batch_size)))
-            self.agent.update_targets()
-            if on_cycle is not None:
-                on_cycle(cycle)
-        train_time = time.perf_counter() - t0
+        p = self.progress
+        started = time.perf_counter()
+        try:
+            while p.cycle < c.cycles:
+                batch = self.collect(explore=True)
+                self.store(batch)
+                self.episodes += len(batch.episodes)
+                self.env_steps += batch.env_steps
+                p.env_steps += batch.env_steps
+                p.successes += batch.successes.astype(float).tolist()
+                p.had_plan += batch.had_plan.astype(bool).tolist()
+                p.subgoals_reached += batch.subgoals_reached[batch.had_plan].astype(int).tolist()
+                p.plan_versions += [int(v) for v in batch.plan_versions]
+                for _ in range(c.updates):
+                    m = self.agent.update(self.buffer.sample(c.batch_size))
+                    p.critic_loss.append(m["critic_loss"])
+                    p.actor_loss.append(m["actor_loss"])
+                    p.q_mean.append(m["q_mean"])
+                self.agent.update_targets()
+                p.cycle += 1
+                if on_cycle is not None:
+                    on_cycle(p.cycle - 1)
+        finally:
+            spent = time.perf_counter() - started
+            p.train_time_s += spent
+            self.wall_time += spent
+        test_started = time.perf_counter()
         test = self.evaluate(c.test_episodes, use_planner=True)
+
+        def mean(values: list[float]) -> float:
+            return float(np.mean(values)) if values else float("nan")
+
         metrics = {
             "epoch": self.epoch,
             "test_success": test["success_rate"],
-            "train_success": float(np.mean(np.concatenate(successes))),
-            "critic_loss": float(np.mean([m["critic_loss"] for m in losses])) if losses else float("nan"),
-            "actor_loss": float(np.mean([m["actor_loss"] for m in losses])) if losses else float("nan"),
-            "q_mean": float(np.mean([m["q_mean"] for m in losses])) if losses else float("nan"),
+            "train_success": mean(p.successes),
+            "critic_loss": mean(p.critic_loss),
+            "actor_loss": mean(p.actor_loss),
+            "q_mean": mean(p.q_mean),
             "episodes": self.episodes,
             "env_steps": self.env_steps,
-            "env_steps_per_s": (self.env_steps - steps_before) / train_time,
+            "env_steps_per_s": p.env_steps / p.train_time_s,
             "buffer_episodes": self.buffer.n_episodes,
         }
         if self.planner is not None:
-            all_reached = np.concatenate(reached) if reached else np.zeros(0)
             direct = self.evaluate(c.test_episodes, use_planner=False)
             metrics.update(
                 test_success_direct=direct["success_rate"],
                 test_plan_share=test["plan_share"],
-                plan_share=float(np.mean(np.concatenate(had_plan))),
-                subgoals_reached=float(all_reached.mean()) if len(all_reached) else 0.0,
-                planner_version=max(versions) if versions else -1,
+                plan_share=mean(p.had_plan),
+                subgoals_reached=mean(p.subgoals_reached) if p.subgoals_reached else 0.0,
+                planner_version=max(p.plan_versions) if p.plan_versions else -1,
                 episodes_published=self.published,
             )
+        test_time = time.perf_counter() - test_started
+        self.wall_time += test_time
         self.epoch += 1
-        self.wall_time += time.perf_counter() - t0
-        metrics["epoch_time_s"] = time.perf_counter() - t0
+        self.progress = EpochProgress()
+        metrics["epoch_time_s"] = p.train_time_s + test_time
         metrics["time"] = time.time()  # wall clock at the end of the epoch, to line up processes
         metrics["wall_time_s"] = self.wall_time
         return metrics
@@ -171,6 +205,7 @@ class Worker:
             "config": asdict(self.config),
             "rng": self.rng.bit_generator.state,
             "buffer_rng": self.buffer.rng.bit_generator.state,
+            "epoch_progress": asdict(self.progress),
         }
 
     def save(self, directory: Path) -> None:
@@ -195,6 +230,8 @@ class Worker:
         self.wall_time, self.published = meta["wall_time_s"], meta.get("published", 0)
         self.rng.bit_generator.state = meta["rng"]
         self.buffer.rng.bit_generator.state = meta["buffer_rng"]
+        # Checkpoints from before mid-epoch resumption have no progress: they resume at a fresh epoch.
+        self.progress = EpochProgress(**meta.get("epoch_progress", {}))
         # Envs cannot be snapshotted; reseed them so a resumed run is still deterministic.
         for i, env in enumerate(self.envs):
             env.reset(seed=self.config.seed + 1000 * self.epoch + i)

@@ -82,3 +82,39 @@ def test_hp_run_without_planner_is_the_lone_worker(tmp_path):
     a, b = run(parse_args(argv[3:])), run(lone)
     keys = ("critic_loss", "actor_loss", "q_mean", "train_success", "test_success", "episodes")
     assert [a[0][k] for k in keys] == [b[0][k] for k in keys]
+
+
+def test_a_run_stopped_mid_epoch_resumes_inside_that_epoch(tmp_path):
+    """Stopping between cycles (SIGTERM) and resuming must keep every epoch at cycles x rollouts
+    episodes, or runs stopped and resumed in different places no longer line up episode for episode."""
+    from agent_worker.loop import Worker
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_second_cycle(cycle: int) -> None:
+        if cycle == 1:
+            raise Stop
+
+    config = WorkerConfig(epochs=2, seed=5, run_dir=tmp_path, **{**TINY, "cycles": 3})
+    worker = Worker(config)
+    with pytest.raises(Stop):
+        worker.train_epoch(stop_after_second_cycle)
+    assert (worker.epoch, worker.episodes, worker.progress.cycle) == (0, 4, 2)
+    worker.save(tmp_path / "ckpt")
+    assert json.loads((tmp_path / "ckpt" / "meta.json").read_text())["epoch_progress"]["cycle"] == 2
+
+    resumed = Worker(config)
+    resumed.restore(tmp_path / "ckpt")
+    seen = []
+
+    def record(cycle: int) -> None:  # the epoch's metrics cover the cycles before the stop too
+        seen.append((cycle, len(resumed.progress.successes), len(resumed.progress.critic_loss)))
+
+    first = resumed.train_epoch(record)
+    assert seen == [(2, 6, 3 * TINY["updates"])]
+    assert (first["epoch"], first["episodes"], first["env_steps"]) == (0, 6, 300)
+    assert len(resumed.buffer.lengths[: resumed.buffer.n_episodes]) == 6
+    assert first["env_steps_per_s"] > 0 and first["epoch_time_s"] >= 0
+    second = resumed.train_epoch()
+    assert (second["epoch"], second["episodes"], resumed.progress.cycle) == (1, 12, 0)
