@@ -3,12 +3,14 @@
 Every method runs on the same seeds through the same code path: `hp-run` with the planner
 off (HER) or on (HP with time- or route-sample, k subgoals). Each (task, method, seed) has
 its own run directory; a finished one is skipped and an interrupted one resumes from its
-checkpoints, so the script can be stopped and started again at will. Results are
-aggregated into success-vs-episodes curves (mean +- one std over seeds) and a table.
+checkpoints, so the script can be stopped (Ctrl-C or SIGTERM: every run in flight checkpoints)
+and started again at will. Results are aggregated into success-vs-episodes curves (mean +- one
+std over seeds) and a table.
 
     python bench/experiments.py --tasks RestrictedFetchPush-v4 FetchPush-v4 --seeds 0 1 2 --epochs 30
     python bench/experiments.py --ablation-k --tasks FetchPush-v4 --seeds 0 1 2
     python bench/experiments.py --tasks RestrictedFetchPush-v4 --methods her hp-time --seeds 0 --parallel 2
+    python bench/experiments.py --tasks FetchPush-v4 --methods hp-time --warmup-episodes 50 --stop-at-success 0.9
     python bench/experiments.py --aggregate-only
 """
 from __future__ import annotations
@@ -17,6 +19,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -136,22 +139,52 @@ def met_stop_rule(run_dir: Path, workers: int, threshold: float, patience: int) 
     return last
 
 
-def run_until_done(args: Args, cmd: list[str], run_dir: Path) -> int:
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL if args.parallel > 1 else None)
-    while proc.poll() is None:
-        time.sleep(10)
-        if args.stop_at_success is None:
-            continue
-        met = met_stop_rule(run_dir, args.workers, args.stop_at_success, args.stop_patience)
-        if met is not None:
-            # hp-run stops on SIGTERM like on Ctrl-C: workers finish their cycle and checkpoint.
-            proc.send_signal(signal.SIGTERM)
-            rc = proc.wait()
-            (run_dir / STOPPED_EARLY).write_text(json.dumps(
-                {"rule": f"test_success >= {args.stop_at_success} for {args.stop_patience} epochs in a row",
-                 "met_at": met, "exit_code": rc}, indent=1))
-            return rc
-    return proc.returncode
+class RunPool:
+    """The runs in flight. SIGTERM or Ctrl-C to this script stops them all cleanly: each hp-run gets
+    SIGTERM (its workers finish their cycle and checkpoint, and resume there next time), and no
+    new run starts."""
+
+    def __init__(self, poll_s: float = 10.0) -> None:
+        self.poll_s = poll_s  # how often the stop rule reads the run's metrics
+        self.stopping = threading.Event()
+        self.procs: set[subprocess.Popen] = set()
+        self.lock = threading.Lock()
+
+    def stop_all(self, _signum=None, _frame=None) -> None:
+        self.stopping.set()
+        with self.lock:
+            for proc in self.procs:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+
+    def run_until_done(self, args: Args, cmd: list[str], run_dir: Path) -> int | None:
+        """Runs one hp-run to its end, or until the stop rule is met; None if stopped before it began."""
+        with self.lock:
+            if self.stopping.is_set():
+                return None
+            # hp-run prints every worker's epochs; with several runs at once that is noise, and each
+            # run keeps its own logs in its run directory anyway. Its own session: a Ctrl-C in the
+            # terminal reaches this script only, which stops the runs in order.
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL if args.parallel > 1 else None,
+                                    start_new_session=True)
+            self.procs.add(proc)
+        try:
+            while proc.poll() is None:
+                time.sleep(self.poll_s)
+                if args.stop_at_success is None or self.stopping.is_set():
+                    continue
+                met = met_stop_rule(run_dir, args.workers, args.stop_at_success, args.stop_patience)
+                if met is not None:
+                    proc.send_signal(signal.SIGTERM)
+                    rc = proc.wait()
+                    (run_dir / STOPPED_EARLY).write_text(json.dumps(
+                        {"rule": f"test_success >= {args.stop_at_success} for {args.stop_patience} epochs in a row",
+                         "met_at": met, "exit_code": rc}, indent=1))
+                    return rc
+            return proc.returncode
+        finally:
+            with self.lock:
+                self.procs.discard(proc)
 
 
 def reused_her_run(args: Args, task: str, method: str, seed: int) -> Path | None:
@@ -170,16 +203,21 @@ def main(args: Args) -> None:
             if reused_her_run(args, task, method, seed) is None and not finished(run_dir, args.epochs, args.workers):
                 commands.append((run_command(args, task, seed, flags, run_dir), run_dir))
 
-        def run(job: tuple[list[str], Path]) -> int:
-            # hp-run prints every worker's epochs; with several runs at once that is noise, and
-            # each run keeps its own logs in its run directory anyway.
-            print("running:", " ".join(job[0]), flush=True)
-            return run_until_done(args, *job)
+        runs = RunPool()
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, runs.stop_all)
+
+        def run(job: tuple[list[str], Path]) -> int | None:
+            if not runs.stopping.is_set():
+                print("running:", " ".join(job[0]), flush=True)
+            return runs.run_until_done(args, *job)
 
         with ThreadPoolExecutor(max_workers=max(1, args.parallel)) as pool:
             for (cmd, _), rc in zip(commands, pool.map(run, commands)):
-                if rc != 0:
+                if rc not in (0, None):
                     print(f"exit {rc}: {' '.join(cmd)}", flush=True)
+        if runs.stopping.is_set():
+            print("stopped: every run in flight checkpointed; run the same command to resume", flush=True)
     for task in args.tasks:
         methods = sorted({m for t, m, _, _ in plan if t == task})
         runs = {m: sorted((args.out / task / m).glob("seed*/worker-*/metrics.jsonl")) for m in methods}

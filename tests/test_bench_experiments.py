@@ -1,13 +1,15 @@
 """bench/experiments.py's run bookkeeping and bench/planner_start.py's replay reading (no training)."""
 import json
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from experiments import STOPPED_EARLY, Args, finished, met_stop_rule, method_label, runs_for  # noqa: E402
+from experiments import STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, runs_for  # noqa: E402
 from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 
 
@@ -77,3 +79,44 @@ def test_subgoal_panels_say_when_the_worker_first_used_that_model():
     assert episodes_at_train_step(metrics, 5000) is None
     assert panel_title(2000, metrics) == "train step 2,000\n(in use by episode 300)"
     assert panel_title(2000, None) == "train step 2,000"
+
+
+def stand_in(ready: Path) -> list[str]:
+    """A stand-in for hp-run: exits 0 on SIGTERM, as hp-run does once its workers have checkpointed;
+    touches `ready` once its handler is installed."""
+    code = ("import pathlib, signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); "
+            f"pathlib.Path({str(ready)!r}).touch(); time.sleep(60)")
+    return [sys.executable, "-c", code]
+
+
+def start_in_thread(pool: RunPool, args: Args, run_dir: Path) -> tuple[threading.Thread, dict]:
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(rc=pool.run_until_done(args, stand_in(run_dir / "ready"),
+                                                                                  run_dir)))
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not (run_dir / "ready").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return thread, result
+
+
+def test_stopping_the_runner_stops_every_run_in_flight_and_starts_no_new_one(tmp_path):
+    pool = RunPool(poll_s=0.05)
+    thread, result = start_in_thread(pool, Args(parallel=2), tmp_path)
+    pool.stop_all()
+    thread.join(timeout=30)
+    assert not thread.is_alive() and result["rc"] == 0
+    assert not (tmp_path / STOPPED_EARLY).exists()  # stopped by the user, not by the rule: it resumes next time
+    assert pool.run_until_done(Args(parallel=2), stand_in(tmp_path / "ready2"), tmp_path) is None
+    assert not (tmp_path / "ready2").exists()
+
+
+def test_a_run_that_meets_the_stop_rule_is_stopped_and_marked(tmp_path):
+    args = Args(parallel=2, stop_at_success=0.9, stop_patience=3)
+    thread, result = start_in_thread(RunPool(poll_s=0.05), args, tmp_path)
+    write_metrics(tmp_path, 0, [0.5, 0.9, 1.0, 0.9])
+    thread.join(timeout=30)
+    assert not thread.is_alive() and result["rc"] == 0
+    record = json.loads((tmp_path / STOPPED_EARLY).read_text())
+    assert record["met_at"] == {"worker-0": {"epoch": 3, "episodes": 400}}
+    assert finished(tmp_path, epochs=100, workers=1)
