@@ -92,18 +92,40 @@ def method_flags(method: str, k: int) -> list[str]:
             "--planner-args=--keep-snapshots --checkpoint-every 2000"]
 
 
-def runs_for(args: Args) -> list[tuple[str, str, int, list[str]]]:
+@dataclass(frozen=True)
+class Run:
+    """One (task, method, seed) of the plan."""
+    task: str
+    label: str  # the method as the report names it
+    seed: int
+    flags: tuple[str, ...]
+    run_dir: Path
+    reused_metrics: Path | None = None  # a bench_worker.py run that stands in for this one
+
+    def metrics_files(self) -> list[Path]:
+        if self.reused_metrics is not None:
+            return [self.reused_metrics]
+        return sorted(self.run_dir.glob("worker-*/metrics.jsonl"))
+
+
+def runs_for(args: Args) -> list[Run]:
     plan = []
     for task in args.tasks:
         if args.ablation_k:
-            for k in range(6):
-                for seed in args.seeds:
-                    plan.append((task, method_label(f"k{k}", args.warmup_episodes), seed, method_flags("hp-time", k)))
+            # k = --k is exactly the hp-time arm's command, so it is that run, not a second copy.
+            methods = [(method_label(f"k{k}", args.warmup_episodes),
+                        method_label("hp-time" if k == args.k else f"k{k}", args.warmup_episodes),
+                        method_flags("hp-time", k), k == 0) for k in range(6)]
         else:
-            for method in args.methods:
-                for seed in args.seeds:
-                    plan.append((task, method_label(method, args.warmup_episodes), seed,
-                                 method_flags(method, args.k)))
+            methods = [(method_label(m, args.warmup_episodes), method_label(m, args.warmup_episodes),
+                        method_flags(m, args.k), m == "her") for m in args.methods]
+        for label, dir_name, flags, is_her in methods:
+            for seed in args.seeds:
+                reused = None
+                if is_her and args.her_runs_from is not None and task == args.tasks[0]:
+                    path = args.her_runs_from / f"seed{seed}" / "metrics.jsonl"
+                    reused = path if path.is_file() else None
+                plan.append(Run(task, label, seed, tuple(flags), args.out / task / dir_name / f"seed{seed}", reused))
     return plan
 
 
@@ -187,45 +209,33 @@ class RunPool:
                 self.procs.discard(proc)
 
 
-def reused_her_run(args: Args, task: str, method: str, seed: int) -> Path | None:
-    if args.her_runs_from is None or method not in ("her", "k0") or task != args.tasks[0]:
-        return None
-    path = args.her_runs_from / f"seed{seed}" / "metrics.jsonl"
-    return path if path.is_file() else None
-
-
 def main(args: Args) -> None:
     plan = runs_for(args)
     if not args.aggregate_only:
-        commands = []
-        for task, method, seed, flags in plan:
-            run_dir = args.out / task / method / f"seed{seed}"
-            if reused_her_run(args, task, method, seed) is None and not finished(run_dir, args.epochs, args.workers):
-                commands.append((run_command(args, task, seed, flags, run_dir), run_dir))
-
-        runs = RunPool()
+        todo = [r for r in plan if r.reused_metrics is None and not finished(r.run_dir, args.epochs, args.workers)]
+        pool_of_runs = RunPool()
         for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, runs.stop_all)
+            signal.signal(signum, pool_of_runs.stop_all)
 
-        def run(job: tuple[list[str], Path]) -> int | None:
-            if not runs.stopping.is_set():
-                print("running:", " ".join(job[0]), flush=True)
-            return runs.run_until_done(args, *job)
+        def start(r: Run) -> int | None:
+            cmd = run_command(args, r.task, r.seed, list(r.flags), r.run_dir)
+            if not pool_of_runs.stopping.is_set():
+                print("running:", " ".join(cmd), flush=True)
+            rc = pool_of_runs.run_until_done(args, cmd, r.run_dir)
+            if rc not in (0, None):
+                print(f"exit {rc}: {' '.join(cmd)}", flush=True)
+            return rc
 
         with ThreadPoolExecutor(max_workers=max(1, args.parallel)) as pool:
-            for (cmd, _), rc in zip(commands, pool.map(run, commands)):
-                if rc not in (0, None):
-                    print(f"exit {rc}: {' '.join(cmd)}", flush=True)
-        if runs.stopping.is_set():
+            list(pool.map(start, todo))
+        if pool_of_runs.stopping.is_set():
             print("stopped: every run in flight checkpointed; run the same command to resume", flush=True)
     for task in args.tasks:
-        methods = sorted({m for t, m, _, _ in plan if t == task})
-        runs = {m: sorted((args.out / task / m).glob("seed*/worker-*/metrics.jsonl")) for m in methods}
-        for method in methods:
-            reused = [reused_her_run(args, t, m, s) for t, m, s, _ in plan if t == task and m == method]
-            if any(reused):
-                runs[method] = [r for r in reused if r is not None]
-        runs = {m: r for m, r in runs.items() if r}
+        runs: dict[str, list[Path]] = {}
+        for r in plan:
+            if r.task == task:
+                runs.setdefault(r.label, []).extend(r.metrics_files())
+        runs = {label: files for label, files in sorted(runs.items()) if files}
         if not runs:
             continue
         summary = aggregate_runs(runs)

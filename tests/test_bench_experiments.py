@@ -27,7 +27,29 @@ def test_a_warmup_variant_gets_its_own_run_directories():
     assert method_label("hp-time", 50) == "hp-time-w50"
     assert method_label("k3", 50) == "k3-w50"
     plan = runs_for(Args(tasks=["FetchPush-v4"], methods=["her", "hp-route"], seeds=[0], warmup_episodes=20))
-    assert [m for _, m, _, _ in plan] == ["her", "hp-route-w20"]
+    assert [r.label for r in plan] == ["her", "hp-route-w20"]
+    assert plan[1].run_dir == Path("bench/results/experiments/FetchPush-v4/hp-route-w20/seed0")
+
+
+def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
+    for seed in (0, 1):  # the issue-2 benchmark has seed 0 and 1 only
+        (tmp_path / "bench" / f"seed{seed}").mkdir(parents=True)
+        (tmp_path / "bench" / f"seed{seed}" / "metrics.jsonl").write_text("{}\n")
+    args = Args(tasks=["FetchPush-v4", "FetchReach-v4"], seeds=[0, 1, 2], ablation_k=True, warmup_episodes=50,
+                her_runs_from=tmp_path / "bench", out=tmp_path / "out")
+    plan = {(r.task, r.label, r.seed): r for r in runs_for(args)}
+    assert len(plan) == 2 * 6 * 3
+    k0 = plan[("FetchPush-v4", "k0", 0)]
+    assert k0.reused_metrics == tmp_path / "bench" / "seed0" / "metrics.jsonl" and k0.metrics_files() == [k0.reused_metrics]
+    assert plan[("FetchPush-v4", "k0", 2)].reused_metrics is None  # no benchmark run of seed 2: it runs
+    assert plan[("FetchReach-v4", "k0", 0)].reused_metrics is None  # only for the first task
+    assert "--planner" in k0.flags and "off" in k0.flags
+    k4 = plan[("FetchPush-v4", "k4-w50", 1)]
+    assert k4.run_dir == tmp_path / "out" / "FetchPush-v4" / "hp-time-w50" / "seed1"
+    hp_time = runs_for(Args(tasks=["FetchPush-v4"], methods=["hp-time"], seeds=[1], warmup_episodes=50,
+                            out=tmp_path / "out"))[0]
+    assert (hp_time.run_dir, hp_time.flags) == (k4.run_dir, k4.flags)
+    assert plan[("FetchPush-v4", "k3-w50", 1)].run_dir.parent.name == "k3-w50"
 
 
 def test_stop_rule_needs_every_worker_above_threshold_for_patience_epochs(tmp_path):
