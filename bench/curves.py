@@ -90,10 +90,13 @@ def plot(summary: dict, path: Path, title: str) -> None:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
     for method, s in summary.items():
+        # The mean and its band only while every seed is still running: once a seed has stopped
+        # (early, at its success), a mean over the others would drop to the seeds that failed.
+        n = int(np.sum(np.array(s["seeds_per_epoch"]) == len(s["runs"])))
         x = np.array(s["episodes"])
-        m, sd = np.array(s["success_mean"]), np.array(s["success_std"])
-        (line,) = ax.plot(x, m, label=f"{method} ({len(s['runs'])} seeds)")
-        ax.fill_between(x, np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1), alpha=0.2, color=line.get_color())
+        m, sd = np.array(s["success_mean"])[:n], np.array(s["success_std"])[:n]
+        (line,) = ax.plot(x[:n], m, label=f"{method} ({len(s['runs'])} seeds)")
+        ax.fill_between(x[:n], np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1), alpha=0.2, color=line.get_color())
         for run in s.get("success_per_run", []):  # thin lines: a mean over 3 seeds can hide a seed that fails
             ax.plot(x[:len(run)], run, lw=0.6, alpha=0.45, color=line.get_color())
     ax.set_xlabel("training episodes")

@@ -105,7 +105,7 @@ def main(args: Args) -> Path:
     metrics = None
     if args.worker_metrics is not None:
         metrics = [json.loads(line) for line in args.worker_metrics.read_text().splitlines() if line.strip()]
-    fig, axes = plt.subplots(1, len(picks), figsize=(max(3.2 * len(picks), 6.4), 3.9), dpi=120, squeeze=False)
+    fig, axes = plt.subplots(1, len(picks), figsize=(max(3.2 * len(picks), 8.0), 3.9), dpi=120, squeeze=False)
     for ax, path in zip(axes[0], picks):
         planner = load_planner(path, args.reverse_decoding)
         for s, g in zip(starts, goals):
@@ -153,7 +153,7 @@ def render_panels(args: Args, picks: list[Path], out: Path, metrics: list[dict] 
         images.append(env.render())
         titles.append(panel_title(planner.train_steps, metrics))
     env.close()
-    fig, axes = plt.subplots(1, len(images), figsize=(max(3.2 * len(images), 6.4), 3.9), dpi=120, squeeze=False)
+    fig, axes = plt.subplots(1, len(images), figsize=(max(3.2 * len(images), 8.0), 3.9), dpi=120, squeeze=False)
     for ax, image, title in zip(axes[0], images, titles):
         ax.imshow(image)
         ax.set_title(title, fontsize=9)
