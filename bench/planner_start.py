@@ -33,6 +33,8 @@ class Args:
     """Warm-ups (qualified episodes) to report the planner's start for."""
     distance_threshold: float = 0.05
     """The task's success radius (0.05 for every Fetch task)."""
+    qualify_factor: float = 2.0
+    """As the planner's --qualify-factor: qualified = moved more than this x distance_threshold."""
     window: int = 1000
     """Episodes per row of the qualified-rate table."""
     out: Path | None = None
@@ -49,8 +51,9 @@ def episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
     return replay["achieved_goals"][:n_episodes], replay["lengths"][:n_episodes]
 
 
-def qualified_flags(achieved_goals: np.ndarray, lengths: np.ndarray, distance_threshold: float) -> np.ndarray:
-    return np.array([is_qualified(ag[: n + 1], distance_threshold) for ag, n in zip(achieved_goals, lengths)])
+def qualified_flags(achieved_goals: np.ndarray, lengths: np.ndarray, distance_threshold: float,
+                    factor: float = 2.0) -> np.ndarray:
+    return np.array([is_qualified(ag[: n + 1], distance_threshold, factor) for ag, n in zip(achieved_goals, lengths)])
 
 
 def planner_start_episode(qualified: np.ndarray, warmup: int) -> int | None:
@@ -66,7 +69,7 @@ def main(args: Args) -> dict:
         if replay is None:
             raise SystemExit(f"{run}: no checkpoint/replay.npz")
         ag, lengths = episodes_in_order(replay)
-        qualified = qualified_flags(ag, lengths, args.distance_threshold)
+        qualified = qualified_flags(ag, lengths, args.distance_threshold, args.qualify_factor)
         report[str(run)] = {
             "episodes": len(qualified),
             "qualified": int(qualified.sum()),
