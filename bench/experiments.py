@@ -112,9 +112,11 @@ def runs_for(args: Args) -> list[Run]:
     plan = []
     for task in args.tasks:
         if args.ablation_k:
-            # k = --k is exactly the hp-time arm's command, so it is that run, not a second copy.
+            # k = 0 is exactly the her arm's command and k = --k the hp-time arm's, so they are those
+            # runs, not second copies.
+            same_as = {0: "her", args.k: "hp-time"}
             methods = [(method_label(f"k{k}", args.warmup_episodes),
-                        method_label("hp-time" if k == args.k else f"k{k}", args.warmup_episodes),
+                        method_label(same_as.get(k, f"k{k}"), args.warmup_episodes),
                         method_flags("hp-time", k), k == 0) for k in range(6)]
         else:
             methods = [(method_label(m, args.warmup_episodes), method_label(m, args.warmup_episodes),

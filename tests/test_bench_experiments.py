@@ -42,7 +42,9 @@ def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
     k0 = plan[("FetchPush-v4", "k0", 0)]
     assert k0.reused_metrics == tmp_path / "bench" / "seed0" / "metrics.jsonl" and k0.metrics_files() == [k0.reused_metrics]
     assert plan[("FetchPush-v4", "k0", 2)].reused_metrics is None  # no benchmark run of seed 2: it runs
-    assert plan[("FetchReach-v4", "k0", 0)].reused_metrics is None  # only for the first task
+    reach_k0 = plan[("FetchReach-v4", "k0", 0)]
+    assert reach_k0.reused_metrics is None  # only for the first task; there it is the her arm's run
+    assert reach_k0.run_dir == tmp_path / "out" / "FetchReach-v4" / "her" / "seed0"
     assert "--planner" in k0.flags and "off" in k0.flags
     k4 = plan[("FetchPush-v4", "k4-w50", 1)]
     assert k4.run_dir == tmp_path / "out" / "FetchPush-v4" / "hp-time-w50" / "seed1"
