@@ -137,11 +137,7 @@ STOPPED_EARLY = "stopped_early.json"
 def finished(run_dir: Path, epochs: int, workers: int) -> bool:
     if (run_dir / STOPPED_EARLY).is_file():
         return True
-    for i in range(workers):
-        f = run_dir / f"worker-{i}" / "metrics.jsonl"
-        if not f.is_file() or len(f.read_text().splitlines()) < epochs:
-            return False
-    return True
+    return all(len(complete_rows(run_dir / f"worker-{i}" / "metrics.jsonl")) >= epochs for i in range(workers))
 
 
 def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Path) -> list[str]:
@@ -151,12 +147,20 @@ def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Pat
             "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
 
 
+def complete_rows(path: Path) -> list[dict]:
+    """The epochs a worker has written so far. The file is read while the worker appends to it, so
+    a last line without its newline is one still being written and is left for the next read."""
+    if not path.is_file():
+        return []
+    text = path.read_text()
+    return [json.loads(line) for line in text[: text.rfind("\n") + 1].splitlines() if line.strip()]
+
+
 def met_stop_rule(run_dir: Path, workers: int, threshold: float, patience: int) -> dict | None:
     """The last epoch of each worker when every worker's last `patience` test successes are >= threshold."""
     last = {}
     for i in range(workers):
-        f = run_dir / f"worker-{i}" / "metrics.jsonl"
-        rows = [json.loads(line) for line in f.read_text().splitlines()] if f.is_file() else []
+        rows = complete_rows(run_dir / f"worker-{i}" / "metrics.jsonl")
         if len(rows) < patience or any(r["test_success"] < threshold for r in rows[-patience:]):
             return None
         last[f"worker-{i}"] = {"epoch": rows[-1]["epoch"], "episodes": rows[-1]["episodes"]}

@@ -61,6 +61,10 @@ def test_stop_rule_needs_every_worker_above_threshold_for_patience_epochs(tmp_pa
     assert met_stop_rule(tmp_path, workers=1, threshold=0.9, patience=4) is None
     assert met_stop_rule(tmp_path, workers=2, threshold=0.9, patience=3) is None  # worker 1 dipped to 0.8
     assert met_stop_rule(tmp_path, workers=3, threshold=0.9, patience=1) is None  # worker 2 has no metrics yet
+    with open(tmp_path / "worker-1" / "metrics.jsonl", "a") as f:  # a line the worker is still writing
+        f.write('{"epoch": 4, "episodes": 500, "test_succ')
+    assert met_stop_rule(tmp_path, workers=1, threshold=0.9, patience=3) is not None
+    assert met_stop_rule(tmp_path, workers=2, threshold=0.9, patience=3) is None
 
 
 def test_a_run_stopped_early_counts_as_finished(tmp_path):
