@@ -27,7 +27,7 @@ def register_envs() -> None:
         import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
-    from agent_worker import restricted_push  # noqa: F401  (registers RestrictedFetchPush-v4)
+    from agent_worker import restricted_push  # noqa: F401  (registers the RestrictedFetchPush*-v4 ids)
 
     _REGISTERED = True
 

@@ -1,9 +1,20 @@
-"""Restricted FetchPush (paper Fig. 3(c), Sec. 5.3), registered as `RestrictedFetchPush-v4`.
+"""Restricted FetchPush (paper Fig. 3(c), Sec. 5.3), registered under two ids.
 
 The object always starts at one fixed spot, and goals are drawn on a line segment several
 object widths (the block is 5 cm wide) away from it. HER's relabelled goals then all lie
 near the start, far from every desired goal, so uniform task goals no longer do the
 exploring for it. Everything else (robot, reward, 50-step limit) is FetchPush-v4.
+
+The paper does not say where the gripper starts relative to the object, and it matters:
+
+- `RestrictedFetchPush-v4`: the gripper starts *between* the object (12 cm to one side) and
+  the goal segment (15 cm to the other side), so the object is 27 cm from its goals and the
+  gripper has to go round it first; a gripper moving at random pushes it away from them.
+- `RestrictedFetchPushStraight-v4`: the object starts just ahead of the gripper (4 cm), and
+  the goals lie 23 cm further on, so pushing straight ahead is the way; only the distance of
+  the goals is restricted.
+
+A scripted pusher (`bench/scripted_push.py`) reaches the goals of both within 50 steps.
 """
 from __future__ import annotations
 
@@ -12,6 +23,7 @@ import numpy as np
 from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 
 RESTRICTED_PUSH_ID = "RestrictedFetchPush-v4"
+RESTRICTED_PUSH_STRAIGHT_ID = "RestrictedFetchPushStraight-v4"
 
 
 class RestrictedFetchPushEnv(MujocoFetchPushEnv):
@@ -45,10 +57,17 @@ class RestrictedFetchPushEnv(MujocoFetchPushEnv):
         return goal
 
 
-if RESTRICTED_PUSH_ID not in gym.registry:
-    gym.register(
-        id=RESTRICTED_PUSH_ID,
-        entry_point="agent_worker.restricted_push:RestrictedFetchPushEnv",
-        max_episode_steps=50,
-        kwargs={"reward_type": "sparse"},
-    )
+_GEOMETRIES = {
+    RESTRICTED_PUSH_ID: {},
+    # Object 4 cm ahead of the gripper (the block's half-width plus a gap), goals 27 cm ahead
+    # of the gripper: 23 cm from the object, and 8 cm short of the table's edge (y = 1.10).
+    RESTRICTED_PUSH_STRAIGHT_ID: {"object_offset": (0.0, 0.04), "goal_y_offset": 0.27},
+}
+for _env_id, _geometry in _GEOMETRIES.items():
+    if _env_id not in gym.registry:
+        gym.register(
+            id=_env_id,
+            entry_point="agent_worker.restricted_push:RestrictedFetchPushEnv",
+            max_episode_steps=50,
+            kwargs={"reward_type": "sparse", **_geometry},
+        )

@@ -11,6 +11,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from experiments import STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, runs_for  # noqa: E402
 from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
+from push_progress import push_progress  # noqa: E402
 
 
 def write_metrics(run_dir: Path, worker: int, successes: list[float]) -> None:
@@ -148,3 +149,18 @@ def test_a_run_that_meets_the_stop_rule_is_stopped_and_marked(tmp_path):
     record = json.loads((tmp_path / STOPPED_EARLY).read_text())
     assert record["met_at"] == {"worker-0": {"epoch": 3, "episodes": 400}}
     assert finished(tmp_path, epochs=100, workers=1)
+
+
+def test_push_progress_tells_pushes_towards_the_goal_from_pushes_away():
+    steps = np.linspace(0, 1, 11)[:, None]
+    towards = steps * [0.0, 0.20, 0.0]  # 20 cm straight at the goal
+    away = steps * [0.0, -0.15, 0.0]  # 15 cm the other way
+    still = np.zeros((11, 3))
+    short = np.vstack([steps[:6] * [0.0, 0.30, 0.0], np.tile([0.0, 0.27, 0.0], (5, 1))])  # 5 steps, then padding at the goal
+    achieved = np.stack([towards, away, still, short])
+    lengths = np.array([10, 10, 10, 5])
+    goals = np.array([[0.0, 0.27, 0.0]] * 4)
+    r = push_progress(achieved, lengths, goals, far_m=0.10)
+    assert r["far_pushes"] == 3 and r["far_towards_goal"] == pytest.approx(2 / 3)
+    assert r["progress_best_m"] == pytest.approx(0.20)  # not 0.27: the padding that sits on the goal is ignored
+    assert push_progress(achieved[2:3], lengths[2:3], goals[2:3], 0.10)["far_pushes"] == 0

@@ -1,4 +1,7 @@
 """Env ids: the Fetch tasks out of the box, our restricted push, clear errors otherwise."""
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -34,3 +37,24 @@ def test_restricted_push_fixed_start_goals_on_a_far_segment():
     assert np.ptp(starts, axis=0).max() < 1e-6  # one fixed initial object position
     assert np.ptp(goals[:, 1]) < 1e-6 and np.ptp(goals[:, 0]) > 0.05  # a line segment along x
     assert np.linalg.norm(goals - starts, axis=1).min() > 0.2  # several block widths (5 cm) away
+
+
+def test_restricted_push_straight_has_the_object_between_gripper_and_goals():
+    env = make_env("RestrictedFetchPushStraight-v4", seed=0)
+    for _ in range(5):
+        obs, _ = env.reset()
+        gripper_y, object_y, goal_y = obs["observation"][1], obs["achieved_goal"][1], obs["desired_goal"][1]
+        assert gripper_y < object_y < goal_y
+        assert np.linalg.norm(obs["desired_goal"] - obs["achieved_goal"]) > 0.2
+
+
+@pytest.mark.parametrize("env_id", ["RestrictedFetchPush-v4", "RestrictedFetchPushStraight-v4"])
+def test_a_scripted_pusher_reaches_the_restricted_goals_in_one_episode(env_id):
+    """The restricted tasks are hard to explore, not impossible: a hand-written pusher (which goes
+    round the block where it has to) reaches most goals within the 50 steps."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from scripted_push import run_episode
+
+    env = make_env(env_id)
+    successes = [run_episode(env, seed)[0] for seed in range(10)]
+    assert sum(successes) >= 7, successes

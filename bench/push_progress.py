@@ -1,0 +1,88 @@
+"""Where did the agent push the block? Read back from a push run's replay, per window of episodes.
+
+Test success says only whether a goal was reached. On a restricted push task, where no run may
+reach one for thousands of episodes, this shows what happened meanwhile: how often the block
+was pushed far (> --far-m from its start), which share of those pushes went towards the
+episode's goal rather than away from it, and how much nearer to the goal the block got
+(its start-to-goal distance minus its closest approach, best and 90th percentile).
+
+Reads <run>/checkpoint/replay.npz of a worker (bench_worker.py or experiments.py run dirs);
+the goal of each episode is the stored desired goal (the task's goal, which the worker stores
+by default, not the subgoal it was pursuing).
+
+    python bench/push_progress.py bench/results/experiments/RestrictedFetchPush-v4/*/seed0/worker-0
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from agent_worker.checkpoint import load_replay
+from planner_start import episodes_in_order
+
+
+@dataclass
+class Args:
+    runs: tyro.conf.Positional[list[Path]]
+    """Worker run directories (each with checkpoint/replay.npz)."""
+    far_m: float = 0.10
+    """A push counts as far when the block ends more than this many metres from its start."""
+    window: int = 1000
+    """Episodes per row."""
+    out: Path | None = None
+    """Also write the rows as JSON here."""
+
+
+def push_progress(achieved_goals: np.ndarray, lengths: np.ndarray, goals: np.ndarray, far_m: float) -> dict[str, float]:
+    """achieved_goals (n, T+1, 3) padded past each length, lengths (n,), goals (n, 3)."""
+    n = len(lengths)
+    steps = np.arange(achieved_goals.shape[1])[None, :] <= lengths[:, None]  # (n, T+1) real steps
+    start = achieved_goals[:, 0]
+    final = achieved_goals[np.arange(n), lengths]
+    moved = final - start
+    far = np.linalg.norm(moved, axis=1) > far_m
+    to_goal = goals - start
+    towards = np.einsum("ij,ij->i", moved, to_goal) > 0
+    distance = np.where(steps, np.linalg.norm(achieved_goals - goals[:, None], axis=2), np.inf)
+    progress = np.linalg.norm(to_goal, axis=1) - distance.min(axis=1)
+    return {
+        "episodes": int(n),
+        "far_pushes": int(far.sum()),
+        "far_towards_goal": float(towards[far].mean()) if far.any() else float("nan"),
+        "progress_p90_m": float(np.percentile(progress, 90)),
+        "progress_best_m": float(progress.max()),
+    }
+
+
+def main(args: Args) -> dict[str, list[dict]]:
+    report = {}
+    for run in args.runs:
+        replay = load_replay(run / "checkpoint")
+        if replay is None:
+            raise SystemExit(f"{run}: no checkpoint/replay.npz")
+        ag, lengths = episodes_in_order(replay)
+        goals = replay["desired_goals"][: len(lengths), 0]
+        rows = []
+        for first in range(0, len(lengths), args.window):
+            window = slice(first, first + args.window)
+            rows.append({"first_episode": first + 1, **push_progress(ag[window], lengths[window], goals[window], args.far_m)})
+        report[str(run)] = rows
+        print(f"\n{run}\n")
+        print(f"| episodes | pushes > {args.far_m * 100:.0f} cm | of which towards the goal | "
+              "block's approach to the goal, p90 / best (cm) |")
+        print("| --- | --- | --- | --- |")
+        for r in rows:
+            share = "-" if np.isnan(r["far_towards_goal"]) else f"{r['far_towards_goal']:.0%}"
+            print(f"| {r['first_episode']:,}-{r['first_episode'] + r['episodes'] - 1:,} | {r['far_pushes']} | {share} | "
+                  f"{r['progress_p90_m'] * 100:.1f} / {r['progress_best_m'] * 100:.1f} |")
+    if args.out:
+        args.out.write_text(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
