@@ -12,6 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from experiments import STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, runs_for  # noqa: E402
 from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
+from subgoal_stats import subgoal_reach  # noqa: E402
 
 
 def write_metrics(run_dir: Path, worker: int, successes: list[float]) -> None:
@@ -164,3 +165,13 @@ def test_push_progress_tells_pushes_towards_the_goal_from_pushes_away():
     assert r["far_pushes"] == 3 and r["far_towards_goal"] == pytest.approx(2 / 3)
     assert r["progress_best_m"] == pytest.approx(0.20)  # not 0.27: the padding that sits on the goal is ignored
     assert push_progress(achieved[2:3], lengths[2:3], goals[2:3], 0.10)["far_pushes"] == 0
+
+
+def test_subgoal_reach_counts_the_subgoals_passed_before_the_object_moves():
+    starts = np.zeros((2, 3))
+    goals = np.array([[0.3, 0.0, 0.0], [0.0, 0.3, 0.0]])
+    subgoals = np.stack([np.outer([0.05, 0.1, 0.15, 0.2], g / 0.3) for g in goals])  # 5, 10, 15, 20 cm on the way
+    r = subgoal_reach(starts, goals, subgoals, threshold=0.1)
+    assert r["passed_at_start"] == 0.5  # 5 and 10 cm: the threshold is inclusive, like the worker's switch
+    np.testing.assert_allclose(r["distance_from_start"], [0.05, 0.1, 0.15, 0.2])
+    assert r["last_to_goal"] == pytest.approx(0.1) and r["start_to_goal"] == pytest.approx(0.3)
