@@ -127,9 +127,11 @@ class PlannerClient:
                     else:
                         outcome = "error"
                         self.last_error = m.ErrorReply(code=e.code, message=e.message)
+                        self._count_error_code(e.code)
                     continue
                 if isinstance(msg, m.ErrorReply):
                     outcome, self.last_error = "error", msg
+                    self._count_error_code(msg.code)
                 elif not msg.ready:
                     outcome = "not_ready"
                 else:
@@ -142,6 +144,12 @@ class PlannerClient:
             outcome = "timeout" if time.monotonic() - t0 >= 0.9 * timeout else "no_reply"
         self.counters[outcome] += 1
         return result
+
+    def _count_error_code(self, code: str) -> None:
+        # Beside the total, one counter per code: a worker's first queries, sent before the
+        # planner has any episode of the task, get "unknown_task"; that is not a fault.
+        key = f"error.{code}"
+        self.counters[key] = self.counters.get(key, 0) + 1
 
     # ------------------------------------------------------------ episodes
     def publish_episode(self, achieved_goals: np.ndarray, desired_goal: np.ndarray, success: bool, **extra) -> int:

@@ -70,6 +70,7 @@ def test_publish_query_status_and_presence(port, client_session_factory):
         ctl = PlannerClient(s2, TASK, timeout_s=1.0)
         assert ctl.plan(np.zeros(3), np.ones(3)) is None  # no episodes yet -> unknown_task error reply
         assert ctl.counters["error"] == 1 and ctl.last_error.code == "unknown_task"
+        assert ctl.counters["error.unknown_task"] == 1
         rng = np.random.default_rng(0)
         seqs = [worker.publish_episode(traj(rng), np.ones(3), bool(i % 2), epoch=0) for i in range(5)]
         assert seqs == [0, 1, 2, 3, 4]
