@@ -27,6 +27,8 @@ from pathlib import Path
 
 import tyro
 
+from agent_worker.config import StoredGoal
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curves import aggregate_runs, write_report  # noqa: E402
 
@@ -69,27 +71,37 @@ class Args:
     success then describes only the stopping point). Off by default."""
     stop_patience: int = 3
     """Epochs in a row for --stop-at-success."""
+    stored_goal: StoredGoal = StoredGoal.FINAL
+    """Goal the HP workers store transitions with before HER relabelling: final (the paper's Algorithm 1)
+    or subgoal (the goal being pursued, as the authors' code does). A subgoal run is a variant with its
+    own `-sg` directories."""
 
 
 DEFAULT_WARMUP_EPISODES = 500  # the reference's; a run with another warm-up is a variant with its own label
 
 
-def method_label(method: str, warmup_episodes: int) -> str:
-    """The run directory's name for a method: HP runs with a non-default warm-up get a `-w<N>` suffix, so
-    that variants never resume or overwrite each other's runs."""
+def method_label(method: str, warmup_episodes: int, stored_goal: StoredGoal = StoredGoal.FINAL) -> str:
+    """The run directory's name for a method: HP runs with a non-default warm-up get a `-w<N>` suffix, and
+    those storing transitions with the subgoal an `-sg` suffix, so that variants never resume or overwrite
+    each other's runs."""
     plans = method.startswith("hp-") or (method.startswith("k") and method != "k0")
     if plans and warmup_episodes != DEFAULT_WARMUP_EPISODES:
-        return f"{method}-w{warmup_episodes}"
+        method = f"{method}-w{warmup_episodes}"
+    if plans and stored_goal is StoredGoal.SUBGOAL:
+        method = f"{method}-sg"
     return method
 
 
-def method_flags(method: str, k: int) -> list[str]:
+def method_flags(method: str, k: int, stored_goal: StoredGoal = StoredGoal.FINAL) -> list[str]:
     if method == "her" or (method.startswith("hp-") and k == 0):
         return ["--planner", "off"]
     strategy = method.split("-", 1)[1]
     # Snapshots of the planner every 2,000 train steps feed bench/visualize_subgoals.py (Fig. 4).
-    return ["--planner", "on", "--strategy", strategy, "--k", str(k),
-            "--planner-args=--keep-snapshots --checkpoint-every 2000"]
+    flags = ["--planner", "on", "--strategy", strategy, "--k", str(k),
+             "--planner-args=--keep-snapshots --checkpoint-every 2000"]
+    if stored_goal is not StoredGoal.FINAL:
+        flags.append(f"--worker-args=--stored-goal {stored_goal.value}")
+    return flags
 
 
 @dataclass(frozen=True)
@@ -115,12 +127,13 @@ def runs_for(args: Args) -> list[Run]:
             # k = 0 is exactly the her arm's command and k = --k the hp-time arm's, so they are those
             # runs, not second copies.
             same_as = {0: "her", args.k: "hp-time"}
-            methods = [(method_label(f"k{k}", args.warmup_episodes),
-                        method_label(same_as.get(k, f"k{k}"), args.warmup_episodes),
-                        method_flags("hp-time", k), k == 0) for k in range(6)]
+            methods = [(method_label(f"k{k}", args.warmup_episodes, args.stored_goal),
+                        method_label(same_as.get(k, f"k{k}"), args.warmup_episodes, args.stored_goal),
+                        method_flags("hp-time", k, args.stored_goal), k == 0) for k in range(6)]
         else:
-            methods = [(method_label(m, args.warmup_episodes), method_label(m, args.warmup_episodes),
-                        method_flags(m, args.k), m == "her") for m in args.methods]
+            methods = [(method_label(m, args.warmup_episodes, args.stored_goal),
+                        method_label(m, args.warmup_episodes, args.stored_goal),
+                        method_flags(m, args.k, args.stored_goal), m == "her") for m in args.methods]
         for label, dir_name, flags, is_her in methods:
             for seed in args.seeds:
                 reused = None
@@ -253,4 +266,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(tyro.cli(Args, config=(tyro.conf.EnumChoicesFromValues,)))

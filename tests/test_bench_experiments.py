@@ -10,6 +10,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from experiments import STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, runs_for  # noqa: E402
+from agent_worker.config import StoredGoal  # noqa: E402
 from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
 from subgoal_stats import subgoal_reach  # noqa: E402
@@ -28,6 +29,8 @@ def test_a_warmup_variant_gets_its_own_run_directories():
     assert method_label("hp-time", 500) == "hp-time"
     assert method_label("hp-time", 50) == "hp-time-w50"
     assert method_label("k3", 50) == "k3-w50"
+    assert method_label("hp-time", 50, StoredGoal.SUBGOAL) == "hp-time-w50-sg"
+    assert method_label("her", 50, StoredGoal.SUBGOAL) == "her"
     plan = runs_for(Args(tasks=["FetchPush-v4"], methods=["her", "hp-route"], seeds=[0], warmup_episodes=20))
     assert [r.label for r in plan] == ["her", "hp-route-w20"]
     assert plan[1].run_dir == Path("bench/results/experiments/FetchPush-v4/hp-route-w20/seed0")
@@ -175,3 +178,12 @@ def test_subgoal_reach_counts_the_subgoals_passed_before_the_object_moves():
     assert r["passed_at_start"] == 0.5  # 5 and 10 cm: the threshold is inclusive, like the worker's switch
     np.testing.assert_allclose(r["distance_from_start"], [0.05, 0.1, 0.15, 0.2])
     assert r["last_to_goal"] == pytest.approx(0.1) and r["start_to_goal"] == pytest.approx(0.3)
+
+
+def test_a_subgoal_storing_variant_passes_the_flag_to_its_workers_only():
+    args = Args(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[0], warmup_episodes=50,
+                stored_goal=StoredGoal.SUBGOAL, out=Path("/tmp/x"))
+    her, hp = runs_for(args)
+    assert her.run_dir == Path("/tmp/x/RestrictedFetchPush-v4/her/seed0") and not any("stored-goal" in f for f in her.flags)
+    assert hp.run_dir == Path("/tmp/x/RestrictedFetchPush-v4/hp-time-w50-sg/seed0")
+    assert "--worker-args=--stored-goal subgoal" in hp.flags
