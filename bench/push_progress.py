@@ -7,8 +7,8 @@ episode's goal rather than away from it, and how much nearer to the goal the blo
 (its start-to-goal distance minus its closest approach, best and 90th percentile).
 
 Reads <run>/checkpoint/replay.npz of a worker (bench_worker.py or experiments.py run dirs);
-the goal of each episode is the stored desired goal (the task's goal, which the worker stores
-by default, not the subgoal it was pursuing).
+the goal of each episode is the stored desired goal, which is the task's goal only for workers
+run with the default `--stored-goal final`; runs that stored the pursued subgoal are refused.
 
     python bench/push_progress.py bench/results/experiments/RestrictedFetchPush-v4/*/seed0/worker-0
 """
@@ -61,6 +61,9 @@ def push_progress(achieved_goals: np.ndarray, lengths: np.ndarray, goals: np.nda
 def main(args: Args) -> dict[str, list[dict]]:
     report = {}
     for run in args.runs:
+        config = run / "config.json"
+        if config.is_file() and json.loads(config.read_text()).get("stored_goal", "final") != "final":
+            raise SystemExit(f"{run}: its transitions store the pursued subgoal, not the task's goal")
         replay = load_replay(run / "checkpoint")
         if replay is None:
             raise SystemExit(f"{run}: no checkpoint/replay.npz")
