@@ -26,14 +26,16 @@ def episodes_to_reach(episodes: np.ndarray, success: np.ndarray, level: float) -
     return float(episodes[hit[0]]) if len(hit) else None
 
 
-def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success") -> dict:
+def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_epochs: int | None = None) -> dict:
     """Per method: the mean +- std curve over seeds, and per seed the episodes to 0.5 / 0.9 and the final success.
 
     Runs may differ in length (one stopped early, one still going): each seed's figures come from its own whole
-    run, and the curve at an epoch is over the seeds that got that far (``seeds_per_epoch``)."""
+    run, and the curve at an epoch is over the seeds that got that far (``seeds_per_epoch``). A run longer than
+    ``max_epochs`` (one that an earlier, longer command carried on) counts only up to it, so that every seed is
+    judged on the same budget."""
     summary: dict[str, dict] = {}
     for method, paths in runs.items():
-        curves = [(p, load_metrics(p)) for p in paths]
+        curves = [(p, load_metrics(p)[:max_epochs]) for p in paths]
         curves = [(p, c) for p, c in curves if c]
         if not curves:
             continue

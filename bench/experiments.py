@@ -43,7 +43,8 @@ class Args:
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """The same seeds for every method."""
     epochs: int = 30
-    """Epochs per run."""
+    """Epochs per run; also the budget the report judges every seed on (a run carried further by an
+    earlier command counts only up to it)."""
     cycles: int = 50
     """Cycles per epoch."""
     workers: int = 1
@@ -257,7 +258,7 @@ def main(args: Args) -> None:
         runs = {label: files for label, files in sorted(runs.items()) if files}
         if not runs:
             continue
-        summary = aggregate_runs(runs)
+        summary = aggregate_runs(runs, max_epochs=args.epochs)  # the budget of this command, for every seed
         name = f"{task}-k-ablation" if args.ablation_k else task
         write_report(summary, args.out / name, title=f"{name}: test success (mean +- std over seeds)")
         if not args.aggregate_only:  # keep the record of the command that ran the runs

@@ -36,3 +36,11 @@ def test_mismatched_epoch_sizes_are_refused(tmp_path):
     b = write_run(tmp_path / "b.jsonl", [0.0, 0.5], per_epoch=20)
     with pytest.raises(ValueError, match="episode counts"):
         aggregate_runs({"her": [a, b]})
+
+
+def test_a_run_longer_than_the_budget_counts_only_up_to_it(tmp_path):
+    longer = write_run(tmp_path / "a.jsonl", [0.0, 0.0, 0.0, 1.0])  # carried on by an earlier, longer command
+    budget = write_run(tmp_path / "b.jsonl", [0.0, 0.0, 0.5])
+    s = aggregate_runs({"her": [longer, budget]}, max_epochs=3)["her"]
+    assert s["episodes_per_run"] == [300.0, 300.0] and s["reach_0.9"] == [None, None]
+    assert aggregate_runs({"her": [longer, budget]})["her"]["reach_0.9"] == [400.0, None]
