@@ -5,7 +5,9 @@ off (HER) or on (HP with time- or route-sample, k subgoals). Each (task, method,
 its own run directory; a finished one is skipped and an interrupted one resumes from its
 checkpoints, so the script can be stopped (Ctrl-C or SIGTERM: every run in flight checkpoints)
 and started again at will. Results are aggregated into success-vs-episodes curves (mean +- one
-std over seeds) and a table.
+std over seeds) and a table. The methods of one seed run side by side, seed after seed. A command
+for only some of the seeds on disk runs them but leaves the task's report alone (it says so);
+`--aggregate-only` with every seed writes it.
 
     python bench/experiments.py --tasks RestrictedFetchPush-v4 FetchPush-v4 --seeds 0 1 2 --epochs 30
     python bench/experiments.py --ablation-k --tasks FetchPush-v4 --seeds 0 1 2
@@ -135,8 +137,10 @@ def runs_for(args: Args) -> list[Run]:
             methods = [(method_label(m, args.warmup_episodes, args.stored_goal),
                         method_label(m, args.warmup_episodes, args.stored_goal),
                         method_flags(m, args.k, args.stored_goal), m == "her") for m in args.methods]
-        for label, dir_name, flags, is_her in methods:
-            for seed in args.seeds:
+        # Seed-major: the methods of one seed run side by side, so a command stopped part-way leaves
+        # whole pairs (same seed, every method) rather than one method's seeds without their partners.
+        for seed in args.seeds:
+            for label, dir_name, flags, is_her in methods:
                 reused = None
                 if is_her and args.her_runs_from is not None and task == args.tasks[0]:
                     path = args.her_runs_from / f"seed{seed}" / "metrics.jsonl"
@@ -229,13 +233,22 @@ class RunPool:
                 self.procs.discard(proc)
 
 
+def seeds_on_disk(plan: list[Run]) -> set[int]:
+    """Every seed that has a run directory beside the planned ones, in the planned methods' directories."""
+    seeds = set()
+    for method_dir in {r.run_dir.parent for r in plan}:
+        for d in method_dir.glob("seed*"):
+            if d.is_dir() and d.name[4:].isdigit():
+                seeds.add(int(d.name[4:]))
+    return seeds
+
+
 def main(args: Args) -> None:
     plan = runs_for(args)
     if not args.aggregate_only:
         todo = [r for r in plan if r.reused_metrics is None and not finished(r.run_dir, args.epochs, args.workers)]
         pool_of_runs = RunPool()
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, pool_of_runs.stop_all)
+        previous = {signum: signal.signal(signum, pool_of_runs.stop_all) for signum in (signal.SIGINT, signal.SIGTERM)}
 
         def start(r: Run) -> int | None:
             cmd = run_command(args, r.task, r.seed, list(r.flags), r.run_dir)
@@ -246,8 +259,12 @@ def main(args: Args) -> None:
                 print(f"exit {rc}: {' '.join(cmd)}", flush=True)
             return rc
 
-        with ThreadPoolExecutor(max_workers=max(1, args.parallel)) as pool:
-            list(pool.map(start, todo))
+        try:
+            with ThreadPoolExecutor(max_workers=max(1, args.parallel)) as pool:
+                list(pool.map(start, todo))
+        finally:  # main() may be called from other code (the tests do), whose handlers it must give back
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
         if pool_of_runs.stopping.is_set():
             print("stopped: every run in flight checkpointed; run the same command to resume", flush=True)
     for task in args.tasks:
@@ -257,6 +274,12 @@ def main(args: Args) -> None:
                 runs.setdefault(r.label, []).extend(r.metrics_files())
         runs = {label: files for label, files in sorted(runs.items()) if files}
         if not runs:
+            continue
+        others = seeds_on_disk([r for r in plan if r.task == task]) - set(args.seeds)
+        if others and not args.aggregate_only:
+            # A command for some of the seeds must not replace the report of all of them with its own.
+            print(f"{task}: not aggregated, because seeds {sorted(others)} of these methods are on disk "
+                  f"but not in this command; run it again with --aggregate-only and every seed", flush=True)
             continue
         summary = aggregate_runs(runs, max_epochs=args.epochs)  # the budget of this command, for every seed
         name = f"{task}-k-ablation" if args.ablation_k else task

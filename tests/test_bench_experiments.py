@@ -19,7 +19,8 @@ from subgoal_stats import subgoal_reach  # noqa: E402
 def write_metrics(run_dir: Path, worker: int, successes: list[float]) -> None:
     f = run_dir / f"worker-{worker}" / "metrics.jsonl"
     f.parent.mkdir(parents=True, exist_ok=True)
-    f.write_text("".join(json.dumps({"epoch": i, "episodes": 100 * (i + 1), "test_success": s}) + "\n"
+    f.write_text("".join(json.dumps({"epoch": i, "episodes": 100 * (i + 1), "test_success": s,
+                                     "env_steps_per_s": 100.0}) + "\n"
                          for i, s in enumerate(successes)))
 
 
@@ -187,3 +188,26 @@ def test_a_subgoal_storing_variant_passes_the_flag_to_its_workers_only():
     assert her.run_dir == Path("/tmp/x/RestrictedFetchPush-v4/her/seed0") and not any("stored-goal" in f for f in her.flags)
     assert hp.run_dir == Path("/tmp/x/RestrictedFetchPush-v4/hp-time-w50-sg/seed0")
     assert "--worker-args=--stored-goal subgoal" in hp.flags
+
+
+def test_the_plan_runs_the_methods_of_one_seed_together():
+    plan = runs_for(Args(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[2, 0],
+                         warmup_episodes=50))
+    assert [(r.seed, r.label) for r in plan] == [(2, "her"), (2, "hp-time-w50"), (0, "her"), (0, "hp-time-w50")]
+
+
+def test_a_command_for_some_seeds_leaves_the_report_of_all_of_them_alone(tmp_path, capsys):
+    from experiments import main
+    task_dir = tmp_path / "RestrictedFetchPush-v4"
+    for seed in (0, 1):
+        write_metrics(task_dir / "her" / f"seed{seed}", 0, [0.0, 0.1 * (seed + 1)])
+    # Both runs have their 2 epochs, so nothing is started: the command only aggregates.
+    main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[1], epochs=2, out=tmp_path))
+    assert not (task_dir / "report.md").exists()
+    assert "not aggregated" in capsys.readouterr().out
+    main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[0, 1], epochs=2, out=tmp_path))
+    summary = json.loads((task_dir / "summary.json").read_text())
+    assert summary["her"]["success_mean"][-1] == pytest.approx(0.15)
+    # --aggregate-only takes the seeds it is given, on purpose.
+    main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[1], epochs=2, out=tmp_path, aggregate_only=True))
+    assert json.loads((task_dir / "summary.json").read_text())["her"]["success_mean"][-1] == pytest.approx(0.2)
