@@ -44,7 +44,9 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_e
         for p, c in curves:  # same epoch size for every seed, or the curves cannot be averaged
             if [r["episodes"] for r in c] != episodes[:len(c)].tolist():
                 raise ValueError(f"{p}: its epochs do not match the other runs' episode counts")
-        per_seed = [np.array([r[key] for r in c], float) for _, c in curves]
+        # A run without `key` has only its one test success: test_success_direct (the policy on the final
+        # goal alone) is test_success itself for a HER run, which has no planner.
+        per_seed = [np.array([r.get(key, r["test_success"]) for r in c], float) for _, c in curves]
         at = [np.array([s[i] for s in per_seed if len(s) > i]) for i in range(len(episodes))]
         final = np.array([s[-FINAL_WINDOW:].mean() for s in per_seed])
         speed = [np.mean([r["env_steps_per_s"] for r in c]) for _, c in curves]
@@ -84,7 +86,7 @@ def markdown_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def plot(summary: dict, path: Path, title: str) -> None:
+def plot(summary: dict, path: Path, title: str, ylabel: str = "test success rate") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -102,7 +104,7 @@ def plot(summary: dict, path: Path, title: str) -> None:
         for run in s.get("success_per_run", []):  # thin lines: a mean over 3 seeds can hide a seed that fails
             ax.plot(x[:len(run)], run, lw=0.6, alpha=0.45, color=line.get_color())
     ax.set_xlabel("training episodes")
-    ax.set_ylabel("test success rate")
+    ax.set_ylabel(ylabel)
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.set_title(title)
@@ -112,8 +114,8 @@ def plot(summary: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def write_report(summary: dict, out: Path, title: str) -> None:
+def write_report(summary: dict, out: Path, title: str, ylabel: str = "test success rate") -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    plot(summary, out / "curve.png", title)
+    plot(summary, out / "curve.png", title, ylabel)
     (out / "report.md").write_text(f"## {title}\n\n{markdown_table(summary)}\n\n![curve](curve.png)\n")

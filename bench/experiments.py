@@ -17,6 +17,7 @@ for only some of the seeds on disk runs them but leaves the task's report alone 
 """
 from __future__ import annotations
 
+import enum
 import json
 import signal
 import subprocess
@@ -33,6 +34,12 @@ from agent_worker.config import StoredGoal
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curves import aggregate_runs, write_report  # noqa: E402
+
+
+class ReportedSuccess(enum.Enum):
+    """Which test success the report aggregates for the HP methods."""
+    PLANNED = "planned"  # test episodes played with the planner's subgoals (the HP method as a whole)
+    DIRECT = "direct"  # the same policy on the final goal alone; a HER run's one test success is this
 
 
 @dataclass
@@ -74,6 +81,9 @@ class Args:
     success then describes only the stopping point). Off by default."""
     stop_patience: int = 3
     """Epochs in a row for --stop-at-success."""
+    report_success: ReportedSuccess = ReportedSuccess.PLANNED
+    """Test success the report aggregates: planned (HP's test episodes with subgoals; the stop rule's) or
+    direct (HP's policy on the final goal without them), written to `<task>-direct/`. HER's is the same in both."""
     stored_goal: StoredGoal = StoredGoal.FINAL
     """Goal the HP workers store transitions with before HER relabelling: final (the paper's Algorithm 1)
     or subgoal (the goal being pursued, as the authors' code does). A subgoal run is a variant with its
@@ -281,9 +291,14 @@ def main(args: Args) -> None:
             print(f"{task}: not aggregated, because seeds {sorted(others)} of these methods are on disk "
                   f"but not in this command; run it again with --aggregate-only and every seed", flush=True)
             continue
-        summary = aggregate_runs(runs, max_epochs=args.epochs)  # the budget of this command, for every seed
+        direct = args.report_success is ReportedSuccess.DIRECT
+        summary = aggregate_runs(runs, key="test_success_direct" if direct else "test_success",
+                                 max_epochs=args.epochs)  # the budget of this command, for every seed
         name = f"{task}-k-ablation" if args.ablation_k else task
-        write_report(summary, args.out / name, title=f"{name}: test success (mean +- std over seeds)")
+        name += "-direct" if direct else ""
+        write_report(summary, args.out / name,
+                     title=f"{name}: test success{' without subgoals' if direct else ''} (mean +- std over seeds)",
+                     ylabel="test success rate, final goal only" if direct else "test success rate")
         if not args.aggregate_only:  # keep the record of the command that ran the runs
             (args.out / name / "command.json").write_text(json.dumps(sys.argv))
         print((args.out / name / "report.md").read_text())

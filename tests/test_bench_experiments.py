@@ -211,3 +211,23 @@ def test_a_command_for_some_seeds_leaves_the_report_of_all_of_them_alone(tmp_pat
     # --aggregate-only takes the seeds it is given, on purpose.
     main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[1], epochs=2, out=tmp_path, aggregate_only=True))
     assert json.loads((task_dir / "summary.json").read_text())["her"]["success_mean"][-1] == pytest.approx(0.2)
+
+
+def test_the_direct_report_takes_hp_runs_without_subgoals_and_her_runs_as_they_are(tmp_path):
+    from experiments import ReportedSuccess, main
+    task_dir = tmp_path / "RestrictedFetchPush-v4"
+    write_metrics(task_dir / "her" / "seed0", 0, [0.0, 0.2])
+    hp = task_dir / "hp-time-w50" / "seed0" / "worker-0" / "metrics.jsonl"
+    hp.parent.mkdir(parents=True)
+    hp.write_text("".join(json.dumps({"epoch": i, "episodes": 100 * (i + 1), "test_success": 0.3,
+                                      "test_success_direct": d, "env_steps_per_s": 100.0}) + "\n"
+                          for i, d in enumerate([0.5, 0.9])))
+    args = dict(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[0], epochs=2,
+                warmup_episodes=50, out=tmp_path, aggregate_only=True)
+    main(Args(**args, report_success=ReportedSuccess.DIRECT))
+    direct = json.loads((tmp_path / "RestrictedFetchPush-v4-direct" / "summary.json").read_text())
+    assert direct["hp-time-w50"]["success_per_run"] == [[0.5, 0.9]]
+    assert direct["her"]["success_per_run"] == [[0.0, 0.2]]
+    main(Args(**args))
+    planned = json.loads((task_dir / "summary.json").read_text())
+    assert planned["hp-time-w50"]["success_per_run"] == [[0.3, 0.3]]
