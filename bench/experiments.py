@@ -6,8 +6,8 @@ its own run directory; a finished one is skipped and an interrupted one resumes 
 checkpoints, so the script can be stopped (Ctrl-C or SIGTERM: every run in flight checkpoints)
 and started again at will. Results are aggregated into success-vs-episodes curves (mean +- one
 std over seeds) and a table. The methods of one seed run side by side, seed after seed. A command
-for only some of the seeds on disk runs them but leaves the task's report alone (it says so);
-`--aggregate-only` with every seed writes it.
+for only some of the runs on disk (some seeds, some methods) runs them but leaves the task's report
+alone and says so; `--aggregate-only` with the seeds and methods the report should have writes it.
 
     python bench/experiments.py --tasks RestrictedFetchPush-v4 FetchPush-v4 --seeds 0 1 2 --epochs 30
     python bench/experiments.py --ablation-k --tasks FetchPush-v4 --seeds 0 1 2
@@ -243,14 +243,9 @@ class RunPool:
                 self.procs.discard(proc)
 
 
-def seeds_on_disk(plan: list[Run]) -> set[int]:
-    """Every seed that has a run directory beside the planned ones, in the planned methods' directories."""
-    seeds = set()
-    for method_dir in {r.run_dir.parent for r in plan}:
-        for d in method_dir.glob("seed*"):
-            if d.is_dir() and d.name[4:].isdigit():
-                seeds.add(int(d.name[4:]))
-    return seeds
+def runs_on_disk(task_dir: Path) -> set[Path]:
+    """Every run directory of a task (<method>/seed<N>), whichever command made it."""
+    return {d for d in task_dir.glob("*/seed*") if d.is_dir() and d.name[4:].isdigit()}
 
 
 def main(args: Args) -> None:
@@ -285,11 +280,12 @@ def main(args: Args) -> None:
         runs = {label: files for label, files in sorted(runs.items()) if files}
         if not runs:
             continue
-        others = seeds_on_disk([r for r in plan if r.task == task]) - set(args.seeds)
+        others = sorted(runs_on_disk(args.out / task) - {r.run_dir for r in plan if r.task == task})
         if others and not args.aggregate_only:
-            # A command for some of the seeds must not replace the report of all of them with its own.
-            print(f"{task}: not aggregated, because seeds {sorted(others)} of these methods are on disk "
-                  f"but not in this command; run it again with --aggregate-only and every seed", flush=True)
+            # A command for some of the seeds or methods must not replace the report of all of them with its own.
+            print(f"{task}: report not written, because {len(others)} runs on disk are not in this command "
+                  f"({', '.join(str(p.relative_to(args.out / task)) for p in others)}); write it with "
+                  f"--aggregate-only and the seeds and methods it should have", flush=True)
             continue
         direct = args.report_success is ReportedSuccess.DIRECT
         summary = aggregate_runs(runs, key="test_success_direct" if direct else "test_success",

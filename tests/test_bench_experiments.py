@@ -196,7 +196,7 @@ def test_the_plan_runs_the_methods_of_one_seed_together():
     assert [(r.seed, r.label) for r in plan] == [(2, "her"), (2, "hp-time-w50"), (0, "her"), (0, "hp-time-w50")]
 
 
-def test_a_command_for_some_seeds_leaves_the_report_of_all_of_them_alone(tmp_path, capsys):
+def test_a_command_for_some_of_the_runs_leaves_the_report_of_all_of_them_alone(tmp_path, capsys):
     from experiments import main
     task_dir = tmp_path / "RestrictedFetchPush-v4"
     for seed in (0, 1):
@@ -204,8 +204,13 @@ def test_a_command_for_some_seeds_leaves_the_report_of_all_of_them_alone(tmp_pat
     # Both runs have their 2 epochs, so nothing is started: the command only aggregates.
     main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[1], epochs=2, out=tmp_path))
     assert not (task_dir / "report.md").exists()
-    assert "not aggregated" in capsys.readouterr().out
+    assert "report not written" in capsys.readouterr().out
+    for seed in (0, 1):  # nor a command for some of the methods
+        write_metrics(task_dir / "hp-time-w50" / f"seed{seed}", 0, [0.0, 0.0])
     main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[0, 1], epochs=2, out=tmp_path))
+    assert not (task_dir / "report.md").exists() and "hp-time-w50/seed0" in capsys.readouterr().out
+    main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[0, 1], epochs=2,
+              warmup_episodes=50, out=tmp_path))
     summary = json.loads((task_dir / "summary.json").read_text())
     assert summary["her"]["success_mean"][-1] == pytest.approx(0.15)
     # --aggregate-only takes the seeds it is given, on purpose.
