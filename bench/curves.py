@@ -26,13 +26,15 @@ def episodes_to_reach(episodes: np.ndarray, success: np.ndarray, level: float) -
     return float(episodes[hit[0]]) if len(hit) else None
 
 
-def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_epochs: int | None = None) -> dict:
+def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_epochs: int | None = None,
+                   fallback_key: str | None = None) -> dict:
     """Per method: the mean +- std curve over seeds, and per seed the episodes to 0.5 / 0.9 and the final success.
 
     Runs may differ in length (one stopped early, one still going): each seed's figures come from its own whole
     run, and the curve at an epoch is over the seeds that got that far (``seeds_per_epoch``). A run longer than
     ``max_epochs`` (one that an earlier, longer command carried on) counts only up to it, so that every seed is
-    judged on the same budget."""
+    judged on the same budget. A run whose rows lack ``key`` is read from ``fallback_key`` if one is given (a HER
+    run has no planner, so its one test success stands for HP's success without subgoals), and refused otherwise."""
     summary: dict[str, dict] = {}
     for method, paths in runs.items():
         curves = [(p, load_metrics(p)[:max_epochs]) for p in paths]
@@ -44,9 +46,8 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_e
         for p, c in curves:  # same epoch size for every seed, or the curves cannot be averaged
             if [r["episodes"] for r in c] != episodes[:len(c)].tolist():
                 raise ValueError(f"{p}: its epochs do not match the other runs' episode counts")
-        # A run without `key` has only its one test success: test_success_direct (the policy on the final
-        # goal alone) is test_success itself for a HER run, which has no planner.
-        per_seed = [np.array([r.get(key, r["test_success"]) for r in c], float) for _, c in curves]
+        per_seed = [np.array([r[key] if key in r or fallback_key is None else r[fallback_key] for r in c], float)
+                    for _, c in curves]
         at = [np.array([s[i] for s in per_seed if len(s) > i]) for i in range(len(episodes))]
         final = np.array([s[-FINAL_WINDOW:].mean() for s in per_seed])
         speed = [np.mean([r["env_steps_per_s"] for r in c]) for _, c in curves]

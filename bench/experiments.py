@@ -288,8 +288,10 @@ def main(args: Args) -> None:
                   f"--aggregate-only and the seeds and methods it should have", flush=True)
             continue
         direct = args.report_success is ReportedSuccess.DIRECT
+        # HER runs have no planner: their one test success is already on the final goal alone.
         summary = aggregate_runs(runs, key="test_success_direct" if direct else "test_success",
-                                 max_epochs=args.epochs)  # the budget of this command, for every seed
+                                 max_epochs=args.epochs,  # the budget of this command, for every seed
+                                 fallback_key="test_success" if direct else None)
         name = f"{task}-k-ablation" if args.ablation_k else task
         name += "-direct" if direct else ""
         write_report(summary, args.out / name,

@@ -44,3 +44,11 @@ def test_a_run_longer_than_the_budget_counts_only_up_to_it(tmp_path):
     s = aggregate_runs({"her": [longer, budget]}, max_epochs=3)["her"]
     assert s["episodes_per_run"] == [300.0, 300.0] and s["reach_0.9"] == [None, None]
     assert aggregate_runs({"her": [longer, budget]})["her"]["reach_0.9"] == [400.0, None]
+
+
+def test_a_missing_metric_is_read_from_the_fallback_only_when_one_is_given(tmp_path):
+    her = write_run(tmp_path / "her.jsonl", [0.0, 0.5])  # no test_success_direct: no planner
+    with pytest.raises(KeyError):
+        aggregate_runs({"her": [her]}, key="test_success_direct")
+    s = aggregate_runs({"her": [her]}, key="test_success_direct", fallback_key="test_success")["her"]
+    assert s["success_per_run"] == [[0.0, 0.5]]
