@@ -248,6 +248,12 @@ def runs_on_disk(task_dir: Path) -> set[Path]:
     return {d for d in task_dir.glob("*/seed*") if d.is_dir() and d.name[4:].isdigit()}
 
 
+def log_line(line: str) -> None:
+    # One write per line: the runs' threads print side by side, and print() writes its pieces separately.
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
 def main(args: Args) -> None:
     plan = runs_for(args)
     if not args.aggregate_only:
@@ -258,10 +264,10 @@ def main(args: Args) -> None:
         def start(r: Run) -> int | None:
             cmd = run_command(args, r.task, r.seed, list(r.flags), r.run_dir)
             if not pool_of_runs.stopping.is_set():
-                print("running:", " ".join(cmd), flush=True)
+                log_line(f"running: {' '.join(cmd)}")
             rc = pool_of_runs.run_until_done(args, cmd, r.run_dir)
             if rc not in (0, None):
-                print(f"exit {rc}: {' '.join(cmd)}", flush=True)
+                log_line(f"exit {rc}: {' '.join(cmd)}")
             return rc
 
         try:
