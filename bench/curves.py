@@ -65,6 +65,16 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_e
     return summary
 
 
+def share_of_seeds_reached(method_summary: dict, level: float) -> np.ndarray:
+    """Per epoch of ``method_summary["episodes"]``: the share of its seeds that have reached ``level`` by then.
+
+    Unlike the mean curve this needs no seed to be still running: a seed stopped at its success counts as having
+    reached it from then on, one that stopped or ended short of it never does."""
+    episodes = np.array(method_summary["episodes"], float)
+    reached = [r for r in method_summary[f"reach_{level}"] if r is not None]
+    return np.array([sum(r <= e for r in reached) for e in episodes], float) / len(method_summary["runs"])
+
+
 def _reach_cell(values: list[float | None]) -> str:
     hit = [v for v in values if v is not None]
     if not hit:
@@ -93,7 +103,9 @@ def plot(summary: dict, path: Path, title: str, ylabel: str = "test success rate
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    # Left: test success, mean +- std over seeds. Right: the share of seeds at 0.9 by each episode count, which
+    # needs no seed to be still running and so shows the speed to 0.9 where the mean curve has ended.
+    fig, (ax, reached_ax) = plt.subplots(1, 2, figsize=(10.4, 4.2), dpi=120, gridspec_kw={"width_ratios": [3, 2]})
     for method, s in summary.items():
         # The mean and its band only while every seed is still running: once a seed has stopped
         # (early, at its success), a mean over the others would drop to the seeds that failed.
@@ -104,12 +116,18 @@ def plot(summary: dict, path: Path, title: str, ylabel: str = "test success rate
         ax.fill_between(x[:n], np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1), alpha=0.2, color=line.get_color())
         for run in s.get("success_per_run", []):  # thin lines: a mean over 3 seeds can hide a seed that fails
             ax.plot(x[:len(run)], run, lw=0.6, alpha=0.45, color=line.get_color())
+        reached_ax.step(x, share_of_seeds_reached(s, 0.9), where="post", color=line.get_color(), label=method)
     ax.set_xlabel("training episodes")
     ax.set_ylabel(ylabel)
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
-    ax.set_title(title)
+    ax.set_title(title, fontsize="medium")
     ax.legend(loc="lower right")
+    reached_ax.set_xlabel("training episodes")
+    reached_ax.set_ylabel("share of seeds that have reached 0.9")
+    reached_ax.set_ylim(-0.02, 1.02)
+    reached_ax.grid(alpha=0.3)
+    reached_ax.set_title("seeds at 0.9 by then", fontsize="medium")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from curves import aggregate_runs, markdown_table  # noqa: E402
+from curves import aggregate_runs, markdown_table, share_of_seeds_reached  # noqa: E402
 
 
 def write_run(path: Path, successes: list[float], per_epoch: int = 100) -> Path:
@@ -52,3 +52,11 @@ def test_a_missing_metric_is_read_from_the_fallback_only_when_one_is_given(tmp_p
         aggregate_runs({"her": [her]}, key="test_success_direct")
     s = aggregate_runs({"her": [her]}, key="test_success_direct", fallback_key="test_success")["her"]
     assert s["success_per_run"] == [[0.0, 0.5]]
+
+
+def test_a_seed_stopped_at_its_success_still_counts_as_having_reached_it(tmp_path):
+    stopped = write_run(tmp_path / "a.jsonl", [0.1, 0.9])  # stopped by the rule after epoch 2
+    later = write_run(tmp_path / "b.jsonl", [0.0, 0.0, 0.5, 0.9])
+    never = write_run(tmp_path / "c.jsonl", [0.0, 0.0, 0.0, 0.2])
+    s = aggregate_runs({"hp": [stopped, later, never]})["hp"]
+    assert share_of_seeds_reached(s, 0.9).tolist() == pytest.approx([0.0, 1 / 3, 1 / 3, 2 / 3])
