@@ -17,7 +17,9 @@ alone and says so; `--aggregate-only` with the seeds and methods the report shou
 """
 from __future__ import annotations
 
+import contextlib
 import enum
+import fcntl
 import json
 import signal
 import subprocess
@@ -248,6 +250,23 @@ def runs_on_disk(task_dir: Path) -> set[Path]:
     return {d for d in task_dir.glob("*/seed*") if d.is_dir() and d.name[4:].isdigit()}
 
 
+@contextlib.contextmanager
+def run_lock(run_dir: Path):
+    """Yields True while this process alone holds the run, False if another command is running it.
+
+    Two commands with a run in common would both resume it from the same checkpoint and write the same files.
+    The lock sits beside the run directory (``.seed<N>.lock``), which hp-run creates itself; the OS drops it
+    when the holder exits, however it exits."""
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(run_dir.parent / f".{run_dir.name}.lock", "w") as lock_file:
+        try:
+            fcntl.flock(lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        yield True
+
+
 def log_line(line: str) -> None:
     # One write per line: the runs' threads print side by side, and print() writes its pieces separately.
     sys.stdout.write(line + "\n")
@@ -263,9 +282,13 @@ def main(args: Args) -> None:
 
         def start(r: Run) -> int | None:
             cmd = run_command(args, r.task, r.seed, list(r.flags), r.run_dir)
-            if not pool_of_runs.stopping.is_set():
-                log_line(f"running: {' '.join(cmd)}")
-            rc = pool_of_runs.run_until_done(args, cmd, r.run_dir)
+            with run_lock(r.run_dir) as ours:
+                if not ours:
+                    log_line(f"skipped, another command is running it: {r.run_dir}")
+                    return None
+                if not pool_of_runs.stopping.is_set():
+                    log_line(f"running: {' '.join(cmd)}")
+                rc = pool_of_runs.run_until_done(args, cmd, r.run_dir)
             if rc not in (0, None):
                 log_line(f"exit {rc}: {' '.join(cmd)}")
             return rc

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from experiments import STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, runs_for  # noqa: E402
+from experiments import STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_lock, runs_for  # noqa: E402
 from agent_worker.config import StoredGoal  # noqa: E402
 from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
@@ -236,3 +236,13 @@ def test_the_direct_report_takes_hp_runs_without_subgoals_and_her_runs_as_they_a
     main(Args(**args))
     planned = json.loads((task_dir / "summary.json").read_text())
     assert planned["hp-time-w50"]["success_per_run"] == [[0.3, 0.3]]
+
+
+def test_a_run_held_by_another_command_is_not_run_twice(tmp_path):
+    run_dir = tmp_path / "hp-time" / "seed0"
+    with run_lock(run_dir) as first:
+        with run_lock(run_dir) as second:
+            assert first and not second
+    with run_lock(run_dir) as again:  # released when its holder is done
+        assert again
+    assert not run_dir.exists()  # hp-run makes the run directory itself
