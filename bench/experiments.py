@@ -8,6 +8,7 @@ and started again at will. Results are aggregated into success-vs-episodes curve
 std over seeds) and a table. The methods of one seed run side by side, seed after seed. A command
 for only some of the runs on disk (some seeds, some methods) runs them but leaves the task's report
 alone and says so; `--aggregate-only` with the seeds and methods the report should have writes it.
+Commands for different runs may go side by side; a run that another command is running is skipped.
 
     python bench/experiments.py --tasks RestrictedFetchPush-v4 FetchPush-v4 --seeds 0 1 2 --epochs 30
     python bench/experiments.py --ablation-k --tasks FetchPush-v4 --seeds 0 1 2
