@@ -65,6 +65,23 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_e
     return summary
 
 
+def mean_success_over_budget(success: np.ndarray, budget_epochs: int, held_level: float | None,
+                             held_epochs: int) -> float | None:
+    """The paper's Fig. 8 measure: a run's mean test success over the first ``budget_epochs`` epochs.
+
+    A run that ended sooner counts only if a success rule stopped it (its last ``held_epochs`` epochs all at
+    ``held_level`` or more): it is held at the mean of those epochs for the epochs it skipped, the level it had
+    kept. A run that ended short for another reason (still running, stopped by hand) has no figure yet, and
+    neither has any short run when no rule is given (``held_level`` None)."""
+    success = np.asarray(success, float)[:budget_epochs]
+    if len(success) == budget_epochs:
+        return float(success.mean())
+    tail = success[-held_epochs:]
+    if held_level is None or len(success) < held_epochs or not np.all(tail >= held_level):
+        return None
+    return float(np.concatenate([success, np.full(budget_epochs - len(success), tail.mean())]).mean())
+
+
 def share_of_seeds_reached(method_summary: dict, level: float) -> np.ndarray:
     """Per epoch of ``method_summary["episodes"]``: the share of its seeds that have reached ``level`` by then.
 

@@ -9,6 +9,8 @@ std over seeds) and a table. The methods of one seed run side by side, seed afte
 for only some of the runs on disk (some seeds, some methods) runs them but leaves the task's report
 alone and says so; `--aggregate-only` with the seeds and methods the report should have writes it.
 Commands for different runs may go side by side; a run that another command is running is skipped.
+The k ablation's report adds Fig. 8's measure, each seed's mean test success over the whole budget,
+against k (`k_ablation.png`); a run stopped by --stop-at-success counts at the level it stopped at.
 
     python bench/experiments.py --tasks RestrictedFetchPush-v4 FetchPush-v4 --seeds 0 1 2 --epochs 30
     python bench/experiments.py --ablation-k --tasks FetchPush-v4 --seeds 0 1 2
@@ -22,6 +24,7 @@ import contextlib
 import enum
 import fcntl
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -36,7 +39,7 @@ import tyro
 from agent_worker.config import StoredGoal
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from curves import aggregate_runs, write_report  # noqa: E402
+from curves import aggregate_runs, mean_success_over_budget, write_report  # noqa: E402
 
 
 class ReportedSuccess(enum.Enum):
@@ -66,7 +69,8 @@ class Args:
     warmup_episodes: int = 500
     """Planner warm-up (qualified episodes before it plans)."""
     ablation_k: bool = False
-    """Run the k ablation instead (k = 0..5 with time-sample; k = 0 is HER)."""
+    """Run the k ablation instead (k = 0..5 with time-sample; k = 0 is HER). Give its report command the runs'
+    --stop-at-success too, or the runs that rule stopped have no Fig. 8 figure."""
     out: Path = Path("bench/results/experiments")
     """Where every run directory and the aggregated reports go."""
     aggregate_only: bool = False
@@ -327,9 +331,69 @@ def main(args: Args) -> None:
         write_report(summary, args.out / name,
                      title=f"{name}: test success{' without subgoals' if direct else ''} (mean +- std over seeds)",
                      ylabel="test success rate, final goal only" if direct else "test success rate")
+        if args.ablation_k:
+            write_k_ablation(summary, args.out / name, args.epochs, args.stop_at_success, args.stop_patience)
         if not args.aggregate_only:  # keep the record of the command that ran the runs
             (args.out / name / "command.json").write_text(json.dumps(sys.argv))
         print((args.out / name / "report.md").read_text())
+
+
+def k_ablation_rows(summary: dict, budget_epochs: int, held_level: float | None, held_epochs: int) -> list[dict]:
+    """Per k: each seed's mean test success over the budget (Fig. 8's measure), or why it has none yet."""
+    rows = []
+    for method, s in summary.items():
+        k = int(re.match(r"k(\d+)", method).group(1))
+        per_epoch = s["episodes"][0]
+        seeds = {}
+        for path, success in zip(s["runs"], s["success_per_run"]):
+            seed = re.search(r"seed(\d+)", path).group(1)
+            seeds[seed] = (mean_success_over_budget(success, budget_epochs, held_level, held_epochs),
+                           len(success) * per_epoch)
+        rows.append({"k": k, "method": method, "budget_episodes": budget_epochs * per_epoch, "seeds": seeds})
+    return sorted(rows, key=lambda r: r["k"])
+
+
+def write_k_ablation(summary: dict, out: Path, budget_epochs: int, held_level: float | None,
+                     held_epochs: int) -> None:
+    """Fig. 8: mean test success over training against k, as a table appended to report.md and k_ablation.png.
+
+    Averaging over a fixed budget needs every run to have reached it, or to have been stopped by the success rule
+    (--stop-at-success, which this command must be given to say so), and is then held at its final level."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = k_ablation_rows(summary, budget_epochs, held_level, held_epochs)
+    budget = rows[0]["budget_episodes"] if rows else 0
+    lines = ["", f"### Mean test success over the first {budget:.0f} episodes, against k (Fig. 8)", "",
+             "A run stopped by the success rule is held at its last epochs' level for the episodes it skipped; "
+             "a run that is short of the budget otherwise has no figure yet.", "",
+             "| k | method | seeds with a figure | per seed | mean +- std |", "| --- | --- | --- | --- | --- |"]
+    fig, ax = plt.subplots(figsize=(5.2, 3.8), dpi=120)
+    for r in rows:
+        done = {seed: v for seed, (v, _) in r["seeds"].items() if v is not None}
+        cells = [f"seed {seed}: {v:.2f}" if v is not None else f"seed {seed}: - (at {ep:.0f} episodes)"
+                 for seed, (v, ep) in sorted(r["seeds"].items())]
+        mean = f"{np.mean(list(done.values())):.2f} +- {np.std(list(done.values())):.2f}" if done else "-"
+        lines.append(f"| {r['k']} | {r['method']} | {len(done)} of {len(r['seeds'])} | {', '.join(cells)} | {mean} |")
+        if done:
+            values = list(done.values())
+            ax.scatter([r["k"]] * len(values), values, color="0.6", s=12, zorder=2)
+            ax.errorbar([r["k"]], [np.mean(values)], yerr=[np.std(values)], fmt="o", color="C0", capsize=4, zorder=3)
+    ax.set_xlabel("subgoals k (0 = HER)")
+    ax.set_ylabel(f"mean test success, first {budget:.0f} episodes")
+    ax.set_xticks(range(6))
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.set_title("k ablation: mean over seeds (grey: each seed)", fontsize="medium")
+    fig.tight_layout()
+    fig.savefig(out / "k_ablation.png")
+    plt.close(fig)
+    (out / "k_ablation.json").write_text(json.dumps(rows, indent=2))
+    with open(out / "report.md", "a") as report:
+        report.write("\n".join(lines) + "\n\n![k ablation](k_ablation.png)\n")
 
 
 if __name__ == "__main__":

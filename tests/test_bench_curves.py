@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from curves import aggregate_runs, markdown_table, share_of_seeds_reached  # noqa: E402
+from curves import aggregate_runs, markdown_table, mean_success_over_budget, share_of_seeds_reached  # noqa: E402
 
 
 def write_run(path: Path, successes: list[float], per_epoch: int = 100) -> Path:
@@ -60,3 +60,14 @@ def test_a_seed_stopped_at_its_success_still_counts_as_having_reached_it(tmp_pat
     never = write_run(tmp_path / "c.jsonl", [0.0, 0.0, 0.0, 0.2])
     s = aggregate_runs({"hp": [stopped, later, never]})["hp"]
     assert share_of_seeds_reached(s, 0.9).tolist() == pytest.approx([0.0, 1 / 3, 1 / 3, 2 / 3])
+
+
+def test_mean_over_the_budget_holds_a_run_stopped_at_its_success_and_waits_for_the_others():
+    assert mean_success_over_budget([0.0, 0.5, 1.0, 0.5], 4, 0.9, 3) == pytest.approx(0.5)
+    assert mean_success_over_budget([0.0, 0.5, 1.0, 0.5, 1.0], 4, 0.9, 3) == pytest.approx(0.5)  # budget only
+    # Stopped by the rule after 3 epochs at >= 0.9: the 5 skipped epochs count at the level it kept.
+    held = mean_success_over_budget([0.0, 0.9, 1.0, 1.0, 0.9], 10, 0.9, 3)
+    assert held == pytest.approx((0.0 + 0.9 + 1.0 + 1.0 + 0.9 + 5 * (1.0 + 1.0 + 0.9) / 3) / 10)
+    assert mean_success_over_budget([0.0, 0.2, 0.9, 0.9], 10, 0.9, 3) is None  # short, and not stopped by the rule
+    assert mean_success_over_budget([1.0, 1.0, 1.0], 10, None, 3) is None  # no rule given: short runs wait
+    assert mean_success_over_budget([1.0, 1.0], 10, 0.9, 3) is None

@@ -246,3 +246,26 @@ def test_a_run_held_by_another_command_is_not_run_twice(tmp_path):
     with run_lock(run_dir) as again:  # released when its holder is done
         assert again
     assert not run_dir.exists()  # hp-run makes the run directory itself
+
+
+def test_the_k_ablation_report_averages_each_seed_over_the_budget(tmp_path):
+    from experiments import main
+    task_dir = tmp_path / "FetchPush-v4"
+    write_metrics(task_dir / "her" / "seed0", 0, [0.0, 0.2, 0.4, 0.6])
+    write_metrics(task_dir / "k1-w50" / "seed0", 0, [0.0, 1.0, 1.0, 1.0])
+    write_metrics(task_dir / "k2-w50" / "seed0", 0, [0.0, 0.9, 0.9, 1.0])
+    write_metrics(task_dir / "k3-w50" / "seed0", 0, [0.0, 0.1])  # still running: no figure yet
+    write_metrics(task_dir / "hp-time-w50" / "seed0", 0, [0.1, 0.9, 0.9, 0.9])
+    main(Args(tasks=["FetchPush-v4"], seeds=[0], epochs=6, ablation_k=True, warmup_episodes=50, out=tmp_path,
+              aggregate_only=True, stop_at_success=0.9, stop_patience=3))
+    out = tmp_path / "FetchPush-v4-k-ablation"
+    rows = {r["k"]: r for r in json.loads((out / "k_ablation.json").read_text())}
+    assert sorted(rows) == [0, 1, 2, 3, 4] and rows[0]["budget_episodes"] == 600
+    assert rows[0]["seeds"]["0"][0] is None  # HER ended short of 6 epochs below the rule's level
+    assert rows[1]["seeds"]["0"][0] == pytest.approx(5 / 6)  # held at 1.0 for the 2 epochs it skipped
+    assert rows[2]["seeds"]["0"][0] == pytest.approx((0.0 + 0.9 + 0.9 + 1.0 + 2 * (0.9 + 0.9 + 1.0) / 3) / 6)
+    assert rows[3]["seeds"]["0"] == [None, 200]
+    assert rows[4]["method"] == "k4-w50" and rows[4]["seeds"]["0"][0] == pytest.approx((0.1 + 5 * 0.9) / 6)
+    report = (out / "report.md").read_text()
+    assert "| 3 | k3-w50 | 0 of 1 | seed 0: - (at 200 episodes) | - |" in report
+    assert (out / "k_ablation.png").stat().st_size > 0
