@@ -65,6 +65,11 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_e
     return summary
 
 
+def held_at_least(success, level: float, epochs: int) -> bool:
+    """Whether the last ``epochs`` successes are all >= ``level``: the runner's stop rule, on one run's curve."""
+    return len(success) >= epochs and all(s >= level for s in success[-epochs:])
+
+
 def mean_success_over_budget(success: np.ndarray, budget_epochs: int, held_level: float | None,
                              held_epochs: int) -> float | None:
     """The paper's Fig. 8 measure: a run's mean test success over the first ``budget_epochs`` epochs.
@@ -76,10 +81,9 @@ def mean_success_over_budget(success: np.ndarray, budget_epochs: int, held_level
     success = np.asarray(success, float)[:budget_epochs]
     if len(success) == budget_epochs:
         return float(success.mean())
-    tail = success[-held_epochs:]
-    if held_level is None or len(success) < held_epochs or not np.all(tail >= held_level):
+    if held_level is None or not held_at_least(success, held_level, held_epochs):
         return None
-    return float(np.concatenate([success, np.full(budget_epochs - len(success), tail.mean())]).mean())
+    return float(np.concatenate([success, np.full(budget_epochs - len(success), success[-held_epochs:].mean())]).mean())
 
 
 def share_of_seeds_reached(method_summary: dict, level: float) -> np.ndarray:

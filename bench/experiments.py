@@ -39,7 +39,7 @@ import tyro
 from agent_worker.config import StoredGoal
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from curves import aggregate_runs, mean_success_over_budget, write_report  # noqa: E402
+from curves import aggregate_runs, held_at_least, mean_success_over_budget, write_report  # noqa: E402
 
 
 class ReportedSuccess(enum.Enum):
@@ -70,7 +70,8 @@ class Args:
     """Planner warm-up (qualified episodes before it plans)."""
     ablation_k: bool = False
     """Run the k ablation instead (k = 0..5 with time-sample; k = 0 is HER). Give its report command the runs'
-    --stop-at-success too, or the runs that rule stopped have no Fig. 8 figure."""
+    --stop-at-success too, or the runs that rule stopped have no Fig. 8 figure (with --report-success direct the
+    rule is judged on the direct success, so a run it stopped on planned success may have none there either)."""
     out: Path = Path("bench/results/experiments")
     """Where every run directory and the aggregated reports go."""
     aggregate_only: bool = False
@@ -196,7 +197,7 @@ def met_stop_rule(run_dir: Path, workers: int, threshold: float, patience: int) 
     last = {}
     for i in range(workers):
         rows = complete_rows(run_dir / f"worker-{i}" / "metrics.jsonl")
-        if len(rows) < patience or any(r["test_success"] < threshold for r in rows[-patience:]):
+        if not held_at_least([r["test_success"] for r in rows], threshold, patience):
             return None
         last[f"worker-{i}"] = {"epoch": rows[-1]["epoch"], "episodes": rows[-1]["episodes"]}
     return last
