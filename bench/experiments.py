@@ -315,7 +315,15 @@ def main(args: Args) -> None:
         runs = {label: files for label, files in sorted(runs.items()) if files}
         if not runs:
             continue
-        others = sorted(runs_on_disk(args.out / task) - {r.run_dir for r in plan if r.task == task})
+        ours = {r.run_dir for r in plan if r.task == task}
+        others = runs_on_disk(args.out / task) - ours
+        # The comparison and the k ablation share a task directory but not a report: the ablation's report is
+        # its ks alone (only other seeds of them count), and the comparison's has none of the ablation's runs.
+        if args.ablation_k:
+            others = {d for d in others if d.parent.name in {r.parent.name for r in ours}}
+        else:
+            others = {d for d in others if not re.match(r"k\d+(-|$)", d.parent.name)}
+        others = sorted(others)
         if others and not args.aggregate_only:
             # A command for some of the seeds or methods must not replace the report of all of them with its own.
             print(f"{task}: report not written, because {len(others)} runs on disk are not in this command "

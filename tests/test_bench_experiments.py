@@ -248,6 +248,24 @@ def test_a_run_held_by_another_command_is_not_run_twice(tmp_path):
     assert not run_dir.exists()  # hp-run makes the run directory itself
 
 
+def test_the_comparison_and_the_k_ablation_do_not_hold_back_each_others_report(tmp_path, capsys):
+    from experiments import main
+    task_dir = tmp_path / "FetchPush-v4"
+    for method in ("her", "hp-time-w50", "hp-route-w50", "k1-w50", "k2-w50", "k3-w50", "k5-w50"):
+        write_metrics(task_dir / method / "seed0", 0, [0.0, 0.5])  # every run done, so nothing is started
+    main(Args(tasks=["FetchPush-v4"], seeds=[0], epochs=2, ablation_k=True, warmup_episodes=50, out=tmp_path))
+    assert (tmp_path / "FetchPush-v4-k-ablation" / "report.md").exists()  # hp-route is not one of its runs
+    main(Args(tasks=["FetchPush-v4"], methods=["her", "hp-time", "hp-route"], seeds=[0], epochs=2,
+              warmup_episodes=50, out=tmp_path))
+    assert (task_dir / "report.md").exists()  # nor are the ablation's k<N> runs the comparison's
+    write_metrics(task_dir / "k1-w50" / "seed1", 0, [0.0, 0.5])  # but another seed of a k is the ablation's
+    (tmp_path / "FetchPush-v4-k-ablation" / "report.md").unlink()
+    capsys.readouterr()
+    main(Args(tasks=["FetchPush-v4"], seeds=[0], epochs=2, ablation_k=True, warmup_episodes=50, out=tmp_path))
+    assert not (tmp_path / "FetchPush-v4-k-ablation" / "report.md").exists()
+    assert "k1-w50/seed1" in capsys.readouterr().out
+
+
 def test_the_k_ablation_report_averages_each_seed_over_the_budget(tmp_path):
     from experiments import main
     task_dir = tmp_path / "FetchPush-v4"
