@@ -18,7 +18,7 @@ from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError
 from agent_worker.loop import Worker, default_run_dir, default_worker_id
-from agent_worker.metrics import MetricsWriter
+from agent_worker.metrics import MetricsWriter, set_aside_rows_from
 
 log = logging.getLogger("hp.worker")
 
@@ -77,6 +77,10 @@ def run(config: WorkerConfig) -> list[dict]:
             if checkpoint.has_checkpoint(ckpt_dir):
                 worker.restore(ckpt_dir)
                 log.info("resumed from %s at epoch %d (%d episodes)", ckpt_dir, worker.epoch, worker.episodes)
+            aside = set_aside_rows_from(run_dir / "metrics.jsonl", worker.epoch)
+            if aside is not None:
+                log.warning("metrics.jsonl held epochs from %d on, which this run writes again (its checkpoint "
+                            "is older, or gone); the file as it was is kept as %s", worker.epoch, aside)
             writer = MetricsWriter(run_dir, tensorboard=config.tensorboard)
             stack.callback(writer.close)
             log.info("worker %s: %s, planner %s, run dir %s", worker_id, config.env, config.planner.value, run_dir)

@@ -46,6 +46,11 @@ def has_checkpoint(directory: Path) -> bool:
     return (directory / META_FILE).is_file() and (directory / POLICY_FILE).is_file()
 
 
+def checkpoint_epoch(directory: Path) -> int:
+    """The epoch a run in this checkpoint directory starts at: the checkpoint's, or 0 with none."""
+    return int(load_meta(directory)["epoch"]) if has_checkpoint(directory) else 0
+
+
 def load_meta(directory: Path) -> dict:
     return json.loads((directory / META_FILE).read_text())
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from pathlib import Path
 
 
@@ -49,6 +50,33 @@ class MetricsWriter:
 
 
 def read_metrics(path: Path) -> list[dict]:
+    """Every complete row. A last line without its newline is one being written now (or torn by a crash)
+    and is not a row yet."""
     if not path.is_file():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    text = path.read_text()
+    return [json.loads(line) for line in text[: text.rfind("\n") + 1].splitlines() if line.strip()]
+
+
+def set_aside_rows_from(path: Path, epoch: int) -> Path | None:
+    """Makes `path` hold only the epochs before `epoch`, the one a run (re)starts at: 0 with no checkpoint,
+    the checkpoint's epoch otherwise. Rows from `epoch` on were written by a run whose checkpoint is gone
+    or older than them; the run writes those epochs again, and appending would leave two of each in one
+    curve. The file as it was is kept whole beside it (metrics.superseded-<n>.jsonl), so nothing is lost;
+    returns that path, or None when there was nothing to set aside."""
+    if not path.is_file():
+        return None
+    text = path.read_text()
+    rows = read_metrics(path)
+    torn = bool(text) and not text.endswith("\n")  # a crash mid-write; the next row would join that line
+    if not torn and all(r["epoch"] < epoch for r in rows):
+        return None
+    n = 1
+    while (aside := path.with_name(f"{path.stem}.superseded-{n}{path.suffix}")).exists():
+        n += 1
+    kept = "".join(json.dumps(r) + "\n" for r in rows if r["epoch"] < epoch)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(kept)
+    os.replace(path, aside)
+    os.replace(tmp, path)
+    return aside

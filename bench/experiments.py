@@ -36,7 +36,9 @@ from pathlib import Path
 
 import tyro
 
+from agent_worker.checkpoint import checkpoint_epoch
 from agent_worker.config import StoredGoal
+from agent_worker.metrics import read_metrics, set_aside_rows_from
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curves import aggregate_runs, held_at_least, mean_success_over_budget, write_report  # noqa: E402
@@ -173,7 +175,7 @@ STOPPED_EARLY = "stopped_early.json"
 def finished(run_dir: Path, epochs: int, workers: int) -> bool:
     if (run_dir / STOPPED_EARLY).is_file():
         return True
-    return all(len(complete_rows(run_dir / f"worker-{i}" / "metrics.jsonl")) >= epochs for i in range(workers))
+    return all(len(read_metrics(run_dir / f"worker-{i}" / "metrics.jsonl")) >= epochs for i in range(workers))
 
 
 def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Path) -> list[str]:
@@ -183,24 +185,26 @@ def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Pat
             "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
 
 
-def complete_rows(path: Path) -> list[dict]:
-    """The epochs a worker has written so far. The file is read while the worker appends to it, so
-    a last line without its newline is one still being written and is left for the next read."""
-    if not path.is_file():
-        return []
-    text = path.read_text()
-    return [json.loads(line) for line in text[: text.rfind("\n") + 1].splitlines() if line.strip()]
-
-
 def met_stop_rule(run_dir: Path, workers: int, threshold: float, patience: int) -> dict | None:
     """The last epoch of each worker when every worker's last `patience` test successes are >= threshold."""
     last = {}
     for i in range(workers):
-        rows = complete_rows(run_dir / f"worker-{i}" / "metrics.jsonl")
+        rows = read_metrics(run_dir / f"worker-{i}" / "metrics.jsonl")
         if not held_at_least([r["test_success"] for r in rows], threshold, patience):
             return None
         last[f"worker-{i}"] = {"epoch": rows[-1]["epoch"], "episodes": rows[-1]["episodes"]}
     return last
+
+
+def set_aside_unresumable_epochs(run_dir: Path, workers: int) -> None:
+    """Before a run starts: epochs its checkpoints do not cover (checkpoints are not committed, so a fresh
+    clone of a part-done run has none) are set aside, as each worker does itself when it starts. Done here
+    too so that the stop rule never reads the old rows in the seconds before the worker is up."""
+    for i in range(workers):
+        worker_dir = run_dir / f"worker-{i}"
+        aside = set_aside_rows_from(worker_dir / "metrics.jsonl", checkpoint_epoch(worker_dir / "checkpoint"))
+        if aside is not None:
+            log_line(f"{worker_dir}: epochs past its checkpoint set aside in {aside.name}; the run writes them again")
 
 
 class RunPool:
@@ -293,6 +297,7 @@ def main(args: Args) -> None:
                     log_line(f"skipped, another command is running it: {r.run_dir}")
                     return None
                 if not pool_of_runs.stopping.is_set():
+                    set_aside_unresumable_epochs(r.run_dir, args.workers)
                     log_line(f"running: {' '.join(cmd)}")
                 rc = pool_of_runs.run_until_done(args, cmd, r.run_dir)
             if rc not in (0, None):

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from experiments import STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_lock, runs_for  # noqa: E402
+from experiments import (STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_lock,  # noqa: E402
+                         runs_for, set_aside_unresumable_epochs)
 from agent_worker.config import StoredGoal  # noqa: E402
 from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
@@ -287,3 +288,10 @@ def test_the_k_ablation_report_averages_each_seed_over_the_budget(tmp_path):
     report = (out / "report.md").read_text()
     assert "| 3 | k3-w50 | 0 of 1 | seed 0: - (at 200 episodes) | - |" in report
     assert (out / "k_ablation.png").stat().st_size > 0
+
+
+def test_epochs_no_checkpoint_covers_are_set_aside_before_the_stop_rule_can_read_them(tmp_path):
+    write_metrics(tmp_path, 0, [1.0, 1.0, 1.0])  # a part-done run from a clone: its checkpoint is not there
+    set_aside_unresumable_epochs(tmp_path, workers=1)
+    assert met_stop_rule(tmp_path, workers=1, threshold=0.9, patience=3) is None
+    assert len((tmp_path / "worker-0" / "metrics.superseded-1.jsonl").read_text().splitlines()) == 3

@@ -49,6 +49,18 @@ def test_metrics_checkpoint_resume_and_eval(tmp_path):
     assert result["episodes"] == 3 and 0.0 <= result["success_rate"] <= 1.0 and result["trained_epochs"] == 3
 
 
+def test_a_run_dir_whose_checkpoint_is_gone_starts_afresh_and_keeps_the_old_metrics(tmp_path):
+    # Checkpoints are not committed: a fresh clone of a part-done run has its metrics and no checkpoint.
+    run_dir = tmp_path / "run"
+    run(WorkerConfig(epochs=2, run_dir=run_dir, **TINY))
+    for f in (run_dir / "checkpoint").iterdir():
+        f.unlink()
+    again = run(WorkerConfig(epochs=1, run_dir=run_dir, **TINY))
+    assert [m["epoch"] for m in again] == [0]
+    assert [r["epoch"] for r in read_metrics(run_dir / "metrics.jsonl")] == [0]  # not 0, 1, 0
+    assert [r["epoch"] for r in read_metrics(run_dir / "metrics.superseded-1.jsonl")] == [0, 1]
+
+
 def test_same_seed_same_run(tmp_path):
     a = run(WorkerConfig(epochs=1, seed=7, run_dir=tmp_path / "a", **TINY))
     b = run(WorkerConfig(epochs=1, seed=7, run_dir=tmp_path / "b", **TINY))
