@@ -5,7 +5,8 @@ connected to it, shows each worker's epochs as they finish, and leaves everythin
 run directory:
 
     <run_dir>/planner/            planner log and per-task checkpoints
-    <run_dir>/worker-<i>/         metrics.jsonl/.csv, worker.log, policy checkpoint
+    <run_dir>/worker-<i>/         metrics.jsonl/.csv, worker.log, policy checkpoint (and
+                                  metrics.superseded-<n>.jsonl: rows a restart wrote again)
     <run_dir>/learning_curves.png
     <run_dir>/summary.json        the last metrics of every worker, planner status
 
