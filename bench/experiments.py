@@ -296,6 +296,11 @@ def main(args: Args) -> None:
                 if not ours:
                     log_line(f"skipped, another command is running it: {r.run_dir}")
                     return None
+                # `todo` was drawn up when this command began; another command may have finished the run since
+                # (or stopped it by the stop rule, which a relaunch would train on past its stopping point).
+                if finished(r.run_dir, args.epochs, args.workers):
+                    log_line(f"skipped, another command finished it: {r.run_dir}")
+                    return None
                 if not pool_of_runs.stopping.is_set():
                     set_aside_unresumable_epochs(r.run_dir, args.workers)
                     log_line(f"running: {' '.join(cmd)}")

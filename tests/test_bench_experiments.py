@@ -295,3 +295,22 @@ def test_epochs_no_checkpoint_covers_are_set_aside_before_the_stop_rule_can_read
     set_aside_unresumable_epochs(tmp_path, workers=1)
     assert met_stop_rule(tmp_path, workers=1, threshold=0.9, patience=3) is None
     assert len((tmp_path / "worker-0" / "metrics.superseded-1.jsonl").read_text().splitlines()) == 3
+
+
+def test_a_run_another_command_finished_after_this_one_began_is_not_launched(tmp_path, monkeypatch, capsys):
+    from experiments import main
+    task_dir = tmp_path / "RestrictedFetchPush-v4"
+    launched = []
+
+    def fake_run(self, args, cmd, run_dir):
+        launched.append(run_dir.name)
+        write_metrics(run_dir, 0, [0.0, 0.1])
+        # Meanwhile another command stops seed 1 by the stop rule, one epoch short of the budget.
+        write_metrics(task_dir / "her" / "seed1", 0, [1.0])
+        (task_dir / "her" / "seed1" / STOPPED_EARLY).write_text("{}")
+        return 0
+
+    monkeypatch.setattr(RunPool, "run_until_done", fake_run)
+    main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[0, 1], epochs=2, out=tmp_path))
+    assert launched == ["seed0"]
+    assert f"skipped, another command finished it: {task_dir / 'her' / 'seed1'}" in capsys.readouterr().out
