@@ -17,7 +17,8 @@ from agent_worker import checkpoint
 from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError
-from agent_worker.loop import Worker, default_run_dir, default_worker_id
+from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, default_rendezvous_env, open_group
+from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id
 from agent_worker.metrics import MetricsWriter, set_aside_rows_from
 
 log = logging.getLogger("hp.worker")
@@ -25,10 +26,6 @@ log = logging.getLogger("hp.worker")
 
 # Enum flags take their values (--planner on), not their Python names (--planner ON).
 CLI_STYLE = (tyro.conf.EnumChoicesFromValues,)
-
-
-class _Interrupted(Exception):
-    pass
 
 
 def _setup_logging(run_dir: Path) -> None:
@@ -39,6 +36,9 @@ def _setup_logging(run_dir: Path) -> None:
 def summary_line(m: dict) -> str:
     parts = [f"epoch {m['epoch']:3d}", f"test {m['test_success']:.2f}", f"train {m['train_success']:.2f}",
              f"episodes {m['episodes']}", f"{m['env_steps_per_s']:.0f} steps/s", f"Q {m['q_mean']:.2f}"]
+    if "group_size" in m:
+        parts += [f"group of {m['group_size']}: test {m['group_test_success']:.2f} over {m['group_test_episodes']}, "
+                  f"episodes {m['group_episodes']}, {m['group_env_steps_per_s']:.0f} steps/s, sync {100 * m['sync_share']:.0f}%"]
     if "plan_share" in m:
         parts += [f"direct {m['test_success_direct']:.2f}", f"planned {m['plan_share']:.2f}",
                   f"reached {m['subgoals_reached']:.2f}", f"planner v{m['planner_version']}"]
@@ -46,8 +46,11 @@ def summary_line(m: dict) -> str:
 
 
 def run(config: WorkerConfig) -> list[dict]:
-    """Train as configured; returns every epoch's metrics (also in run_dir/metrics.jsonl)."""
+    """Train as configured; returns every epoch's metrics (also in run_dir/metrics.jsonl). Raises
+    GroupLost when a member of its training group is lost; the last checkpoint is then left as it was."""
     torch.set_num_threads(config.num_threads)
+    if config.group_rendezvous is None and config.group_size == 1 and default_rendezvous_env():
+        config.group_rendezvous = "env://"  # started by torchrun: the group is in its variables
     worker_id = config.worker_id or default_worker_id()
     if config.seed < 0:
         config.seed = zlib.crc32(worker_id.encode()) % 100_000
@@ -72,11 +75,14 @@ def run(config: WorkerConfig) -> list[dict]:
                 from agent_worker.planner_link import open_planner_link  # Zenoh only when asked for
 
                 link = stack.enter_context(open_planner_link(config, worker_id))
-            worker = Worker(config, planner=link, sink=link)
+            group = open_group(config.group_rendezvous, config.group_rank, config.group_size, config.group_timeout_s)
+            stack.callback(group.close)
+            worker = Worker(config, planner=link, sink=link, group=group)
             ckpt_dir = run_dir / "checkpoint"
             if checkpoint.has_checkpoint(ckpt_dir):
                 worker.restore(ckpt_dir)
                 log.info("resumed from %s at epoch %d (%d episodes)", ckpt_dir, worker.epoch, worker.episodes)
+            worker.join_group()
             aside = set_aside_rows_from(run_dir / "metrics.jsonl", worker.epoch)
             if aside is not None:
                 log.warning("metrics.jsonl held epochs from %d on, which this run writes again (its checkpoint "
@@ -91,11 +97,9 @@ def run(config: WorkerConfig) -> list[dict]:
                     def on_cycle(_cycle: int) -> None:
                         if bar is not None:
                             bar.update(1)
-                        if stop["requested"]:
-                            raise _Interrupted
 
                     try:
-                        metrics = worker.train_epoch(on_cycle)
+                        metrics = worker.train_epoch(on_cycle, stop_requested=lambda: stop["requested"])
                     finally:
                         if bar is not None:
                             bar.close()
@@ -106,9 +110,9 @@ def run(config: WorkerConfig) -> list[dict]:
                     log.info(summary_line(metrics))
                     if worker.epoch % config.checkpoint_every == 0 or worker.epoch == config.epochs:
                         worker.save(ckpt_dir)
-                    if stop["requested"]:
-                        raise _Interrupted
-            except _Interrupted:
+                    if worker.group.any(stop["requested"]):
+                        raise EpochInterrupted
+            except EpochInterrupted:
                 worker.save(ckpt_dir)
                 log.info("stopped at epoch %d; checkpoint written to %s", worker.epoch, ckpt_dir)
     finally:
@@ -172,11 +176,20 @@ def main(argv: list[str] | None = None) -> None:
         result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
         print(json.dumps(result, indent=2))
         return
+    config = parse_args(argv)
     try:
-        run(parse_args(argv))
-    except EnvSpecError as exc:  # a user error, not a crash: one clear line, exit code 2
+        run(config)
+    except (EnvSpecError, GroupMismatch) as exc:  # a user error, not a crash: one clear line, exit code 2
         print(f"hp-worker: {exc}", file=sys.stderr)
         sys.exit(2)
+    except GroupLost as exc:
+        ckpt = (config.run_dir or Path("<run dir>")) / "checkpoint"
+        at = f"epoch {checkpoint.checkpoint_epoch(ckpt)}" if checkpoint.has_checkpoint(ckpt) else "none yet: from scratch"
+        log.error("%s", exc)
+        print(f"hp-worker: {exc}\nhp-worker: the training group lost a member, so this worker stopped without "
+              f"writing a checkpoint; its last one ({at}, in {ckpt}) is intact. Start the whole group again with "
+              f"the same flags and it resumes from there (hp-run does this by itself).", file=sys.stderr)
+        sys.exit(EXIT_GROUP_LOST)
 
 
 if __name__ == "__main__":

@@ -58,6 +58,18 @@ class WorkerConfig:
     num_threads: int = 1
     """torch threads; 1 by default because workers and the planner share the cores."""
 
+    # --- training group: N workers, one policy (torch.distributed, gloo) -------------------
+    group_size: int = 1
+    """Workers that train this one policy together (gradients averaged at every update). 1: a lone worker."""
+    group_rank: int = 0
+    """This worker's rank in the group, 0 .. group_size - 1 (rank 0 hosts the rendezvous)."""
+    group_rendezvous: str | None = None
+    """tcp://<rank 0 host>:<port>, the same for every member; env:// takes rank and size from torchrun's
+    RANK, WORLD_SIZE, MASTER_ADDR and MASTER_PORT (set when started by torchrun)."""
+    group_timeout_s: float = 300.0
+    """A member that neither answers nor closes its connection for this long counts as lost (a killed one is
+    noticed at once); also how long the group waits for every member to arrive."""
+
     # --- DDPG + HER (defaults of Plappert et al. 2018) ---------------------------------------
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (stored as whole episodes)."""

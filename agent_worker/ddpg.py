@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from agent_worker.group import LoneGroup
 from agent_worker.networks import Actor, Critic
 from agent_worker.normalizer import RunningNormalizer
 
@@ -51,8 +52,12 @@ def polyak_update(target: nn.Module, source: nn.Module, polyak: float) -> None:
 
 
 class DDPGAgent:
-    def __init__(self, obs_dim: int, goal_dim: int, action_dim: int, max_u: float, hp: DDPGHyperParams) -> None:
+    def __init__(self, obs_dim: int, goal_dim: int, action_dim: int, max_u: float, hp: DDPGHyperParams,
+                 group: LoneGroup | None = None) -> None:
         self.hp = hp
+        # A training group averages every gradient and sums every normaliser update over its
+        # members; the LoneGroup (one worker) does neither.
+        self.group = group if group is not None else LoneGroup()
         self.max_u = max_u
         self.action_dim = action_dim
         in_dim = obs_dim + goal_dim
@@ -113,6 +118,7 @@ class DDPGAgent:
         critic_loss = (q - target).pow(2).mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
+        self.group.average_gradients(self.critic.parameters())
         self.critic_opt.step()
 
         # Critic weights are not trained by the actor loss; freezing them skips their gradients.
@@ -121,6 +127,7 @@ class DDPGAgent:
         actor_loss = -self.critic(x, pi).mean() + self.hp.action_l2 * (pi / self.max_u).pow(2).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
+        self.group.average_gradients(self.actor.parameters())
         self.actor_opt.step()
         self.critic.requires_grad_(True)
 
@@ -131,8 +138,12 @@ class DDPGAgent:
         polyak_update(self.critic_target, self.critic, self.hp.polyak)
 
     def update_normalizers(self, obs: np.ndarray, goals: np.ndarray) -> None:
-        self.obs_norm.update(np.clip(obs, -self.hp.clip_obs, self.hp.clip_obs))
-        self.goal_norm.update(np.clip(goals, -self.hp.clip_obs, self.hp.clip_obs))
+        """Adds this batch's statistics, summed over the group (one all-reduce for both)."""
+        obs_stats = self.obs_norm.batch_stats(np.clip(obs, -self.hp.clip_obs, self.hp.clip_obs))
+        goal_stats = self.goal_norm.batch_stats(np.clip(goals, -self.hp.clip_obs, self.hp.clip_obs))
+        total = self.group.sum(np.concatenate([obs_stats, goal_stats]))
+        self.obs_norm.add_stats(total[: len(obs_stats)])
+        self.goal_norm.add_stats(total[len(obs_stats):])
 
     # ---- state --------------------------------------------------------------------------
     def policy_state(self) -> dict:

@@ -23,10 +23,15 @@ from agent_worker import checkpoint
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGAgent
 from agent_worker.envs import env_info, make_env
+from agent_worker.group import LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
 from agent_worker.her_buffer import HerReplayBuffer
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
 
 log = logging.getLogger("hp.worker")
+
+
+class EpochInterrupted(Exception):
+    """The worker (every member of its group, at the same cycle) was asked to stop mid-epoch."""
 
 
 class EpisodeSink(Protocol):
@@ -57,6 +62,7 @@ class EpochProgress:
     critic_loss: list[float] = field(default_factory=list)
     actor_loss: list[float] = field(default_factory=list)
     q_mean: list[float] = field(default_factory=list)
+    sync_time_s: float = 0.0  # spent in the group's collectives (waiting for the slowest member included)
 
 
 class Worker:
@@ -65,17 +71,19 @@ class Worker:
         config: WorkerConfig,
         planner: SubgoalSource | None = None,
         sink: EpisodeSink | None = None,
+        group: LoneGroup | None = None,
     ) -> None:
         self.config = config
         self.planner = planner
         self.sink = sink
+        self.group = group if group is not None else LoneGroup()
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
         self.envs = [make_env(config.env, seed=config.seed + i) for i in range(config.rollouts)]
         self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i) for i in range(config.rollouts)]
         self.info = env_info(self.envs[0])
         i = self.info
-        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, config.ddpg)
+        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, config.ddpg, self.group)
         self.buffer = HerReplayBuffer(
             config.buffer_size, i.max_episode_steps, i.obs_dim, i.goal_dim, i.action_dim,
             i.compute_reward, config.replay_k, config.goal_strategy, seed=config.seed,
@@ -117,13 +125,17 @@ class Worker:
                 )
                 self.published += 1
 
-    def train_epoch(self, on_cycle: Callable[[int], None] | None = None) -> dict:
+    def train_epoch(self, on_cycle: Callable[[int], None] | None = None,
+                    stop_requested: Callable[[], bool] | None = None) -> dict:
         """Runs the rest of the current epoch and returns its metrics. `on_cycle(cycle)` is called
         after every cycle; if it raises, the epoch stops there with its progress kept in
-        `self.progress`, so a checkpoint written then resumes inside the epoch."""
+        `self.progress`, so a checkpoint written then resumes inside the epoch. After every cycle
+        the group agrees whether any member's `stop_requested()` is true; then every member
+        raises EpochInterrupted at that same cycle, so their checkpoints line up."""
         c = self.config
         p = self.progress
         started = time.perf_counter()
+        sync_before = self.group.sync_time_s
         try:
             while p.cycle < c.cycles:
                 batch = self.collect(explore=True)
@@ -144,9 +156,12 @@ class Worker:
                 p.cycle += 1
                 if on_cycle is not None:
                     on_cycle(p.cycle - 1)
+                if self.group.any(stop_requested is not None and stop_requested()):
+                    raise EpochInterrupted
         finally:
             spent = time.perf_counter() - started
             p.train_time_s += spent
+            p.sync_time_s += self.group.sync_time_s - sync_before
             self.wall_time += spent
         test_started = time.perf_counter()
         test = self.evaluate(c.test_episodes, use_planner=True)
@@ -176,6 +191,8 @@ class Worker:
                 planner_version=max(p.plan_versions) if p.plan_versions else -1,
                 episodes_published=self.published,
             )
+        if self.group.size > 1:
+            metrics.update(self._group_metrics(test, metrics.get("test_success_direct"), p))
         test_time = time.perf_counter() - test_started
         self.wall_time += test_time
         self.epoch += 1
@@ -184,6 +201,58 @@ class Worker:
         metrics["time"] = time.time()  # wall clock at the end of the epoch, to line up processes
         metrics["wall_time_s"] = self.wall_time
         return metrics
+
+    def _group_metrics(self, test: dict, direct_success: float | None, p: EpochProgress) -> dict:
+        """The epoch as the whole group saw it: test success over every member's test episodes,
+        episodes and env steps summed over members, the group's env steps per second of training."""
+        direct = 0.0 if direct_success is None else direct_success * test["episodes"]
+        total = self.group.sum(np.array([test["success_rate"] * test["episodes"], test["episodes"], direct,
+                                         p.env_steps, self.episodes, self.env_steps]))
+        slowest = self.group.max(np.array([p.train_time_s]))[0]
+        out = {
+            "group_size": self.group.size, "group_rank": self.group.rank,
+            "group_test_success": total[0] / total[1], "group_test_episodes": int(total[1]),
+            "group_episodes": int(total[4]), "group_env_steps": int(total[5]),
+            "group_env_steps_per_s": total[3] / slowest,
+            "sync_time_s": p.sync_time_s, "sync_share": p.sync_time_s / p.train_time_s,
+        }
+        if direct_success is not None:
+            out["group_test_success_direct"] = total[2] / total[1]
+        return out
+
+    def group_settings(self) -> dict:
+        """What every member of a group must share: anything that changes the order or the shapes of
+        the collectives (cycles, updates, networks), or what one policy is trained for."""
+        c = self.config
+        return {"env": c.env, "epochs": c.epochs, "cycles": c.cycles, "updates": c.updates, "rollouts": c.rollouts,
+                "batch_size": c.batch_size, "replay_k": c.replay_k, "goal_strategy": c.goal_strategy.value,
+                "ddpg": asdict(c.ddpg), "planner": c.planner.value, "stored_goal": c.stored_goal.value,
+                "noise_eps": c.noise_eps, "random_eps": c.random_eps, "group_size": self.group.size}
+
+    def join_group(self) -> int:
+        """Call once the worker has restored its own checkpoint (if any): the members check their settings
+        agree, then the one furthest along (rank 0 on a fresh start) hands its training state and position
+        to the others. Returns that member's rank."""
+        g = self.group
+        if g.size == 1:
+            return 0
+        check_settings_agree(g, self.group_settings())
+        mine = (self.epoch, self.progress.cycle)
+        source = pick_source(g, mine)
+        data = None
+        if g.rank == source:
+            data = state_to_bytes({**self.agent.training_state(), "position": torch.tensor(mine, dtype=torch.int64)})
+        state = state_from_bytes(g.broadcast_bytes(data, src=source))
+        position = tuple(int(x) for x in state.pop("position"))
+        if g.rank != source:
+            self.agent.load_state(state)
+            if position != mine:
+                log.warning("this member's checkpoint is at epoch %d cycle %d, the group's at epoch %d cycle %d "
+                            "(rank %d's): it takes rank %d's weights and position", *mine, *position, source, source)
+                self.epoch = position[0]
+                self.progress = EpochProgress(cycle=position[1])
+        log.info("group of %d formed: training state from rank %d, at epoch %d cycle %d", g.size, source, *position)
+        return source
 
     def evaluate(self, n_episodes: int, use_planner: bool = True) -> dict:
         """Deterministic episodes on the test envs; success is info['is_success'] at the end."""
@@ -206,6 +275,7 @@ class Worker:
             "rng": self.rng.bit_generator.state,
             "buffer_rng": self.buffer.rng.bit_generator.state,
             "epoch_progress": asdict(self.progress),
+            "group_size": self.group.size, "group_rank": self.group.rank,
         }
 
     def save(self, directory: Path) -> None:

@@ -20,10 +20,19 @@ class RunningNormalizer:
         self.std = np.ones(size, np.float32)
 
     def update(self, x: np.ndarray) -> None:
+        self.add_stats(self.batch_stats(x))
+
+    def batch_stats(self, x: np.ndarray) -> np.ndarray:
+        """[sum (size), sum of squares (size), count (1)] of a batch, float64: what a training
+        group sums over its members before every member adds the total (`add_stats`)."""
         x = np.asarray(x, np.float64).reshape(-1, self.size)
-        self.sum += x.sum(axis=0)
-        self.sumsq += np.square(x).sum(axis=0)
-        self.count += x.shape[0]
+        return np.concatenate([x.sum(axis=0), np.square(x).sum(axis=0), [x.shape[0]]])
+
+    def add_stats(self, stats: np.ndarray) -> None:
+        n = self.size
+        self.sum += stats[:n]
+        self.sumsq += stats[n:2 * n]
+        self.count += int(stats[2 * n])
         self._recompute()
 
     def _recompute(self) -> None:

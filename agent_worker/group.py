@@ -1,0 +1,190 @@
+"""A training group: N worker processes that train ONE DDPG+HER policy together.
+
+Each member keeps its own envs, replay buffer, HER sampling and planner link. What they share
+goes through `torch.distributed` (gloo, CPU), as the MPI workers of the DDPG+HER reference did:
+
+- every update, each member's gradients of its own batch are averaged over the group before
+  the optimiser step (one bucketed all-reduce per network), so every member holds the same
+  weights at every moment;
+- every cycle, the normaliser statistics of the new episodes (sums, sums of squares, counts)
+  are summed over the group, and the members agree whether to stop after this cycle;
+- when the group forms, the member whose checkpoint is furthest along (rank 0 on a fresh
+  start) hands its whole training state to the others, so a member that rejoins without
+  a checkpoint, or with an older one, can never diverge silently.
+
+`LoneGroup` is the group of one: every operation is the identity, no process group exists.
+A lost member shows up as `GroupLost` from the next collective (gloo notices a closed
+connection at once; a member that hangs is noticed after `timeout_s`).
+"""
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import time
+from datetime import timedelta
+from typing import Iterable
+
+import numpy as np
+import torch
+
+log = logging.getLogger("hp.worker.group")
+
+# hp-worker's exit code when its group lost a member: its last checkpoint is intact and the
+# group resumes from it when restarted (hp-run does that; so does torchrun's elastic agent).
+EXIT_GROUP_LOST = 3
+
+
+class GroupLost(RuntimeError):
+    """A collective failed: a member died, hung past the timeout, or the rendezvous never completed."""
+
+
+class GroupMismatch(ValueError):
+    """The members were started with settings that cannot train one policy together."""
+
+
+class LoneGroup:
+    """The group of one: today's lone worker, with no process group and no collectives."""
+
+    rank = 0
+    size = 1
+    sync_time_s = 0.0  # never grows: nothing is synchronised
+
+    def average_gradients(self, params: Iterable[torch.nn.Parameter]) -> None:
+        pass
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        return values
+
+    def max(self, values: np.ndarray) -> np.ndarray:
+        return values
+
+    def any(self, flag: bool) -> bool:
+        return flag
+
+    def broadcast_bytes(self, data: bytes | None, src: int) -> bytes:
+        assert data is not None
+        return data
+
+    def close(self) -> None:
+        pass
+
+
+class TorchGroup(LoneGroup):
+    """N members over torch.distributed with the gloo backend.
+
+    `rendezvous` is `tcp://host:port` (rank 0's address; every member names the same one) or
+    `env://` (torchrun's RANK, WORLD_SIZE, MASTER_ADDR and MASTER_PORT; rank and size then come
+    from there)."""
+
+    def __init__(self, rendezvous: str, rank: int | None, size: int | None, timeout_s: float) -> None:
+        import torch.distributed as dist
+
+        self._dist = dist
+        kwargs = {} if rendezvous == "env://" else {"rank": rank, "world_size": size}
+        started = time.monotonic()
+        try:
+            dist.init_process_group("gloo", init_method=rendezvous, timeout=timedelta(seconds=timeout_s), **kwargs)
+        except Exception as exc:  # a timeout (a member never came) or a refused connection
+            raise GroupLost(f"the training group did not form at {rendezvous} within {timeout_s:.0f} s: {exc}") from exc
+        self.rank = dist.get_rank()
+        self.size = dist.get_world_size()
+        self.sync_time_s = 0.0
+        log.info("joined training group at %s as rank %d of %d (%.1f s)", rendezvous, self.rank, self.size,
+                 time.monotonic() - started)
+
+    def _collective(self, what: str, fn, *args, **kwargs) -> None:
+        t0 = time.perf_counter()
+        try:
+            fn(*args, **kwargs)
+        except Exception as exc:  # DistBackendError and friends: a peer closed, reset or timed out
+            raise GroupLost(f"{what} failed in the training group (rank {self.rank} of {self.size}): {exc}") from exc
+        finally:
+            self.sync_time_s += time.perf_counter() - t0
+
+    def average_gradients(self, params: Iterable[torch.nn.Parameter]) -> None:
+        # One bucket per network: a single all-reduce of every gradient, flattened, instead of
+        # one per tensor (8 per network), which costs a round trip each.
+        grads = [p.grad for p in params if p.grad is not None]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        self._collective("gradient all-reduce", self._dist.all_reduce, flat)
+        flat.div_(self.size)
+        offset = 0
+        for g in grads:
+            n = g.numel()
+            g.copy_(flat[offset:offset + n].view_as(g))
+            offset += n
+
+    def _reduce(self, values: np.ndarray, op) -> np.ndarray:
+        t = torch.from_numpy(np.ascontiguousarray(values, np.float64).copy())
+        self._collective("all-reduce", self._dist.all_reduce, t, op=op)
+        return t.numpy()
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        return self._reduce(values, self._dist.ReduceOp.SUM)
+
+    def max(self, values: np.ndarray) -> np.ndarray:
+        return self._reduce(values, self._dist.ReduceOp.MAX)
+
+    def any(self, flag: bool) -> bool:
+        return bool(self.max(np.array([float(flag)]))[0] > 0)
+
+    def broadcast_bytes(self, data: bytes | None, src: int) -> bytes:
+        size = torch.tensor([len(data) if self.rank == src else 0], dtype=torch.int64)
+        self._collective("broadcast", self._dist.broadcast, size, src=src)
+        buf = (torch.frombuffer(bytearray(data), dtype=torch.uint8) if self.rank == src
+               else torch.empty(int(size.item()), dtype=torch.uint8))
+        self._collective("broadcast", self._dist.broadcast, buf, src=src)
+        return data if self.rank == src else buf.numpy().tobytes()
+
+    def close(self) -> None:
+        if self._dist.is_initialized():
+            self._dist.destroy_process_group()
+
+
+def open_group(rendezvous: str | None, rank: int, size: int, timeout_s: float) -> LoneGroup:
+    """The group the config asks for: a LoneGroup for one member without a rendezvous."""
+    if rendezvous is None and size == 1:
+        return LoneGroup()
+    if rendezvous is None:
+        raise GroupMismatch(f"a group of {size} needs --group-rendezvous (tcp://<rank 0 host>:<port>, or env://)")
+    if rendezvous != "env://" and not 0 <= rank < size:
+        raise GroupMismatch(f"--group-rank {rank} is outside a group of {size}")
+    return TorchGroup(rendezvous, rank, size, timeout_s)
+
+
+# ---- forming the group: agree on settings, then on one training state ----------------------
+def check_settings_agree(group: LoneGroup, settings: dict) -> None:
+    """Raises GroupMismatch on every member if any member's `settings` differ from rank 0's: a
+    member with other cycles or updates would call the collectives in another order and hang."""
+    mine = json.dumps(settings, sort_keys=True, default=str).encode()
+    theirs = group.broadcast_bytes(mine if group.rank == 0 else None, src=0)
+    if group.any(theirs != mine):
+        ref = json.loads(theirs)
+        diff = {k: (ref.get(k), v) for k, v in settings.items() if ref.get(k) != v}
+        raise GroupMismatch(f"training group members disagree on settings (rank 0's, and at least one member's): "
+                            f"{diff or 'see the other members logs'}")
+
+
+def state_to_bytes(state: dict) -> bytes:
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return buf.getvalue()
+
+
+def state_from_bytes(data: bytes) -> dict:
+    return torch.load(io.BytesIO(data), weights_only=True)  # no pickle: tensors and plain containers only
+
+
+def pick_source(group: LoneGroup, position: tuple[int, int]) -> int:
+    """The rank whose (epoch, cycle) is furthest along; the lowest such rank on a tie."""
+    flat = float(position[0]) * 1_000_000 + float(position[1])
+    best = group.max(np.array([flat]))[0]
+    candidate = group.rank if flat == best else group.size
+    return int(-group.max(np.array([-float(candidate)]))[0])
+
+
+def default_rendezvous_env() -> bool:
+    """Whether this process was started by torchrun (its variables name the group)."""
+    return all(v in os.environ for v in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"))
