@@ -17,6 +17,7 @@ COPY pyproject.toml README.md PROTOCOL.md ./
 COPY protocol ./protocol
 COPY planner_service ./planner_service
 COPY agent_worker ./agent_worker
+COPY launcher ./launcher
 RUN pip install .
 
 # Non-root, with the two data volumes writable.

@@ -48,7 +48,7 @@ class BenchConfig:
     """Internal: port for --role echo."""
 
 
-from agent_worker.launcher import free_port  # noqa: E402
+from launcher.hp_run import free_port  # noqa: E402
 
 
 def echo_main(port: int) -> None:

@@ -180,7 +180,7 @@ def finished(run_dir: Path, epochs: int, workers: int) -> bool:
 
 def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Path) -> list[str]:
     # --port 0: every run gets its own free router port, so runs can share the machine.
-    return [sys.executable, "-m", "agent_worker.launcher", "--env", task, "--workers", str(args.workers),
+    return [sys.executable, "-m", "launcher", "--env", task, "--workers", str(args.workers),
             "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),
             "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
 

@@ -7,7 +7,7 @@ import time
 import pytest
 import torch
 
-from agent_worker.launcher import free_port  # noqa: F401  (one definition, shared with hp-run)
+from launcher.hp_run import free_port  # noqa: F401  (one definition, shared with hp-run)
 
 # The service runs torch single-threaded by default; do the same in tests (2-core machines).
 torch.set_num_threads(1)

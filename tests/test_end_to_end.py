@@ -10,7 +10,7 @@ import time
 import pytest
 import zenoh
 
-from agent_worker.launcher import RunConfig, planner_command, wait_for_port, worker_command
+from launcher.hp_run import RunConfig, planner_command, wait_for_port, worker_command
 from agent_worker.metrics import read_metrics
 from protocol.client import PlannerClient
 from protocol.zenoh_config import ZenohSettings, make_zenoh_config
@@ -48,9 +48,11 @@ def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
     planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log", processes)
     wait_for_port(port, 60, planner)
     workers = []
+    rendezvous = free_port()  # the two workers are one training group, as hp-run starts them
     for i in range(2):
         (tmp_path / f"worker-{i}").mkdir()
-        workers.append(start(worker_command(cfg, i, endpoint, tmp_path), tmp_path / f"worker-{i}" / "stdout.log", processes))
+        workers.append(start(worker_command(cfg, i, endpoint, tmp_path, rendezvous), tmp_path / f"worker-{i}" / "stdout.log",
+                             processes))
     metrics = [tmp_path / f"worker-{i}" / "metrics.jsonl" for i in range(2)]
 
     # The test's own session rides out the planner's restart like a worker does.

@@ -57,7 +57,7 @@ def test_killed_worker_disappears_and_harms_nobody(port, client_session_factory)
 @pytest.mark.timeout(300)
 def test_sigterm_stops_the_whole_system_with_checkpoints(tmp_path):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "agent_worker.launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "50",
+        [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "50",
          "--cycles", "3", "--warmup-episodes", "4", "--port", str(free_port()), "--run-dir", str(tmp_path),
          "--worker-args=--updates 2 --batch-size 32 --hidden 32 --test-episodes 2",
          "--planner-args=--qualify-factor 0.5"],

@@ -82,7 +82,7 @@ def test_hp_run_without_planner_is_the_lone_worker(tmp_path):
     worker started by `hp-run --planner off` learns exactly like a lone `hp-worker` with the same seed."""
     from agent_worker.__main__ import parse_args
     from agent_worker.config import PlannerMode
-    from agent_worker.launcher import RunConfig, free_port, worker_command
+    from launcher.hp_run import RunConfig, free_port, worker_command
 
     tiny = "--cycles 2 --updates 5 --batch-size 32 --test-episodes 2 --hidden 32 --buffer-size 10000 --no-tensorboard"
     hp_run = RunConfig(env="FetchReach-v4", workers=1, epochs=1, cycles=2, seed=3, planner=PlannerMode.OFF,

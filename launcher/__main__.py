@@ -1,0 +1,3 @@
+from launcher.hp_run import cli
+
+cli()
