@@ -163,8 +163,9 @@ def check_settings_agree(group: LoneGroup, settings: dict) -> None:
     if group.any(theirs != mine):
         ref = json.loads(theirs)
         diff = {k: (ref.get(k), v) for k, v in settings.items() if ref.get(k) != v}
-        raise GroupMismatch(f"training group members disagree on settings (rank 0's, and at least one member's): "
-                            f"{diff or 'see the other members logs'}")
+        raise GroupMismatch("training group members disagree on settings: " + (
+            f"rank 0's and this member's (rank 0's value, this one's): {diff}" if diff else
+            "another member's differ from rank 0's (this one's); that member's log names the fields"))
 
 
 def state_to_bytes(state: dict) -> bytes:

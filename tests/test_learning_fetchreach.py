@@ -14,3 +14,23 @@ def test_fetchreach_reaches_90_percent_within_5_short_epochs(tmp_path):
     curve = [m["test_success"] for m in history]
     assert len(curve) == 5
     assert max(curve) >= 0.9, f"test success per epoch: {curve}"
+
+
+@pytest.mark.learning
+@pytest.mark.timeout(900)
+def test_a_group_of_two_reaches_90_percent_within_5_short_epochs(tmp_path):
+    """Two hp-worker processes, one policy (hp-run's default group), the same 5 short epochs."""
+    import subprocess
+    import sys
+
+    from agent_worker.metrics import read_metrics
+
+    proc = subprocess.run([sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--planner", "off",
+                           "--epochs", "5", "--cycles", "10", "--run-dir", str(tmp_path), "--worker-args=--no-tensorboard"],
+                          capture_output=True, text=True, timeout=880)
+    assert proc.returncode == 0, proc.stdout[-3000:]
+    rows = [read_metrics(tmp_path / f"worker-{i}" / "metrics.jsonl") for i in range(2)]
+    curve = [r["group_test_success"] for r in rows[0]]
+    assert len(curve) == 5 and [r["group_test_success"] for r in rows[1]] == curve
+    assert rows[0][-1]["group_episodes"] == 2 * 5 * 10 * 2
+    assert max(curve) >= 0.9, f"group test success per epoch: {curve}"

@@ -1,0 +1,197 @@
+"""Training groups: N hp-worker processes train one policy (torch.distributed, gloo, on 127.0.0.1).
+
+Real groups of separate processes: every member ends with the same weights, target networks,
+optimiser state and normalisers; a group of one is the lone worker step for step; a member
+killed with SIGKILL stops the rest at once with their checkpoints intact, and hp-run restarts
+the group from them."""
+import hashlib
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from agent_worker.checkpoint import load_meta, load_training
+from agent_worker.config import WorkerConfig
+from agent_worker.ddpg import DDPGHyperParams
+from agent_worker.group import EXIT_GROUP_LOST, LoneGroup, TorchGroup
+from agent_worker.loop import Worker
+from agent_worker.metrics import read_metrics
+from agent_worker.normalizer import RunningNormalizer
+from tests.conftest import free_port, wait_for
+
+TINY = ["--env", "FetchReach-v4", "--cycles", "3", "--updates", "5", "--batch-size", "32", "--test-episodes", "2",
+        "--hidden", "32", "--buffer-size", "10000", "--no-tensorboard", "--no-progress"]
+
+
+def member(rank: int, size: int, port: int, run_dir, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "agent_worker", *TINY, "--seed", str(rank), "--run-dir", str(run_dir / f"w{rank}"),
+            "--group-size", str(size), "--group-rank", str(rank), "--group-rendezvous", f"tcp://127.0.0.1:{port}",
+            "--group-timeout-s", "60", *extra]
+
+
+def start_group(size: int, run_dir, *extra: str) -> list[subprocess.Popen]:
+    port = free_port()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return [subprocess.Popen(member(r, size, port, run_dir, *extra), stdout=open(run_dir / f"{r}.log", "a"),
+                             stderr=subprocess.STDOUT) for r in range(size)]
+
+
+def tensor_checksums(state: dict, prefix: str = "") -> dict[str, str]:
+    out = {}
+    for key, value in state.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(tensor_checksums(value, name + "."))
+        elif isinstance(value, torch.Tensor):
+            out[name] = hashlib.sha256(value.detach().contiguous().numpy().tobytes()).hexdigest()
+    return out
+
+
+@pytest.fixture
+def procs():
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def test_normaliser_group_path_is_the_plain_update():
+    rng = np.random.default_rng(0)
+    a, b = RunningNormalizer(4), RunningNormalizer(4)
+    for _ in range(3):
+        x = rng.normal(size=(50, 4))
+        a.update(x)
+        b.add_stats(b.batch_stats(x[:20]) + b.batch_stats(x[20:]))  # two members' sums, added once
+    assert b.count == a.count == 150
+    np.testing.assert_allclose(b.mean, a.mean, rtol=1e-6)
+    np.testing.assert_allclose(b.std, a.std, rtol=1e-6)
+
+
+def test_a_group_of_one_is_the_lone_worker_step_for_step(tmp_path):
+    config = WorkerConfig(env="FetchReach-v4", epochs=1, cycles=3, updates=5, batch_size=32, test_episodes=2,
+                          progress=False, tensorboard=False, ddpg=DDPGHyperParams(hidden=32), buffer_size=10_000,
+                          seed=4, run_dir=tmp_path)
+    lone = Worker(config).train_epoch()
+    group = TorchGroup(f"tcp://127.0.0.1:{free_port()}", 0, 1, timeout_s=30)
+    try:
+        worker = Worker(config, group=group)
+        assert worker.join_group() == 0
+        grouped = worker.train_epoch()
+    finally:
+        group.close()
+    keys = ("critic_loss", "actor_loss", "q_mean", "train_success", "test_success", "episodes", "env_steps")
+    assert [grouped[k] for k in keys] == [lone[k] for k in keys]
+    assert group.sync_time_s > 0  # it really went through the collectives
+    assert LoneGroup().sum(np.array([1.0, 2.0])).tolist() == [1.0, 2.0]
+
+
+@pytest.mark.timeout(300)
+def test_three_members_hold_identical_state_after_real_updates(tmp_path, procs):
+    procs += start_group(3, tmp_path, "--epochs", "2")
+    assert [p.wait(timeout=240) for p in procs] == [0, 0, 0], [(tmp_path / f"{r}.log").read_text()[-2000:] for r in range(3)]
+    states = [load_training(tmp_path / f"w{r}" / "checkpoint") for r in range(3)]
+    sums = [tensor_checksums({k: v for k, v in s.items() if k != "torch_rng"}) for s in states]
+    for name in ("actor.net.0.weight", "critic.net.6.bias", "actor_target.net.0.weight", "critic_target.net.0.weight",
+                 "critic_opt.state.0.exp_avg_sq", "actor_opt.state.7.exp_avg", "obs_norm.sumsq", "goal_norm.count"):
+        assert name in sums[0], sorted(sums[0])
+    assert sums[1] == sums[0] and sums[2] == sums[0]
+    # Each member kept its own episodes: the normalisers counted all three members' samples.
+    metas = [load_meta(tmp_path / f"w{r}" / "checkpoint") for r in range(3)]
+    assert [m["episodes"] for m in metas] == [12, 12, 12] and [m["group_rank"] for m in metas] == [0, 1, 2]
+    assert int(states[0]["obs_norm"]["count"]) == 3 * 12 * 50
+    rows = [read_metrics(tmp_path / f"w{r}" / "metrics.jsonl") for r in range(3)]
+    last = rows[0][-1]
+    assert (last["group_size"], last["group_episodes"], last["group_test_episodes"]) == (3, 36, 6)
+    assert all(r[-1]["group_test_success"] == last["group_test_success"] for r in rows)
+    assert 0 < last["sync_share"] < 1
+    # Different envs and exploration per member: their own losses differ, their weights do not.
+    assert len({r[-1]["critic_loss"] for r in rows}) == 3
+
+
+@pytest.mark.timeout(300)
+def test_members_with_other_settings_refuse_to_train_together(tmp_path, procs):
+    port = free_port()
+    procs += [subprocess.Popen(member(0, 2, port, tmp_path, "--epochs", "1"), stderr=subprocess.PIPE, text=True),
+              subprocess.Popen(member(1, 2, port, tmp_path, "--epochs", "1", "--updates", "7"), stderr=subprocess.PIPE,
+                               text=True)]
+    outs = [p.communicate(timeout=120)[1] for p in procs]
+    assert [p.returncode for p in procs] == [2, 2]
+    assert all("disagree on settings" in out for out in outs), outs
+    assert "(rank 0's value, this one's): {'updates': (5, 7)}" in outs[1]
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_member_stops_the_others_at_once_with_their_checkpoints_intact(tmp_path, procs):
+    procs += start_group(2, tmp_path, "--epochs", "1000")
+    metrics = tmp_path / "w0" / "metrics.jsonl"
+    assert wait_for(lambda: len(read_metrics(metrics)) >= 2, timeout_s=200)
+    procs[1].send_signal(signal.SIGKILL)
+    killed = time.monotonic()
+    assert procs[0].wait(timeout=60) == EXIT_GROUP_LOST
+    noticed_s = time.monotonic() - killed
+    log = (tmp_path / "0.log").read_text()
+    assert "the training group lost a member" in log and "is intact" in log
+    assert noticed_s < 60  # the group timeout is 60 s: gloo saw the closed connection, no timeout was needed
+    # The survivor's checkpoint is whole and resumes: the same group restarted goes on from it.
+    epoch = load_meta(tmp_path / "w0" / "checkpoint")["epoch"]
+    assert epoch >= 2
+    procs.clear()
+    procs += start_group(2, tmp_path, "--epochs", str(epoch + 1))
+    assert [p.wait(timeout=200) for p in procs] == [0, 0]
+    assert read_metrics(metrics)[-1]["epoch"] == epoch
+    assert "training state from rank" in (tmp_path / "w1" / "worker.log").read_text()
+
+
+@pytest.mark.timeout(600)
+def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
+    out_path = tmp_path / "hp-run.out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "8", "--cycles", "3",
+         "--warmup-episodes", "4", "--port", "0", "--run-dir", str(tmp_path / "run"), "--group-timeout-s", "60",
+         "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard",
+         "--planner-args=--qualify-factor 0.5"],
+        stdout=open(out_path, "w"), stderr=subprocess.STDOUT, text=True)
+    run = tmp_path / "run"
+    try:
+        assert wait_for(lambda: len(read_metrics(run / "worker-0" / "metrics.jsonl")) >= 2, timeout_s=200)
+        summary = lambda: out_path.read_text()  # noqa: E731
+        # Kill the planner: hp-run restarts it from its checkpoint.
+        pids = subprocess.run(["pgrep", "-f", f"planner_service.*{run}"], capture_output=True, text=True).stdout.split()
+        assert len(pids) == 1, pids
+        subprocess.run(["kill", "-9", pids[0]], check=True)
+        assert wait_for(lambda: "planner restarted" in summary(), timeout_s=60), summary()
+        # Kill a member: the other stops, hp-run restarts the group, the run finishes.
+        pids = subprocess.run(["pgrep", "-f", f"agent_worker.*{run / 'worker-1'}"], capture_output=True, text=True).stdout.split()
+        assert len(pids) == 1, pids
+        subprocess.run(["kill", "-9", pids[0]], check=True)
+        assert proc.wait(timeout=400) == 0, summary()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = out_path.read_text()
+    assert "the planner exited (killed by SIGKILL); restarting it from its checkpoint" in out
+    assert "the training group lost a member (worker-1 killed by SIGKILL)" in out and "restarting the group" in out
+    for i in range(2):  # both members finished every epoch, each epoch written once
+        assert [r["epoch"] for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl")] == list(range(8))
+    assert json.loads((run / "summary.json").read_text())["restarts"] == {"worker-0": 1, "worker-1": 1, "planner": 1}
+
+
+def test_hp_run_names_a_taken_port_and_the_flag_to_change_it(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = subprocess.run([sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--port", str(port),
+                               "--run-dir", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert f"port {port} on 127.0.0.1 is taken" in proc.stderr and "--port 0" in proc.stderr
+    assert not (tmp_path / "worker-0").exists()
