@@ -1,10 +1,16 @@
 # Hindsight Planner on Docker: a Zenoh router, the planner service and N agent workers,
-# all Zenoh clients of the router, multicast scouting off everywhere.
+# all Zenoh clients of the router, multicast scouting off everywhere. The N agents are ONE
+# training group (one policy, gradients averaged by torch.distributed): each agent's torchrun
+# meets the others at the `rendezvous` service, and they start once HP_GROUP_SIZE have arrived.
 #
-#   docker compose up --build --scale agent=4
+#   HP_GROUP_SIZE=4 docker compose up --build --scale agent=4
+#
+# Keep --scale and HP_GROUP_SIZE equal: with fewer agents the group waits for the missing ones;
+# a lost agent stops the others, which wait (torchrun re-rendezvous) until it is back (restart:
+# unless-stopped), then all resume from their checkpoints. A new size needs a new HP_GROUP_ID.
 #
 # Every setting is an environment variable with a default (HP_ENV=FetchPickAndPlace-v4
-# docker compose up ...), and each one maps onto a flag of hp-planner / hp-worker.
+# docker compose up ...), and each one maps onto a flag of hp-planner / hp-worker / torchrun.
 name: hindsight-planner
 
 x-hp-image: &hp-image
@@ -46,10 +52,26 @@ services:
     stop_grace_period: 60s
     restart: unless-stopped
 
+  rendezvous:
+    <<: *hp-image
+    # The key-value store the agents' torchrun meets at (none of the identical replicas can host it).
+    command: ["hp-worker", "rendezvous", "--port", "29400"]
+    stop_signal: SIGTERM
+    restart: unless-stopped
+
   agent:
     <<: *hp-image
     command:
-      - hp-worker
+      - torchrun
+      - --nnodes=${HP_GROUP_SIZE:-2}
+      - --nproc-per-node=1
+      - --rdzv-backend=c10d
+      - --rdzv-endpoint=rendezvous:29400
+      - --rdzv-conf=is_host=false
+      - --rdzv-id=${HP_GROUP_ID:-hp}
+      - --max-restarts=${HP_GROUP_RESTARTS:-3}
+      - -m
+      - agent_worker
       - --env
       - ${HP_ENV:-FetchPush-v4}
       - --epochs
@@ -64,14 +86,19 @@ services:
       - --seed
       - "${HP_SEED:--1}"
       - --no-progress
+    # Under torchrun the worker's id (and so its run directory) is <container hostname>-l0, which a
+    # restart of the process or of the container keeps: it resumes its own checkpoint.
     working_dir: /runs
     volumes:
       - agent-runs:/runs
     depends_on:
       - router
       - planner
+      - rendezvous
     stop_signal: SIGTERM
     stop_grace_period: 60s
+    # Not unless-stopped: an agent that finished its epochs exits 0 and stays down.
+    restart: on-failure
 
 volumes:
   planner-data:

@@ -165,13 +165,30 @@ def evaluate(config: EvalConfig) -> dict:
             "trained_episodes": meta["episodes"], **result}
 
 
+@dataclass
+class RendezvousConfig:
+    host: str = "0.0.0.0"
+    """Address to listen on."""
+    port: int = 29400
+    """TCP port; the members' torchrun gets --rdzv-endpoint <this host>:<port> --rdzv-conf is_host=false."""
+
+
 def parse_args(argv: list[str]) -> WorkerConfig:
     return tyro.cli(WorkerConfig, args=argv, prog="hp-worker", config=CLI_STYLE,
-                    description="Train a DDPG+HER agent worker. `hp-worker eval --help` evaluates a checkpoint.")
+                    description="Train a DDPG+HER agent worker. `hp-worker eval --help` evaluates a checkpoint; "
+                                        "`hp-worker rendezvous --help` hosts the meeting point of a training group's torchrun.")
 
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["rendezvous"]:
+        from agent_worker.group import serve_rendezvous
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+        rc = tyro.cli(RendezvousConfig, args=argv[1:], prog="hp-worker rendezvous",
+                      description="Host the rendezvous of training groups whose members are identical replicas.")
+        serve_rendezvous(rc.host, rc.port)
+        return
     if argv[:1] == ["eval"]:
         result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
         print(json.dumps(result, indent=2))

@@ -186,6 +186,24 @@ def pick_source(group: LoneGroup, position: tuple[int, int]) -> int:
     return int(-group.max(np.array([-float(candidate)]))[0])
 
 
+def serve_rendezvous(host: str, port: int) -> None:
+    """Hosts the key-value store torchrun's c10d rendezvous meets at, until SIGTERM/SIGINT: for groups
+    whose members are identical replicas (docker compose --scale agent=N), none of which can be told
+    to host it. Every member's torchrun names it: --rdzv-endpoint host:port --rdzv-conf is_host=false."""
+    import signal
+    import threading
+
+    from torch.distributed import TCPStore
+
+    store = TCPStore(host, port, is_master=True, wait_for_workers=False, multi_tenant=True)
+    done = threading.Event()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, lambda *_: done.set())
+    log.info("rendezvous store listening on %s:%d", host, port)
+    done.wait()
+    del store
+
+
 def default_rendezvous_env() -> bool:
     """Whether this process was started by torchrun (its variables name the group)."""
     return all(v in os.environ for v in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"))

@@ -38,13 +38,23 @@ class EpisodeSink(Protocol):
     def publish_episode(self, achieved_goals: np.ndarray, desired_goal: np.ndarray, success: bool, **extra) -> int: ...
 
 
+def started_by_torchrun() -> bool:
+    return "TORCHELASTIC_RUN_ID" in os.environ and "LOCAL_RANK" in os.environ
+
+
 def default_run_dir(config: WorkerConfig, worker_id: str) -> Path:
+    if started_by_torchrun():
+        # torchrun restarts its workers in place (after a member is lost, or its container restarted):
+        # the same node and local rank must find the same run directory, and resume its checkpoint.
+        return Path("runs") / f"{config.env}-{config.planner.value}-{worker_id}"
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     return Path("runs") / f"{config.env}-{config.planner.value}-s{config.seed}-{worker_id}-{stamp}"
 
 
 def default_worker_id() -> str:
-    return f"{socket.gethostname()}-{os.getpid()}".replace("/", "_").replace("*", "_")
+    """<host>-<pid>; under torchrun <host>-<local rank>, which outlives a restart of the process."""
+    suffix = f"l{os.environ['LOCAL_RANK']}" if started_by_torchrun() else str(os.getpid())
+    return f"{socket.gethostname()}-{suffix}".replace("/", "_").replace("*", "_")
 
 
 @dataclass

@@ -28,10 +28,32 @@ def test_router_pinned_to_our_zenoh_version_with_multicast_off():
     assert any(str(c).startswith("tcp/") for c in router["command"])
 
 
+def agent_argv() -> tuple[list[str], list[str]]:
+    """The agent's torchrun flags, and the hp-worker argv torchrun runs (`-m agent_worker ...`)."""
+    argv = [interpolate(a) for a in COMPOSE["services"]["agent"]["command"]]
+    assert argv[0] == "torchrun"
+    cut = argv.index("-m")
+    assert argv[cut + 1] == "agent_worker"
+    return argv[1:cut], ["hp-worker", *argv[cut + 2:]]
+
+
+def test_agents_form_one_training_group_through_torchrun_and_the_rendezvous_service():
+    from torch.distributed.run import get_args_parser
+
+    torchrun_flags, _ = agent_argv()
+    parsed = get_args_parser().parse_args([*torchrun_flags, "-m", "agent_worker"])  # raises SystemExit on a bad flag
+    assert (parsed.nnodes, parsed.nproc_per_node, parsed.rdzv_backend) == ("2", "1", "c10d")
+    assert parsed.rdzv_endpoint == "rendezvous:29400" and "is_host=false" in parsed.rdzv_conf
+    rendezvous = [interpolate(a) for a in COMPOSE["services"]["rendezvous"]["command"]]
+    assert rendezvous[:2] == ["hp-worker", "rendezvous"] and rendezvous[rendezvous.index("--port") + 1] == "29400"
+    assert "rendezvous" in COMPOSE["services"]["agent"]["depends_on"]
+    assert COMPOSE["services"]["agent"]["restart"] == "on-failure"  # a finished agent stays down
+
+
 @pytest.mark.parametrize("service", ["planner", "agent"])
 def test_service_commands_parse_with_our_clis(service):
     spec = COMPOSE["services"][service]
-    argv = [interpolate(a) for a in spec["command"]]
+    argv = agent_argv()[1] if service == "agent" else [interpolate(a) for a in spec["command"]]
     program, args = argv[0], argv[1:]
     assert program in SCRIPTS, f"{program} is not a console script of ours"
     module, func = SCRIPTS[program].split(":")
@@ -49,7 +71,7 @@ def test_bad_flag_is_rejected_by_the_parser():
 
 def test_agents_scale_without_colliding():
     agent = COMPOSE["services"]["agent"]
-    argv = [interpolate(a) for a in agent["command"]]
+    argv = agent_argv()[1]
     assert argv[argv.index("--seed") + 1] == "-1"  # seed derived from the replica's worker id
     assert "container_name" not in agent and "ports" not in agent  # --scale agent=N must work
     assert "--run-dir" not in argv  # default run dir includes the worker id
@@ -57,7 +79,7 @@ def test_agents_scale_without_colliding():
 
 def test_dockerfile_installs_the_project_and_copies_every_package():
     text = (ROOT / "Dockerfile").read_text()
-    for package in ("protocol", "planner_service", "agent_worker"):
+    for package in ("protocol", "planner_service", "agent_worker", "launcher"):
         assert f"COPY {package} ./{package}" in text
     assert "pip install torch==2.13.0" in text and "pip install ." in text
     volumes = {v.split(":")[1] for s in ("planner", "agent") for v in COMPOSE["services"][s]["volumes"]}

@@ -1,0 +1,193 @@
+"""Training groups on FetchPush (issue 25): groups of G workers training one policy, per seed.
+
+One `hp-run --workers G` at a time (a group uses every core of this machine), each run stopped
+once the group's test success has held >= --stop-at for --stop-patience epochs. Test episodes are
+split over the members (--test-episodes in all, per epoch), so the group's test success is over
+that many episodes. Reports per run: total episodes (over all members) to 0.5 and 0.9, the
+wall-clock time to 0.9 (the run's own clock: training and test time of rank 0, which waits for the
+others at every update), the mean share of training time spent synchronising, the group's env
+steps/s; then a curve (mean +- std over seeds, each seed a thin line) per group size.
+
+    python bench/bench_group.py --groups 2 3 --seeds 0 1 2
+    python bench/bench_group.py --groups 2 3 --seeds 0 1 2 --aggregate-only
+
+The same command again resumes unfinished runs from their checkpoints and skips finished ones.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from curves import held_at_least  # noqa: E402
+
+from agent_worker.metrics import read_metrics  # noqa: E402
+
+STOPPED = "stopped_by_rule.json"
+
+
+@dataclass
+class Args:
+    env: str = "FetchPush-v4"
+    """Env id to train on."""
+    groups: list[int] = field(default_factory=lambda: [2, 3])
+    """Group sizes to run (workers training one policy)."""
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """Seeds; member i of a group gets seed + i."""
+    planner: str = "off"
+    """off: vanilla HER; on: HP (the planner settings come from --run-args)."""
+    total_episodes: int = 10_000
+    """Budget in episodes over all members; each member runs total / (G x 100) epochs of 100 episodes."""
+    test_episodes: int = 50
+    """Test episodes per epoch over the whole group (split evenly over its members)."""
+    stop_at: float = 0.9
+    """Stop a run once its group test success has held at least this ..."""
+    stop_patience: int = 3
+    """... for this many epochs in a row."""
+    out: Path | None = None
+    """Output folder (default bench/results/group-<env>-<planner>)."""
+    aggregate_only: bool = False
+    """Only re-aggregate the runs already in --out."""
+    run_args: list[str] = field(default_factory=list)
+    """Extra hp-run flags for every run."""
+
+
+def run_dir_for(out: Path, group: int, seed: int) -> Path:
+    return out / f"g{group}-s{seed}"
+
+
+def group_rows(run_dir: Path) -> list[dict]:
+    return read_metrics(run_dir / "worker-0" / "metrics.jsonl")
+
+
+def run_one(args: Args, group: int, seed: int, run_dir: Path) -> None:
+    epochs = args.total_episodes // (group * 100)
+    if (run_dir / STOPPED).is_file() or len(group_rows(run_dir)) >= epochs:
+        print(f"{run_dir}: finished, skipped", flush=True)
+        return
+    per_member = max(1, round(args.test_episodes / group))
+    cmd = [sys.executable, "-m", "launcher", "--env", args.env, "--workers", str(group), "--planner", args.planner,
+           "--epochs", str(epochs), "--seed", str(seed), "--port", "0", "--run-dir", str(run_dir),
+           f"--worker-args=--test-episodes {per_member} --no-tensorboard", *args.run_args]
+    print("running:", " ".join(cmd), flush=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "hp-run.out", "a") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            while proc.poll() is None:
+                time.sleep(5)
+                success = [r["group_test_success"] for r in group_rows(run_dir)]
+                if held_at_least(success, args.stop_at, args.stop_patience):
+                    last = group_rows(run_dir)[-1]
+                    (run_dir / STOPPED).write_text(json.dumps({"epoch": last["epoch"], "group_episodes": last["group_episodes"]}))
+                    proc.send_signal(signal.SIGTERM)
+                    proc.wait()
+        except KeyboardInterrupt:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait()
+            raise
+
+
+def first_reach(rows: list[dict], level: float) -> dict | None:
+    for r in rows:
+        if r["group_test_success"] >= level:
+            return r
+    return None
+
+
+def summarise(run_dir: Path) -> dict | None:
+    rows = group_rows(run_dir)
+    if not rows:
+        return None
+    at_half, at_top = first_reach(rows, 0.5), first_reach(rows, 0.9)
+    return {
+        "run": run_dir.name, "epochs": len(rows), "episodes": rows[-1]["group_episodes"],
+        "stopped_by_rule": (run_dir / STOPPED).is_file(),
+        "episodes_to_0.5": at_half["group_episodes"] if at_half else None,
+        "episodes_to_0.9": at_top["group_episodes"] if at_top else None,
+        "minutes_to_0.9": at_top["wall_time_s"] / 60 if at_top else None,
+        "final_success": float(np.mean([r["group_test_success"] for r in rows[-3:]])),
+        "sync_share": float(np.mean([r["sync_share"] for r in rows])),
+        "group_env_steps_per_s": float(np.mean([r["group_env_steps_per_s"] for r in rows])),
+        "minutes": rows[-1]["wall_time_s"] / 60,
+        "curve": [(r["group_episodes"], r["group_test_success"]) for r in rows],
+    }
+
+
+def _cell(x, fmt: str = "{:,.0f}") -> str:
+    return "not reached" if x is None else fmt.format(x)
+
+
+def report(args: Args, out: Path) -> str:
+    lines = [f"# Training groups on {args.env}, planner {args.planner}", "",
+             "| group | seed | episodes run | to 0.5 | to 0.9 | minutes to 0.9 | final (last 3) | sync share | group env steps/s |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    summaries: dict[int, list[dict]] = {}
+    for group in args.groups:
+        for seed in args.seeds:
+            s = summarise(run_dir_for(out, group, seed))
+            if s is None:
+                continue
+            summaries.setdefault(group, []).append(s)
+            lines.append(f"| {group} | {seed} | {s['episodes']:,}{' (stopped: held 0.9)' if s['stopped_by_rule'] else ''} | "
+                         f"{_cell(s['episodes_to_0.5'])} | {_cell(s['episodes_to_0.9'])} | "
+                         f"{_cell(s['minutes_to_0.9'], '{:.0f}')} | {s['final_success']:.2f} | {100 * s['sync_share']:.1f} % | "
+                         f"{s['group_env_steps_per_s']:.0f} |")
+    (out / "summary.json").write_text(json.dumps(summaries, indent=2))
+    _plot(summaries, out / "curve.png", f"{args.env}, planner {args.planner}: training groups")
+    text = "\n".join(lines) + "\n"
+    (out / "report.md").write_text(text)
+    return text
+
+
+def _plot(summaries: dict[int, list[dict]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not summaries:
+        return
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    for (group, runs), color in zip(sorted(summaries.items()), ("C0", "C1", "C2", "C3")):
+        for r in runs:
+            x, y = zip(*r["curve"])
+            ax.plot(x, y, color=color, lw=0.7, alpha=0.5)
+        grid = np.arange(0, max(x for r in runs for x, _ in r["curve"]) + 1, 100 * group)
+        # Mean +- std over the seeds that got that far (a run stopped by the rule is held at its last level).
+        ys = np.array([np.interp(grid, *zip(*r["curve"]), right=r["final_success"] if r["stopped_by_rule"] else np.nan)
+                       for r in runs])
+        mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
+        ax.plot(grid, mean, color=color, lw=2, label=f"group of {group} ({len(runs)} seeds)")
+        ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.15)
+    ax.set_xlabel("training episodes, all members together")
+    ax.set_ylabel("group test success")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(args: Args) -> None:
+    out = args.out or Path("bench/results") / f"group-{args.env}-{args.planner}"
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.aggregate_only:
+        for seed in args.seeds:
+            for group in args.groups:
+                run_one(args, group, seed, run_dir_for(out, group, seed))
+    print(report(args, out))
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
