@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import signal
 import sys
 import zlib
@@ -45,6 +46,26 @@ def summary_line(m: dict) -> str:
     return " | ".join(parts)
 
 
+class RunDirInUse(RuntimeError):
+    """Another live worker writes to this run directory (two workers would tear each other's checkpoints)."""
+
+
+def _lock_run_dir(run_dir: Path):
+    import fcntl
+
+    f = open(run_dir / ".lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        raise RunDirInUse(f"run directory {run_dir} is in use by another worker (pid {f.read().strip() or '?'}); give "
+                          f"each worker its own --run-dir (or --worker-id, which names the default one)") from None
+    f.truncate(0)
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
+
+
 def run(config: WorkerConfig) -> list[dict]:
     """Train as configured; returns every epoch's metrics (also in run_dir/metrics.jsonl). Raises
     GroupLost when a member of its training group is lost; the last checkpoint is then left as it was."""
@@ -57,6 +78,7 @@ def run(config: WorkerConfig) -> list[dict]:
     run_dir = config.run_dir or default_run_dir(config, worker_id)
     run_dir.mkdir(parents=True, exist_ok=True)
     config.run_dir = run_dir
+    lock = _lock_run_dir(run_dir)  # held until run() returns (or the process dies)
     _setup_logging(run_dir)
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
 
@@ -118,6 +140,7 @@ def run(config: WorkerConfig) -> list[dict]:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        lock.close()
     return history
 
 
@@ -196,7 +219,7 @@ def main(argv: list[str] | None = None) -> None:
     config = parse_args(argv)
     try:
         run(config)
-    except (EnvSpecError, GroupMismatch) as exc:  # a user error, not a crash: one clear line, exit code 2
+    except (EnvSpecError, GroupMismatch, RunDirInUse) as exc:  # a user error, not a crash: one clear line, exit code 2
         print(f"hp-worker: {exc}", file=sys.stderr)
         sys.exit(2)
     except GroupLost as exc:

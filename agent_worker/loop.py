@@ -23,7 +23,7 @@ from agent_worker import checkpoint
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGAgent
 from agent_worker.envs import env_info, make_env
-from agent_worker.group import LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
+from agent_worker.group import GroupMismatch, LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
 from agent_worker.her_buffer import HerReplayBuffer
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
 
@@ -299,6 +299,10 @@ class Worker:
         meta = checkpoint.load_meta(directory)
         if meta["env"] != self.config.env:
             raise ValueError(f"checkpoint in {directory} is for {meta['env']}, not {self.config.env}")
+        if meta.get("group_size", 1) != self.group.size:
+            raise GroupMismatch(f"the checkpoint in {directory} was written by a training group of {meta.get('group_size', 1)}, "
+                                f"and this group has {self.group.size}: a group resumes with the size it had (or start "
+                                f"a new run directory)")
         training = checkpoint.load_training(directory)
         self.agent.load_state(training if training is not None else checkpoint.load_policy(directory))
         if training is not None and "torch_rng" in training:

@@ -195,3 +195,49 @@ def test_hp_run_names_a_taken_port_and_the_flag_to_change_it(tmp_path):
     assert proc.returncode == 2
     assert f"port {port} on 127.0.0.1 is taken" in proc.stderr and "--port 0" in proc.stderr
     assert not (tmp_path / "worker-0").exists()
+
+
+def test_a_checkpoint_of_another_group_size_is_refused(tmp_path):
+    from agent_worker.group import GroupMismatch
+
+    config = WorkerConfig(env="FetchReach-v4", epochs=1, cycles=1, updates=1, batch_size=8, test_episodes=1,
+                          progress=False, tensorboard=False, ddpg=DDPGHyperParams(hidden=8), buffer_size=1000, run_dir=tmp_path)
+    Worker(config).save(tmp_path / "ckpt")
+
+    class PairOfRankZero(LoneGroup):  # restore() looks only at the size; no collective is reached
+        size = 2
+
+    with pytest.raises(GroupMismatch, match="training group of 1, and this group has 2"):
+        Worker(config, group=PairOfRankZero()).restore(tmp_path / "ckpt")
+
+
+@pytest.mark.timeout(400)
+def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_member(tmp_path, procs):
+    """The docker compose path, on 127.0.0.1: `hp-worker rendezvous` hosts the store, two torchrun agents
+    (each in its own directory, as each container has its own) form one group; a member SIGKILLed after
+    its first checkpoint makes both agents restart the group, which resumes from the checkpoints."""
+    port = free_port()
+    procs.append(subprocess.Popen([sys.executable, "-m", "agent_worker", "rendezvous", "--host", "127.0.0.1",
+                                   "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nnodes=2", "--nproc-per-node=1", "--rdzv-backend=c10d",
+                f"--rdzv-endpoint=127.0.0.1:{port}", "--rdzv-conf=is_host=false", "--rdzv-id=test", "--max-restarts=1",
+                "-m", "agent_worker", *TINY, "--epochs", "4", "--seed", "-1"]
+    for node in ("a", "b"):
+        (tmp_path / node).mkdir()
+        procs.append(subprocess.Popen(torchrun, cwd=tmp_path / node, stdout=open(tmp_path / f"{node}.log", "w"),
+                                      stderr=subprocess.STDOUT))
+    agents = procs[1:]
+    assert wait_for(lambda: all((d := next(iter((tmp_path / n / "runs").glob("*")), None)) is not None
+                                and (d / "checkpoint" / "meta.json").is_file() for n in ("a", "b")), timeout_s=200)
+    run_dirs = [next(iter((tmp_path / n / "runs").glob("*"))) for n in ("a", "b")]
+    assert run_dirs[0].name.endswith("-l0")  # <host>-l<local rank>: the id a restart keeps
+    member_pid = subprocess.run(["pgrep", "-P", str(agents[1].pid)], capture_output=True, text=True).stdout.split()
+    assert len(member_pid) == 1, member_pid
+    subprocess.run(["kill", "-9", member_pid[0]], check=True)
+    assert [a.wait(timeout=300) for a in agents] == [0, 0], [(tmp_path / f"{n}.log").read_text()[-3000:] for n in "ab"]
+    for d in run_dirs:
+        assert [r["epoch"] for r in read_metrics(d / "metrics.jsonl")] == list(range(4))
+        assert "resumed from" in (d / "worker.log").read_text()
+    sums = [tensor_checksums({k: v for k, v in load_training(d / "checkpoint").items() if k != "torch_rng"})
+            for d in run_dirs]
+    assert sums[0] == sums[1]

@@ -19,18 +19,30 @@ def test_fetchreach_reaches_90_percent_within_5_short_epochs(tmp_path):
 @pytest.mark.learning
 @pytest.mark.timeout(900)
 def test_a_group_of_two_reaches_90_percent_within_5_short_epochs(tmp_path):
-    """Two hp-worker processes, one policy (hp-run's default group), the same 5 short epochs."""
+    """Two hp-worker processes, one policy (hp-run's default group), the same 5 short epochs. The run is
+    stopped (SIGTERM, as a user's Ctrl-C) once the group's test success reaches 0.9: the epochs after that
+    could not change the verdict, and CI's time is better spent elsewhere."""
+    import signal
     import subprocess
     import sys
+    import time
 
     from agent_worker.metrics import read_metrics
 
-    proc = subprocess.run([sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--planner", "off",
-                           "--epochs", "5", "--cycles", "10", "--run-dir", str(tmp_path), "--worker-args=--no-tensorboard"],
-                          capture_output=True, text=True, timeout=880)
-    assert proc.returncode == 0, proc.stdout[-3000:]
-    rows = [read_metrics(tmp_path / f"worker-{i}" / "metrics.jsonl") for i in range(2)]
-    curve = [r["group_test_success"] for r in rows[0]]
-    assert len(curve) == 5 and [r["group_test_success"] for r in rows[1]] == curve
-    assert rows[0][-1]["group_episodes"] == 2 * 5 * 10 * 2
+    proc = subprocess.Popen([sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--planner",
+                             "off", "--epochs", "5", "--cycles", "10", "--run-dir", str(tmp_path),
+                             "--worker-args=--no-tensorboard"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rows = lambda i: read_metrics(tmp_path / f"worker-{i}" / "metrics.jsonl")  # noqa: E731
+    try:
+        while proc.poll() is None and not any(r["group_test_success"] >= 0.9 for r in rows(0)):
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out[-3000:]
+    curve = [r["group_test_success"] for r in rows(0)]
+    assert 1 <= len(curve) <= 5 and [r["group_test_success"] for r in rows(1)][: len(curve)] == curve
+    assert rows(0)[-1]["group_episodes"] == 2 * len(curve) * 10 * 2  # both members' episodes, 2 per cycle each
     assert max(curve) >= 0.9, f"group test success per epoch: {curve}"
