@@ -24,6 +24,19 @@ def wait_for(pred, timeout_s: float = 10.0, interval_s: float = 0.02) -> bool:
 
 
 @pytest.fixture
+def processes():
+    """Every process a test starts (append it here) is killed at teardown, pass or fail."""
+    import subprocess
+
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+@pytest.fixture
 def port() -> int:
     return free_port()
 

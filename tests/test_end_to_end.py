@@ -26,17 +26,6 @@ def start(cmd, log_path, processes):
     return proc
 
 
-@pytest.fixture
-def processes():
-    """Every process a test starts is killed at teardown, pass or fail."""
-    started: list[subprocess.Popen] = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-
-
 @pytest.mark.timeout(600)
 def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
     port = free_port()

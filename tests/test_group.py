@@ -52,16 +52,6 @@ def tensor_checksums(state: dict, prefix: str = "") -> dict[str, str]:
     return out
 
 
-@pytest.fixture
-def procs():
-    started: list[subprocess.Popen] = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-
-
 def test_normaliser_group_path_is_the_plain_update():
     rng = np.random.default_rng(0)
     a, b = RunningNormalizer(4), RunningNormalizer(4)
@@ -93,9 +83,9 @@ def test_a_group_of_one_is_the_lone_worker_step_for_step(tmp_path):
 
 
 @pytest.mark.timeout(300)
-def test_three_members_hold_identical_state_after_real_updates(tmp_path, procs):
-    procs += start_group(3, tmp_path, "--epochs", "2")
-    assert [p.wait(timeout=240) for p in procs] == [0, 0, 0], [(tmp_path / f"{r}.log").read_text()[-2000:] for r in range(3)]
+def test_three_members_hold_identical_state_after_real_updates(tmp_path, processes):
+    processes += start_group(3, tmp_path, "--epochs", "2")
+    assert [p.wait(timeout=240) for p in processes] == [0, 0, 0], [(tmp_path / f"{r}.log").read_text()[-2000:] for r in range(3)]
     states = [load_training(tmp_path / f"w{r}" / "checkpoint") for r in range(3)]
     sums = [tensor_checksums({k: v for k, v in s.items() if k != "torch_rng"}) for s in states]
     for name in ("actor.net.0.weight", "critic.net.6.bias", "actor_target.net.0.weight", "critic_target.net.0.weight",
@@ -116,25 +106,25 @@ def test_three_members_hold_identical_state_after_real_updates(tmp_path, procs):
 
 
 @pytest.mark.timeout(300)
-def test_members_with_other_settings_refuse_to_train_together(tmp_path, procs):
+def test_members_with_other_settings_refuse_to_train_together(tmp_path, processes):
     port = free_port()
-    procs += [subprocess.Popen(member(0, 2, port, tmp_path, "--epochs", "1"), stderr=subprocess.PIPE, text=True),
+    processes += [subprocess.Popen(member(0, 2, port, tmp_path, "--epochs", "1"), stderr=subprocess.PIPE, text=True),
               subprocess.Popen(member(1, 2, port, tmp_path, "--epochs", "1", "--updates", "7"), stderr=subprocess.PIPE,
                                text=True)]
-    outs = [p.communicate(timeout=120)[1] for p in procs]
-    assert [p.returncode for p in procs] == [2, 2]
+    outs = [p.communicate(timeout=120)[1] for p in processes]
+    assert [p.returncode for p in processes] == [2, 2]
     assert all("disagree on settings" in out for out in outs), outs
     assert "(rank 0's value, this one's): {'updates': (5, 7)}" in outs[1]
 
 
 @pytest.mark.timeout(300)
-def test_a_killed_member_stops_the_others_at_once_with_their_checkpoints_intact(tmp_path, procs):
-    procs += start_group(2, tmp_path, "--epochs", "1000")
+def test_a_killed_member_stops_the_others_at_once_with_their_checkpoints_intact(tmp_path, processes):
+    processes += start_group(2, tmp_path, "--epochs", "1000")
     metrics = tmp_path / "w0" / "metrics.jsonl"
     assert wait_for(lambda: len(read_metrics(metrics)) >= 2, timeout_s=200)
-    procs[1].send_signal(signal.SIGKILL)
+    processes[1].send_signal(signal.SIGKILL)
     killed = time.monotonic()
-    assert procs[0].wait(timeout=60) == EXIT_GROUP_LOST
+    assert processes[0].wait(timeout=60) == EXIT_GROUP_LOST
     noticed_s = time.monotonic() - killed
     log = (tmp_path / "0.log").read_text()
     assert "the training group lost a member" in log and "is intact" in log
@@ -142,9 +132,9 @@ def test_a_killed_member_stops_the_others_at_once_with_their_checkpoints_intact(
     # The survivor's checkpoint is whole and resumes: the same group restarted goes on from it.
     epoch = load_meta(tmp_path / "w0" / "checkpoint")["epoch"]
     assert epoch >= 2
-    procs.clear()
-    procs += start_group(2, tmp_path, "--epochs", str(epoch + 1))
-    assert [p.wait(timeout=200) for p in procs] == [0, 0]
+    processes.clear()
+    processes += start_group(2, tmp_path, "--epochs", str(epoch + 1))
+    assert [p.wait(timeout=200) for p in processes] == [0, 0]
     assert read_metrics(metrics)[-1]["epoch"] == epoch
     assert "training state from rank" in (tmp_path / "w1" / "worker.log").read_text()
 
@@ -212,21 +202,21 @@ def test_a_checkpoint_of_another_group_size_is_refused(tmp_path):
 
 
 @pytest.mark.timeout(400)
-def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_member(tmp_path, procs):
+def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_member(tmp_path, processes):
     """The docker compose path, on 127.0.0.1: `hp-worker rendezvous` hosts the store, two torchrun agents
     (each in its own directory, as each container has its own) form one group; a member SIGKILLed after
     its first checkpoint makes both agents restart the group, which resumes from the checkpoints."""
     port = free_port()
-    procs.append(subprocess.Popen([sys.executable, "-m", "agent_worker", "rendezvous", "--host", "127.0.0.1",
+    processes.append(subprocess.Popen([sys.executable, "-m", "agent_worker", "rendezvous", "--host", "127.0.0.1",
                                    "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--nnodes=2", "--nproc-per-node=1", "--rdzv-backend=c10d",
                 f"--rdzv-endpoint=127.0.0.1:{port}", "--rdzv-conf=is_host=false", "--rdzv-id=test", "--max-restarts=1",
                 "-m", "agent_worker", *TINY, "--epochs", "4", "--seed", "-1"]
     for node in ("a", "b"):
         (tmp_path / node).mkdir()
-        procs.append(subprocess.Popen(torchrun, cwd=tmp_path / node, stdout=open(tmp_path / f"{node}.log", "w"),
+        processes.append(subprocess.Popen(torchrun, cwd=tmp_path / node, stdout=open(tmp_path / f"{node}.log", "w"),
                                       stderr=subprocess.STDOUT))
-    agents = procs[1:]
+    agents = processes[1:]
     assert wait_for(lambda: all((d := next(iter((tmp_path / n / "runs").glob("*")), None)) is not None
                                 and (d / "checkpoint" / "meta.json").is_file() for n in ("a", "b")), timeout_s=200)
     run_dirs = [next(iter((tmp_path / n / "runs").glob("*"))) for n in ("a", "b")]
