@@ -15,6 +15,7 @@ ARG PIP_EXTRA_INDEX_URL=""
 RUN pip install torch==2.13.0
 COPY pyproject.toml README.md PROTOCOL.md ./
 COPY protocol ./protocol
+COPY hp_common ./hp_common
 COPY planner_service ./planner_service
 COPY agent_worker ./agent_worker
 COPY launcher ./launcher

@@ -14,7 +14,7 @@ from torch import nn
 
 from agent_worker.group import LoneGroup
 from agent_worker.networks import Actor, Critic
-from agent_worker.normalizer import RunningNormalizer
+from hp_common.normalizer import RunningNormalizer
 
 
 @dataclass

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hp_common.normalizer import RunningNormalizer
 from planner_service import waypoints as wp
 from planner_service.model import NumpyPlanner, Seq2SeqPlanner
 
@@ -83,43 +84,6 @@ class PlannerSettings(PlannerHyperParams):
         return self.goal_dim == 7
 
 
-class Normalizer:
-    """Running mean/std over goal vectors (shared by start, destination and subgoals), clipped to +-clip."""
-
-    def __init__(self, d: int, eps: float = 1e-2, clip: float = 5.0):
-        self.sum = np.zeros(d, np.float64)
-        self.sumsq = np.zeros(d, np.float64)
-        self.count = 0.0
-        self.eps, self.clip = eps, clip
-        self.mean = np.zeros(d, np.float32)
-        self.std = np.ones(d, np.float32)
-
-    def update(self, x: np.ndarray) -> None:
-        x = np.asarray(x, np.float64).reshape(-1, self.sum.shape[0])
-        self.sum += x.sum(0)
-        self.sumsq += (x * x).sum(0)
-        self.count += x.shape[0]
-        mean = self.sum / self.count
-        var = np.maximum(self.eps ** 2, self.sumsq / self.count - mean ** 2)
-        self.mean, self.std = mean.astype(np.float32), np.sqrt(var).astype(np.float32)
-
-    def normalize(self, x, mean=None, std=None):
-        mean = self.mean if mean is None else mean
-        std = self.std if std is None else std
-        return np.clip((x - mean) / std, -self.clip, self.clip).astype(np.float32)
-
-    def state(self) -> dict:
-        return {"sum": torch.from_numpy(self.sum.copy()), "sumsq": torch.from_numpy(self.sumsq.copy()),
-                "count": float(self.count)}
-
-    def load(self, st: dict) -> None:
-        self.sum = st["sum"].numpy().astype(np.float64).copy()
-        self.sumsq = st["sumsq"].numpy().astype(np.float64).copy()
-        self.count = float(st["count"])
-        if self.count > 0:
-            self.update(np.zeros((0, self.sum.shape[0])))
-
-
 class _Snapshot:
     __slots__ = ("net", "mean", "std", "version")
 
@@ -135,7 +99,7 @@ class TaskPlanner:
         self.rng = np.random.default_rng(s.seed)
         self.model = Seq2SeqPlanner(d, s.hidden_size)
         self.optim = torch.optim.Adam(self.model.parameters(), lr=s.lr)
-        self.norm = Normalizer(d, clip=s.clip)
+        self.norm = RunningNormalizer(d, eps=1e-2, clip_range=s.clip)
         self.labels = np.zeros((n, s.k + 2, d), np.float32)
         self.rhos = np.zeros(n, np.float32)
         self.filled = 0
@@ -270,7 +234,7 @@ class TaskPlanner:
                 "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
                 "model": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
                 "optim": self.optim.state_dict(),
-                "norm": self.norm.state(),
+                "norm": {k: torch.as_tensor(v) for k, v in self.norm.state_dict().items()},
                 "labels": torch.from_numpy(self.labels[: self.s.buffer_episodes].copy()),
                 "rhos": torch.from_numpy(self.rhos.copy()),
                 "filled": int(self.filled), "ptr": int(self.ptr),
@@ -285,7 +249,7 @@ class TaskPlanner:
         with self.lock:
             self.model.load_state_dict(st["model"])
             self.optim.load_state_dict(st["optim"])
-            self.norm.load(st["norm"])
+            self.norm.load_state_dict({k: np.asarray(v) for k, v in st["norm"].items()})
             labels = st["labels"].numpy()
             n = min(labels.shape[0], self.s.buffer_episodes)
             self.labels[:n] = labels[:n]

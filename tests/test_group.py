@@ -21,7 +21,7 @@ from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.group import EXIT_GROUP_LOST, LoneGroup, TorchGroup
 from agent_worker.loop import Worker
 from agent_worker.metrics import read_metrics
-from agent_worker.normalizer import RunningNormalizer
+from hp_common.normalizer import RunningNormalizer
 from tests.conftest import free_port, wait_for
 
 TINY = ["--env", "FetchReach-v4", "--cycles", "3", "--updates", "5", "--batch-size", "32", "--test-episodes", "2",

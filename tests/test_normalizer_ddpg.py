@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from agent_worker.ddpg import DDPGAgent, DDPGHyperParams, polyak_update
-from agent_worker.normalizer import RunningNormalizer
+from hp_common.normalizer import RunningNormalizer
 
 
 def test_normalizer_matches_numpy_over_several_updates():

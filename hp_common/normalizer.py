@@ -1,7 +1,9 @@
 """Running mean/std normaliser, as in the DDPG+HER reference (eps 0.01, clip +-5).
 
-Statistics are float64 sums so that millions of updates do not drift. Pure numpy; the
-torch side only ever sees the (mean, std) it is handed at update time.
+The one normaliser of the project: the workers' observations and goals, and the planner's
+goals (start, destination and subgoals share one). Statistics are float64 sums so that
+millions of updates do not drift; normalised values are float32. Pure numpy; the torch side
+only ever sees the (mean, std) it is handed at update time.
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ class RunningNormalizer:
         self.std = np.sqrt(var).astype(np.float32)
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
-        return np.clip((x - self.mean) / self.std, -self.clip_range, self.clip_range)
+        return np.clip((x - self.mean) / self.std, -self.clip_range, self.clip_range).astype(np.float32)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {"sum": self.sum.copy(), "sumsq": self.sumsq.copy(), "count": np.array(self.count, np.int64)}
