@@ -21,7 +21,6 @@ cleanly: the workers agree on a cycle, finish it and checkpoint, then the planne
 """
 from __future__ import annotations
 
-import enum
 import json
 import shlex
 import signal
@@ -41,11 +40,7 @@ from agent_worker.envs import EnvSpecError, make_env
 from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
 from agent_worker.plots import plot_learning_curves
-
-
-class Strategy(str, enum.Enum):
-    TIME = "time"
-    ROUTE = "route"
+from planner_service.planner import Strategy  # the planner's own enum: one list of waypoint strategies
 
 
 @dataclass
@@ -66,7 +61,7 @@ class RunConfig:
     """off: the same workers run vanilla HER and no planner is started."""
     k: int = 4
     """Subgoals per plan."""
-    strategy: Strategy = Strategy.TIME
+    strategy: Strategy = Strategy.time
     """Waypoint strategy the planner learns from: time-sample or route-sample."""
     warmup_episodes: int = 500
     """Qualified episodes the planner needs before it answers with subgoals."""
