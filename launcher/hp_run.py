@@ -322,6 +322,8 @@ class Supervisor:
             f"(restart {self.group_restarts} of {c.max_restarts})")
         for w in self.workers:
             w.restarts += 1
+        # The epochs after the checkpoint are trained (and printed) again.
+        self.printed = {i: min(e, epoch - 1) for i, e in self.printed.items()}
         self.start_workers()
         return True
 
