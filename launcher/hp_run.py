@@ -297,8 +297,11 @@ class Supervisor:
                 self.failed = f"{w.name} died ({describe_exit(code)}) after {w.restarts} restarts:\n  {w.tail()}"
                 return False
             w.restarts += 1
-            say(f"{w.name} died ({describe_exit(code)}); restarting it from its checkpoint "
-                f"(restart {w.restarts} of {self.c.max_restarts})")
+            i = self.workers.index(w)
+            epoch = _checkpoint_epoch(self.run_dir / w.name)
+            say(f"{w.name} died ({describe_exit(code)}); restarting it from its checkpoint (epoch {epoch}; "
+                f"restart {w.restarts} of {self.c.max_restarts})")
+            self.printed[i] = min(self.printed.get(i, -1), epoch - 1)
             w.start()
         return True
 
