@@ -231,3 +231,32 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
     sums = [tensor_checksums({k: v for k, v in load_training(d / "checkpoint").items() if k != "torch_rng"})
             for d in run_dirs]
     assert sums[0] == sums[1]
+
+
+@pytest.mark.timeout(300)
+def test_hp_run_restarts_a_dead_independent_worker_alone(tmp_path):
+    out_path = tmp_path / "hp-run.out"
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--independent", "--planner", "off",
+         "--epochs", "6", "--cycles", "2", "--run-dir", str(run),
+         "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard"],
+        stdout=open(out_path, "w"), stderr=subprocess.STDOUT)
+    try:
+        assert wait_for(lambda: len(read_metrics(run / "worker-1" / "metrics.jsonl")) >= 2, timeout_s=200)
+        pids = subprocess.run(["pgrep", "-f", f"agent_worker.*{run / 'worker-1'}"], capture_output=True, text=True).stdout.split()
+        assert len(pids) == 1, pids
+        subprocess.run(["kill", "-9", pids[0]], check=True)
+        assert proc.wait(timeout=250) == 0, out_path.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = out_path.read_text()
+    assert "worker-1 died (killed by SIGKILL); restarting it from its checkpoint" in out
+    assert "training group" not in out and "2 independent worker(s)" in out
+    for i in range(2):  # separate learners: no group was formed
+        config = json.loads((run / f"worker-{i}" / "config.json").read_text())
+        assert (config["group_size"], config["group_rendezvous"]) == (1, None)
+    assert json.loads((run / "summary.json").read_text())["restarts"] == {"worker-0": 0, "worker-1": 1}
+    for i in range(2):
+        assert [r["epoch"] for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl")] == list(range(6))
