@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> None:
         ckpt = (config.run_dir or Path("<run dir>")) / "checkpoint"
         at = f"epoch {checkpoint.checkpoint_epoch(ckpt)}" if checkpoint.has_checkpoint(ckpt) else "none yet: from scratch"
         log.error("%s", exc)
-        print(f"hp-worker: {exc}\nhp-worker: the training group lost a member, so this worker stopped without "
+        print(f"hp-worker: {exc}\nhp-worker: the training group lost a member (or one never came), so this worker stopped without "
               f"writing a checkpoint; its last one ({at}, in {ckpt}) is intact. Start the whole group again with "
               f"the same flags and it resumes from there (hp-run does this by itself).", file=sys.stderr)
         sys.exit(EXIT_GROUP_LOST)

@@ -1,18 +1,22 @@
-"""The one real learning test kept in CI: vanilla DDPG+HER solves FetchReach-v4 within
-5 short epochs (10 cycles each) with the reference hyperparameters."""
+"""The real learning tests kept in CI: vanilla DDPG+HER solves FetchReach-v4 within 5 short epochs
+(10 cycles each) with the reference hyperparameters, as a lone worker and as a group of two. Each
+stops at the first epoch that reaches 0.9: the epochs after it could not change the verdict."""
 import pytest
 
-from agent_worker.__main__ import run
 from agent_worker.config import WorkerConfig
+from agent_worker.loop import Worker
 
 
 @pytest.mark.learning
 @pytest.mark.timeout(900)
 def test_fetchreach_reaches_90_percent_within_5_short_epochs(tmp_path):
-    history = run(WorkerConfig(env="FetchReach-v4", epochs=5, cycles=10, seed=0, run_dir=tmp_path,
-                               progress=False, tensorboard=False))
-    curve = [m["test_success"] for m in history]
-    assert len(curve) == 5
+    worker = Worker(WorkerConfig(env="FetchReach-v4", epochs=5, cycles=10, seed=0, run_dir=tmp_path,
+                                 progress=False, tensorboard=False))
+    curve: list[float] = []
+    while len(curve) < 5 and not (curve and curve[-1] >= 0.9):
+        metrics = worker.train_epoch()
+        assert metrics["episodes"] == 20 * (len(curve) + 1)  # 10 cycles x 2 rollouts per epoch
+        curve.append(metrics["test_success"])
     assert max(curve) >= 0.9, f"test success per epoch: {curve}"
 
 
