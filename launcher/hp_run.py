@@ -207,9 +207,12 @@ class PlannerWatch:
         self.task = task
 
     def line(self, warmup: int) -> str:
-        st = (self.client.status(timeout_s=0.5) or {}).get("tasks", {}).get(self.task)
+        status = self.client.status(timeout_s=0.5)
+        if status is None:
+            return "planner: not answering"
+        st = status.get("tasks", {}).get(self.task)
         if st is None:
-            return "planner: no episode yet"
+            return "planner: no episode of this task yet"
         if st.get("ready"):
             return f"planner: plans v{st['model_version']} ({st['qualified']} qualified episodes)"
         return f"planner: warm-up {st['qualified']}/{warmup} qualified episodes"

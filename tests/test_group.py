@@ -6,6 +6,7 @@ killed with SIGKILL stops the rest at once with their checkpoints intact, and hp
 the group from them."""
 import hashlib
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -166,6 +167,11 @@ def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
         if proc.poll() is None:
             proc.kill()
     out = out_path.read_text()
+    # One line per epoch of the group, with the planner's warm-up progress (or the model it plans with).
+    lines = [line for line in out.splitlines() if line.startswith("group of 2 epoch")]
+    assert len(lines) >= 8 and all("| planner: " in x for x in lines), out
+    assert sum(bool(re.search(r"planner: (warm-up \d+/4 qualified episodes|plans v\d+ \(\d+ qualified)", x))
+               for x in lines) >= 4, out  # the lines printed while the planner was down say "not answering"
     assert "the planner exited (killed by SIGKILL); restarting it from its checkpoint" in out
     assert "the training group lost a member (worker-1 killed by SIGKILL)" in out and "restarting the group" in out
     for i in range(2):  # both members finished every epoch, each epoch written once
