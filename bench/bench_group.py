@@ -58,6 +58,8 @@ class Args:
     """Only re-aggregate the runs already in --out."""
     run_args: list[str] = field(default_factory=list)
     """Extra hp-run flags for every run."""
+    lone_runs: Path | None = Path("bench/results/worker-FetchPush-v4")
+    """bench_worker.py's output for the same env: its seeds' curves (one lone worker each) are drawn beside."""
 
 
 def run_dir_for(out: Path, group: int, seed: int) -> Path:
@@ -142,13 +144,19 @@ def report(args: Args, out: Path) -> str:
                          f"{_cell(s['minutes_to_0.9'], '{:.0f}')} | {s['final_success']:.2f} | {100 * s['sync_share']:.1f} % | "
                          f"{s['group_env_steps_per_s']:.0f} |")
     (out / "summary.json").write_text(json.dumps(summaries, indent=2))
-    _plot(summaries, out / "curve.png", f"{args.env}, planner {args.planner}: training groups")
+    lone = {}
+    if args.lone_runs is not None:
+        for seed in args.seeds:
+            rows = read_metrics(args.lone_runs / f"seed{seed}" / "metrics.jsonl")
+            if rows:
+                lone[seed] = [(r["episodes"], r["test_success"]) for r in rows]
+    _plot(summaries, lone, out / "curve.png", f"{args.env}, planner {args.planner}: training groups")
     text = "\n".join(lines) + "\n"
     (out / "report.md").write_text(text)
     return text
 
 
-def _plot(summaries: dict[int, list[dict]], path: Path, title: str) -> None:
+def _plot(summaries: dict[int, list[dict]], lone: dict[int, list[tuple[int, float]]], path: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -157,23 +165,26 @@ def _plot(summaries: dict[int, list[dict]], path: Path, title: str) -> None:
     if not summaries:
         return
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    for seed, curve in sorted(lone.items()):
+        x, y = zip(*curve)
+        ax.plot(x, y, color="0.55", lw=0.9, ls="--", label="lone worker, same seeds (10 test episodes)" if seed == min(lone) else None)
     for (group, runs), color in zip(sorted(summaries.items()), ("C0", "C1", "C2", "C3")):
         for r in runs:
             x, y = zip(*r["curve"])
             ax.plot(x, y, color=color, lw=0.7, alpha=0.5)
-        grid = np.arange(0, max(x for r in runs for x, _ in r["curve"]) + 1, 100 * group)
+        grid = np.arange(100 * group, max(x for r in runs for x, _ in r["curve"]) + 1, 100 * group)
         # Mean +- std over the seeds that got that far (a run stopped by the rule is held at its last level).
         ys = np.array([np.interp(grid, *zip(*r["curve"]), right=r["final_success"] if r["stopped_by_rule"] else np.nan)
                        for r in runs])
         mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
-        ax.plot(grid, mean, color=color, lw=2, label=f"group of {group} ({len(runs)} seeds)")
+        ax.plot(grid, mean, color=color, lw=2, label=f"group of {group} ({len(runs)} seed{'s' if len(runs) > 1 else ''}, 50 test episodes)")
         ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.15)
     ax.set_xlabel("training episodes, all members together")
     ax.set_ylabel("group test success")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
