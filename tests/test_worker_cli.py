@@ -46,7 +46,7 @@ def test_metrics_checkpoint_resume_and_eval(tmp_path):
     assert [r["epoch"] for r in read_metrics(run_dir / "metrics.jsonl")] == [0, 1, 2]
 
     result = evaluate(EvalConfig(checkpoint=run_dir / "checkpoint", episodes=3))
-    assert result["episodes"] == 3 and 0.0 <= result["success_rate"] <= 1.0 and result["trained_epochs"] == 3
+    assert result["episodes"] == 3 and result["success_rate"] in (0.0, 1 / 3, 2 / 3, 1.0) and result["trained_epochs"] == 3
 
 
 def test_a_run_dir_whose_checkpoint_is_gone_starts_afresh_and_keeps_the_old_metrics(tmp_path):
@@ -127,6 +127,6 @@ def test_a_run_stopped_mid_epoch_resumes_inside_that_epoch(tmp_path):
     assert seen == [(2, 6, 3 * TINY["updates"])]
     assert (first["epoch"], first["episodes"], first["env_steps"]) == (0, 6, 300)
     assert len(resumed.buffer.lengths[: resumed.buffer.n_episodes]) == 6
-    assert first["env_steps_per_s"] > 0 and first["epoch_time_s"] >= 0
+    assert first["env_steps_per_s"] > 0 and first["epoch_time_s"] > 0
     second = resumed.train_epoch()
     assert (second["epoch"], second["episodes"], resumed.progress.cycle) == (1, 12, 0)
