@@ -88,7 +88,9 @@ def test_publish_query_status_and_presence(port, client_session_factory):
         st = ctl.status()
         t = st["tasks"][TASK]
         assert t["episodes_received"] == 30 and t["qualified"] == 30 and t["buffer_fill"] == 30
-        assert t["duplicates"] >= 0 and t["missing"] == 0 and t["rejected_total"] == 0
+        # Every duplicate is an episode the worker resent on a replay request (its announcement may race
+        # its first puts), and was counted once: nothing else may arrive twice.
+        assert t["duplicates"] == worker.counters["replayed"] and t["missing"] == 0 and t["rejected_total"] == 0
         assert t["train_steps"] == 60 and t["ready"] is True and t["goal_dim"] == 3
         assert st["workers"] == [f"{TASK}/w0"]
         worker.close()
