@@ -86,6 +86,10 @@ services:
       - --seed
       - "${HP_SEED:--1}"
       - --no-progress
+    environment:
+      # torchrun would otherwise hand its workers its own store, which keeps the addresses of a lost
+      # member across restarts: the restarted group can then fail to form (pytorch/pytorch#135712).
+      TORCH_DISABLE_SHARE_RDZV_TCP_STORE: "1"
     # Under torchrun the worker's id (and so its run directory) is <container hostname>-l0, which a
     # restart of the process or of the container keeps: it resumes its own checkpoint.
     working_dir: /runs

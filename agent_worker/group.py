@@ -151,7 +151,19 @@ def open_group(rendezvous: str | None, rank: int, size: int, timeout_s: float) -
         raise GroupMismatch(f"a group of {size} needs --group-rendezvous (tcp://<rank 0 host>:<port>, or env://)")
     if rendezvous != "env://" and not 0 <= rank < size:
         raise GroupMismatch(f"--group-rank {rank} is outside a group of {size}")
+    if rendezvous == "env://" and torchrun_store_outlives_restarts():
+        log.warning("torchrun shares its rendezvous store with the workers and keeps it across restarts, so a "
+                    "restarted group can read the addresses of the members it lost and fail to form again "
+                    "(pytorch/pytorch#135712); start torchrun with TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 in its "
+                    "environment (the compose file does)")
     return TorchGroup(rendezvous, rank, size, timeout_s)
+
+
+def torchrun_store_outlives_restarts() -> bool:
+    """Whether this torchrun worker's env:// store is the agent's own, which lives on across restarts
+    with the keys of the group that came before (torch's default when restarts are allowed)."""
+    return (os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"
+            and int(os.environ.get("TORCHELASTIC_MAX_RESTARTS", "0")) > 0)
 
 
 # ---- forming the group: agree on settings, then on one training state ----------------------

@@ -48,6 +48,8 @@ def test_agents_form_one_training_group_through_torchrun_and_the_rendezvous_serv
     assert rendezvous[:2] == ["hp-worker", "rendezvous"] and rendezvous[rendezvous.index("--port") + 1] == "29400"
     assert "rendezvous" in COMPOSE["services"]["agent"]["depends_on"]
     assert COMPOSE["services"]["agent"]["restart"] == "on-failure"  # a finished agent stays down
+    # without it a restarted group can read a lost member's address from torchrun's kept store
+    assert COMPOSE["services"]["agent"]["environment"]["TORCH_DISABLE_SHARE_RDZV_TCP_STORE"] == "1"
 
 
 @pytest.mark.parametrize("service", ["planner", "agent"])

@@ -6,6 +6,7 @@ killed with SIGKILL stops the rest at once with their checkpoints intact, and hp
 the group from them."""
 import hashlib
 import json
+import os
 import re
 import signal
 import subprocess
@@ -221,7 +222,8 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
     for node in ("a", "b"):
         (tmp_path / node).mkdir()
         processes.append(subprocess.Popen(torchrun, cwd=tmp_path / node, stdout=open(tmp_path / f"{node}.log", "w"),
-                                      stderr=subprocess.STDOUT))
+                                          stderr=subprocess.STDOUT,
+                                          env={**os.environ, "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1"}))
     agents = processes[1:]
     assert wait_for(lambda: all((d := next(iter((tmp_path / n / "runs").glob("*")), None)) is not None
                                 and (d / "checkpoint" / "meta.json").is_file() for n in ("a", "b")), timeout_s=200)
