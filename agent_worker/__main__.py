@@ -72,7 +72,7 @@ def run(config: WorkerConfig) -> list[dict]:
     torch.set_num_threads(config.num_threads)
     if config.group_rendezvous is None and config.group_size == 1 and default_rendezvous_env():
         config.group_rendezvous = "env://"  # started by torchrun: the group is in its variables
-    worker_id = config.worker_id or default_worker_id()
+    worker_id = config.worker_id = config.worker_id or default_worker_id()
     if config.seed < 0:
         config.seed = zlib.crc32(worker_id.encode()) % 100_000
     run_dir = config.run_dir or default_run_dir(config, worker_id)

@@ -66,6 +66,9 @@ class WorkerConfig:
     group_rendezvous: str | None = None
     """tcp://<rank 0 host>:<port>, the same for every member; env:// takes rank and size from torchrun's
     RANK, WORLD_SIZE, MASTER_ADDR and MASTER_PORT (set when started by torchrun)."""
+    group_id: str = ""
+    """Name of the training group, sent with every episode so the planner's status lists the group and its
+    members. Empty: torchrun's --rdzv-id under torchrun, else rank 0's worker id."""
     group_timeout_s: float = 300.0
     """A member that neither answers nor closes its connection for this long counts as lost (a killed one is
     noticed at once); also how long the group waits for every member to arrive."""

@@ -105,6 +105,7 @@ class Worker:
         self.wall_time = 0.0
         self.published = 0
         self.progress = EpochProgress()
+        self.group_id = ""  # named by rank 0 in join_group()
 
     # ---- one epoch ----------------------------------------------------------------------
     def collect(self, explore: bool = True, use_planner: bool = True, envs=None) -> RolloutBatch:
@@ -131,7 +132,7 @@ class Worker:
             ):
                 self.sink.publish_episode(
                     episode.achieved_goals, goal, bool(success),
-                    had_plan=bool(planned), subgoals_reached=int(reached),
+                    had_plan=bool(planned), subgoals_reached=int(reached), **self.group_info(),
                 )
                 self.published += 1
 
@@ -230,6 +231,12 @@ class Worker:
             out["group_test_success_direct"] = total[2] / total[1]
         return out
 
+    def group_info(self) -> dict:
+        """What an episode says of its worker's training group (PROTOCOL.md, episode `info`)."""
+        if self.group.size == 1:
+            return {}
+        return {"group": self.group_id, "group_rank": self.group.rank, "group_size": self.group.size}
+
     def group_settings(self) -> dict:
         """What every member of a group must share: anything that changes the order or the shapes of
         the collectives (cycles, updates, networks), or what one policy is trained for."""
@@ -247,6 +254,10 @@ class Worker:
         if g.size == 1:
             return 0
         check_settings_agree(g, self.group_settings())
+        # Rank 0 names the group: every member then sends the same name with its episodes.
+        name = self.config.group_id or (os.environ["TORCHELASTIC_RUN_ID"] if started_by_torchrun() else
+                                        self.config.worker_id or default_worker_id())
+        self.group_id = g.broadcast_bytes(name.encode() if g.rank == 0 else None, src=0).decode()
         mine = (self.epoch, self.progress.cycle)
         source = pick_source(g, mine)
         data = None

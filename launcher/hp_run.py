@@ -115,7 +115,8 @@ def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvou
         if rendezvous_port is None:
             raise ValueError("a training group needs a rendezvous port")
         cmd += ["--group-size", str(c.workers), "--group-rank", str(i),
-                "--group-rendezvous", f"tcp://127.0.0.1:{rendezvous_port}", "--group-timeout-s", str(c.group_timeout_s)]
+                "--group-rendezvous", f"tcp://127.0.0.1:{rendezvous_port}", "--group-timeout-s", str(c.group_timeout_s),
+                "--group-id", run_dir.name]
     return cmd + shlex.split(c.worker_args)
 
 

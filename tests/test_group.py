@@ -178,6 +178,9 @@ def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
     for i in range(2):  # both members finished every epoch, each epoch written once
         assert [r["epoch"] for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl")] == list(range(8))
     assert json.loads((run / "summary.json").read_text())["restarts"] == {"worker-0": 1, "worker-1": 1, "planner": 1}
+    # The planner's status knows the group (named after the run directory) and both its members.
+    status_lines = [x for x in (run / "planner" / "planner.log").read_text().splitlines() if "status: workers" in x]
+    assert "FetchReach-v4: " in status_lines[-1] and status_lines[-1].endswith(" group run 2/2"), status_lines[-1]
 
 
 def test_hp_run_names_a_taken_port_and_the_flag_to_change_it(tmp_path):

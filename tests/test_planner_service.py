@@ -52,7 +52,7 @@ def task_stats(svc, task=TASK):
 
 
 def wait_idle(svc, task=TASK):
-    assert wait_for(lambda: svc.queue.empty() and task_stats(svc, task).get("pending_updates", 1) == 0
+    assert wait_for(lambda: svc.ingest.queue.empty() and task_stats(svc, task).get("pending_updates", 1) == 0
                     and task_stats(svc, task).get("model_version") == task_stats(svc, task).get("train_steps"), 30)
 
 
@@ -92,6 +92,7 @@ def test_publish_query_status_and_presence(port, client_session_factory):
         # its first puts), and was counted once: nothing else may arrive twice.
         assert t["duplicates"] == worker.counters["replayed"] and t["missing"] == 0 and t["rejected_total"] == 0
         assert t["train_steps"] == 60 and t["ready"] is True and t["goal_dim"] == 3
+        assert t["groups"] == {} and t["bad_group_info"] == 0  # a lone worker names no training group
         assert st["workers"] == [f"{TASK}/w0"]
         worker.close()
         assert wait_for(lambda: ctl.status()["workers"] == [])

@@ -1,0 +1,120 @@
+"""Episodes in. Zenoh's callback thread only decodes and validates (`submit_payload`); one
+ingest thread then applies the episodes in arrival order: dedup by (worker, stream, seq),
+the task's planner buffers, the worker's training group. A gap in a worker's sequence numbers
+is handed to replay repair (recovery.py), which feeds what it recovers back through here."""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from planner_service.planner import PlannerSettings, TaskPlanner
+from planner_service.tasks import TaskBook
+from protocol import codec
+from protocol import messages as m
+
+log = logging.getLogger("hp.planner")
+
+
+@dataclass(frozen=True)
+class MarkLost:
+    """Ingest-thread order: seqs below `seq` of this worker's stream are gone for good (counted missing)."""
+    task: str
+    worker_id: str
+    stream: str
+    seq: int
+
+
+class Ingest:
+    def __init__(self, book: TaskBook, settings_for: Callable[[int], PlannerSettings], max_payload_bytes: int,
+                 max_queue: int, on_qualified: Callable[[], None], on_gap: Callable[[str, str], None]) -> None:
+        self.book = book
+        self.settings_for = settings_for  # goal size -> the settings of a new task's planner
+        self.max_payload_bytes = max_payload_bytes
+        self.max_queue = max_queue
+        self.on_qualified = on_qualified  # an episode qualified: training has work
+        self.on_gap = on_gap  # (task, worker_id) has a hole in its seqs: ask it to replay
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.lock = threading.Lock()  # held while an episode is applied, and while a task is snapshotted
+        self.last_heard: dict[tuple[str, str], float] = {}  # (task, worker_id) -> monotonic time of its last episode
+
+    # ---- any thread: decode, validate, enqueue -----------------------------------------------
+    def submit_payload(self, task: str | None, payload: bytes) -> None:
+        """An episode's bytes as published on `task`'s key (None: the key named no valid task)."""
+        try:
+            msg = codec.decode_episode(payload, max_payload_bytes=self.max_payload_bytes)
+            if task is not None and msg.task != task:
+                raise m.ProtocolError(m.BAD_FIELD, f"episode task {msg.task!r} does not match key task {task!r}")
+        except m.ProtocolError as e:
+            self.book.reject(task, e.code, e.message)
+            return
+        self.last_heard[(msg.task, msg.worker_id)] = time.monotonic()
+        if self.queue.qsize() >= self.max_queue:
+            self.book.reject(msg.task, m.OVERLOADED, "ingest queue full")
+            return
+        self.queue.put(msg)
+
+    def enqueue(self, item: m.EpisodeMsg | MarkLost) -> None:
+        """A decoded episode (a replayed one) or a MarkLost, applied in order with the rest."""
+        self.queue.put(item)
+
+    # ---- the ingest thread ---------------------------------------------------------------------
+    def apply(self, msg: m.EpisodeMsg) -> None:
+        ts = self.book.get(msg.task)
+        d = msg.achieved_goals.shape[1]
+        with self.lock:
+            # The seq is resolved even if the episode is then rejected, so a rejected episode is not a gap.
+            if not ts.tracker.observe(msg.worker_id, msg.stream, msg.seq):
+                ts.duplicates += 1
+                return
+            st = ts.tracker.streams.get((msg.worker_id, msg.stream))
+            had_holes = st is not None and st.holes() > 0
+            if ts.planner is not None and ts.planner.s.goal_dim != d:
+                ts.rejected[m.GOAL_SIZE_MISMATCH] += 1
+                log.warning("rejected episode of %s from %s: goal size %d, task has %d", msg.task, msg.worker_id, d,
+                            ts.planner.s.goal_dim)
+                return
+            if ts.planner is None:
+                ts.planner = TaskPlanner(self.settings_for(d))
+                log.info("new task %s: goal size %d, k %d", msg.task, d, ts.planner.s.k)
+            ts.received += 1
+            ts.note_group(msg.worker_id, msg.info)
+            qualified = ts.planner.ingest(msg.achieved_goals)
+        if qualified:
+            self.on_qualified()
+        if had_holes:
+            self.on_gap(msg.task, msg.worker_id)
+
+    def mark_lost(self, item: MarkLost) -> None:
+        ts = self.book.get(item.task)
+        with self.lock:
+            st = ts.tracker.streams.get((item.worker_id, item.stream))
+            if st is not None:
+                st.mark_lost_before(item.seq)
+
+    def run(self) -> None:
+        """The ingest thread's loop, until `stop()`."""
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            try:
+                if isinstance(item, MarkLost):
+                    self.mark_lost(item)
+                else:
+                    self.apply(item)
+            except Exception as e:
+                log.exception("ingest failed: %s", e)
+                self.book.reject(getattr(item, "task", None), m.INTERNAL, str(e))
+
+    def drain(self, timeout_s: float = 5.0) -> None:
+        """Waits until the queue is empty (at shutdown, and in tests)."""
+        end = time.monotonic() + timeout_s
+        while not self.queue.empty() and time.monotonic() < end:
+            time.sleep(0.01)
+
+    def stop(self) -> None:
+        self.queue.put(None)

@@ -1,0 +1,184 @@
+"""Getting back what a crash or a lossy network took.
+
+- Checkpoints: each task's planner, seq tracker and counters, saved as training goes and
+  restored at start (a bad checkpoint is logged and skipped, never fatal).
+- Replay repair: workers announce themselves with a liveliness token and keep their recent
+  episodes; the repair thread asks a worker to resend what the service has not seen, when a
+  gap shows up in its sequence numbers and, for quiet workers, every `repair_interval_s`.
+  A gap that several replays do not fill is given up and counted as missing.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Callable
+
+import zenoh
+
+from planner_service import checkpoint as ckpt
+from planner_service.ingest import Ingest, MarkLost
+from planner_service.planner import PlannerSettings, TaskPlanner
+from planner_service.tasks import TaskBook, TaskState
+from protocol import codec, keys
+from protocol import messages as m
+
+log = logging.getLogger("hp.planner")
+
+GIVE_UP_AFTER_REPLAYS = 3
+
+
+class Checkpoints:
+    def __init__(self, root: Path | None, book: TaskBook, ingest_lock: threading.Lock, keep_snapshots: bool,
+                 settings_for: Callable[[int], PlannerSettings]) -> None:
+        self.root = root
+        self.book = book
+        self.ingest_lock = ingest_lock
+        self.keep_snapshots = keep_snapshots
+        self.settings_for = settings_for
+
+    def restore(self) -> None:
+        if not self.root:
+            return
+        for task in ckpt.list_tasks(self.root):
+            try:
+                keys.check_chunk(task, "task")
+                state = ckpt.load(ckpt.task_dir(self.root, task) / ckpt.FILE_NAME)
+                ts = self.book.get(task)
+                p = TaskPlanner(self.settings_for(int(state["planner"]["settings_goal_dim"])))
+                p.load_state_dict(state["planner"])
+                ts.planner = p
+                ts.tracker.load(state["tracker"])
+                ts.received = int(state["received"])
+                ts.duplicates = int(state["duplicates"])
+                ts.rejected = Counter({k: int(v) for k, v in state["rejected"].items()})
+                ts.last_ckpt_step = p.train_steps
+                log.info("restored %s: buffer %d, train steps %d, qualified %d", task, p.filled, p.train_steps,
+                         p.qualified)
+            except Exception as e:  # a bad checkpoint must not stop the service
+                log.error("could not restore checkpoint of task %s: %s", task, e)
+
+    def save(self, ts: TaskState) -> None:
+        if not self.root or ts.planner is None:
+            return
+        with self.ingest_lock:
+            state = {"planner": ts.planner.state_dict(), "tracker": ts.tracker.state(), "received": ts.received,
+                     "duplicates": ts.duplicates, "rejected": dict(ts.rejected), "task": ts.task}
+        path = ckpt.save(self.root, ts.task, state)
+        ts.last_ckpt_step = state["planner"]["train_steps"]
+        if self.keep_snapshots:
+            ckpt.keep_snapshot(path, ts.last_ckpt_step)
+        log.info("checkpoint %s at train step %d", ts.task, ts.last_ckpt_step)
+
+
+class Repair:
+    """Worker presence (liveliness tokens) and the replay-repair thread."""
+
+    def __init__(self, prefix: str, book: TaskBook, ingest: Ingest, repair_interval_s: float,
+                 max_payload_bytes: int, stop: threading.Event) -> None:
+        self.prefix = prefix
+        self.book = book
+        self.ingest = ingest
+        self.repair_interval_s = repair_interval_s
+        self.max_payload_bytes = max_payload_bytes
+        self.stop = stop
+        self.session: zenoh.Session | None = None
+        self.live: set[tuple[str, str]] = set()  # (task, worker_id) with a live presence token
+        self.live_lock = threading.Lock()
+        self.wake = threading.Event()
+        self.due: set[tuple[str, str]] = set()
+        self._tries: dict[tuple[str, str, str], tuple[int, int]] = {}
+
+    def live_workers(self) -> set[tuple[str, str]]:
+        with self.live_lock:
+            return set(self.live)
+
+    def request(self, task: str, worker_id: str) -> None:
+        """Asks the repair thread to replay from this worker soon (a gap was seen)."""
+        self.due.add((task, worker_id))
+        self.wake.set()
+
+    def on_presence(self, sample: zenoh.Sample) -> None:
+        try:
+            tw = keys.parse_presence(self.prefix, str(sample.key_expr))
+            if tw is None:
+                return
+            with self.live_lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.live.add(tw)
+                    self.due.add(tw)
+                    self.wake.set()
+                else:
+                    self.live.discard(tw)
+        except Exception:
+            log.exception("presence callback failed")
+
+    def run(self) -> None:
+        """The repair thread's loop, until `stop` is set."""
+        last_sweep = 0.0
+        while not self.stop.is_set():
+            self.wake.wait(0.2)
+            self.wake.clear()
+            if self.stop.is_set():
+                return
+            due, self.due = self.due, set()
+            now = time.monotonic()
+            if now - last_sweep >= self.repair_interval_s:
+                last_sweep = now
+                # Workers whose episodes are flowing need no sweep: a loss among them shows up as a hole (which
+                # triggers a repair) when the next one arrives. Sweep the quiet ones, for losses at the tail.
+                due |= {tw for tw in self.live_workers()
+                        if now - self.ingest.last_heard.get(tw, 0.0) >= self.repair_interval_s}
+            for task, wid in due:
+                if self.stop.is_set():
+                    return
+                try:
+                    self.repair(task, wid)
+                except Exception as e:
+                    log.warning("replay from %s/%s failed: %s", task, wid, e)
+            self.stop.wait(0.1)  # at most ~10 repair rounds per second
+
+    def repair(self, task: str, worker_id: str) -> int:
+        """Ask one worker to resend what we have not seen; returns how many new episodes it brought."""
+        ts = self.book.get(task)
+        with self.ingest.lock:
+            latest = ts.tracker.latest_stream(worker_id)
+            stream, from_seq = (latest[0], latest[1].hi) if latest else ("", 0)
+            holes_above = min(latest[1].above) if latest and latest[1].above else None
+        if stream:
+            # A gap that several replays did not fill (e.g. the episode was invalid, or evicted) is given up.
+            key = (task, worker_id, stream)
+            last_hi, tries = self._tries.get(key, (-1, 0))
+            tries = tries + 1 if last_hi == from_seq and holes_above is not None else 0
+            self._tries[key] = (from_seq, tries)
+            if tries >= GIVE_UP_AFTER_REPLAYS:
+                self.ingest.enqueue(MarkLost(task, worker_id, stream, holes_above))
+                self._tries.pop(key, None)
+                log.warning("gave up on seqs %d..%d of %s/%s", from_seq, holes_above - 1, task, worker_id)
+                return 0
+        payload = codec.encode(m.ReplayRequest(from_seq=from_seq, max_count=2000, stream=stream))
+        replies = self.session.get(keys.replay_key(self.prefix, task, worker_id), payload=payload, timeout=2.0,
+                                   consolidation=zenoh.ConsolidationMode.NONE)
+        got, first_seq, first_stream = 0, None, None
+        for r in replies:
+            if r.ok is None:
+                continue
+            data = r.ok.payload.to_bytes()
+            try:
+                msg = codec.decode_episode(data, max_payload_bytes=self.max_payload_bytes)
+            except m.ProtocolError as e:  # counted when it first arrived; do not count replays again
+                log.debug("replayed episode from %s/%s invalid: %s", task, worker_id, e)
+                continue
+            if first_seq is None or (msg.stream == stream and msg.seq < first_seq):
+                first_seq, first_stream = msg.seq, msg.stream
+            if msg.task != task:
+                self.book.reject(task, m.BAD_FIELD, "replayed episode of another task")
+                continue
+            self.ingest.enqueue(msg)
+            got += 1
+        if stream and first_stream == stream and first_seq is not None and first_seq > from_seq:
+            # The worker's cache starts after our gap: those episodes are gone.
+            self.ingest.enqueue(MarkLost(task, worker_id, stream, first_seq))
+        return got

@@ -1,0 +1,121 @@
+"""What the service keeps for each task, and where every rejected message is counted.
+
+The book is shared by the service's parts: ingest writes it, queries and status read it,
+recovery saves and restores it. Counters only grow; nothing a worker sends goes uncounted."""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections import Counter, OrderedDict
+from typing import Any
+
+from planner_service.planner import TaskPlanner
+from planner_service.seqtrack import SeqTracker
+from protocol import keys
+
+log = logging.getLogger("hp.planner")
+
+# Training groups seen per task (from the episodes' `group` info); the oldest is forgotten first.
+MAX_GROUPS_PER_TASK = 256
+MAX_GROUP_ID_CHARS = 128
+MAX_GROUP_SIZE = 4096
+
+
+class TaskState:
+    """Everything the service keeps for one task."""
+
+    def __init__(self, task: str):
+        self.task = task
+        self.planner: TaskPlanner | None = None
+        self.tracker = SeqTracker()
+        self.rejected: Counter = Counter()
+        self.duplicates = 0
+        self.received = 0
+        self.queries = Counter()
+        self.last_ckpt_step = 0
+        # group id -> {"size": n, "members": {worker_id: rank}}, from each member's latest episode
+        self.groups: OrderedDict[str, dict] = OrderedDict()
+        self.bad_group_info = 0
+
+    def note_group(self, worker_id: str, info: dict[str, Any]) -> None:
+        """Records which training group an episode's worker belongs to (its optional `group`,
+        `group_rank` and `group_size` info). Malformed group info is counted and ignored: the
+        episode itself is still good."""
+        if "group" not in info:
+            return
+        gid, rank, size = info.get("group"), info.get("group_rank"), info.get("group_size")
+        if not (isinstance(gid, str) and 0 < len(gid) <= MAX_GROUP_ID_CHARS and gid.isprintable()
+                and type(rank) is int and type(size) is int and 0 <= rank < size <= MAX_GROUP_SIZE):
+            self.bad_group_info += 1
+            return
+        group = self.groups.get(gid)
+        if group is None:
+            group = self.groups[gid] = {"size": size, "members": {}}
+            while len(self.groups) > MAX_GROUPS_PER_TASK:
+                self.groups.popitem(last=False)
+        self.groups.move_to_end(gid)
+        group["size"] = size
+        members = group["members"]
+        for other in [w for w, r in members.items() if r == rank and w != worker_id]:
+            del members[other]  # that rank is now someone else (a member replaced after a restart)
+        members[worker_id] = rank
+        for w in [w for w, r in members.items() if r >= size]:
+            del members[w]  # the group was re-formed smaller
+
+    def stats(self) -> dict[str, Any]:
+        p = self.planner
+        loss = p.last_loss if p is not None else float("nan")
+        return {
+            "episodes_received": self.received,
+            "rejected": dict(self.rejected),
+            "rejected_total": sum(self.rejected.values()),
+            "duplicates": self.duplicates,
+            "missing": self.tracker.missing(),
+            "qualified": p.qualified if p else 0,
+            "buffer_fill": p.filled if p else 0,
+            "train_steps": p.train_steps if p else 0,
+            "pending_updates": p.budget if p else 0,
+            "last_loss": None if not math.isfinite(loss) else loss,
+            "model_version": p.model_version if p else 0,
+            "ready": bool(p.ready) if p else False,
+            "goal_dim": p.s.goal_dim if p else None,
+            "k": p.s.k if p else None,
+            "queries": dict(self.queries),
+            "groups": {gid: {"size": g["size"], "members": dict(sorted(g["members"].items(), key=lambda wr: wr[1]))}
+                       for gid, g in self.groups.items()},
+            "bad_group_info": self.bad_group_info,
+        }
+
+
+class TaskBook:
+    """The tasks, created on first sight, and the counters of messages whose task is unknown."""
+
+    def __init__(self) -> None:
+        self.tasks: dict[str, TaskState] = {}
+        self._lock = threading.Lock()
+        self.invalid: Counter = Counter()  # code -> rejected messages whose task could not be read
+
+    def get(self, task: str) -> TaskState:
+        st = self.tasks.get(task)
+        if st is None:
+            with self._lock:
+                st = self.tasks.get(task)
+                if st is None:
+                    st = self.tasks[task] = TaskState(task)
+        return st
+
+    def reject(self, task: str | None, code: str, message: str) -> None:
+        """Counts a rejected episode under its task when the task is a valid name, else as invalid."""
+        ok_task = False
+        if task is not None:
+            try:
+                keys.check_chunk(task)
+                ok_task = True
+            except ValueError:
+                pass
+        if ok_task:
+            self.get(task).rejected[code] += 1
+        else:
+            self.invalid[code] += 1
+        log.warning("rejected episode (task %s): %s: %s", task, code, message)
