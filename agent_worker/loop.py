@@ -26,6 +26,7 @@ from agent_worker.envs import env_info, make_env
 from agent_worker.group import GroupMismatch, LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
 from agent_worker.her_buffer import HerReplayBuffer
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
+from protocol.keys import as_name
 
 log = logging.getLogger("hp.worker")
 
@@ -54,7 +55,7 @@ def default_run_dir(config: WorkerConfig, worker_id: str) -> Path:
 def default_worker_id() -> str:
     """<host>-<pid>; under torchrun <host>-<local rank>, which outlives a restart of the process."""
     suffix = f"l{os.environ['LOCAL_RANK']}" if started_by_torchrun() else str(os.getpid())
-    return f"{socket.gethostname()}-{suffix}".replace("/", "_").replace("*", "_")
+    return as_name(f"{socket.gethostname()}-{suffix}")
 
 
 @dataclass
@@ -257,7 +258,7 @@ class Worker:
         # Rank 0 names the group: every member then sends the same name with its episodes.
         name = self.config.group_id or (os.environ["TORCHELASTIC_RUN_ID"] if started_by_torchrun() else
                                         self.config.worker_id or default_worker_id())
-        self.group_id = g.broadcast_bytes(name.encode() if g.rank == 0 else None, src=0).decode()
+        self.group_id = g.broadcast_bytes(as_name(name).encode() if g.rank == 0 else None, src=0).decode()
         mine = (self.epoch, self.progress.cycle)
         source = pick_source(g, mine)
         data = None

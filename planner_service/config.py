@@ -40,5 +40,7 @@ class PlannerServiceConfig:
     """Largest accepted message in bytes (checked before decoding; Zenoh itself drops oversized messages silently)."""
     max_queue: int = 200_000
     """Episodes waiting for ingestion before new ones are refused (code overloaded)."""
+    max_tasks: int = 64
+    """Tasks this planner serves at most; episodes of a further task are refused (code too_many_tasks)."""
     repair_interval_s: float = 1.0
     """Seconds between replay sweeps that ask live workers for episodes the service has not seen."""

@@ -43,13 +43,20 @@ class Ingest:
 
     # ---- any thread: decode, validate, enqueue -----------------------------------------------
     def submit_payload(self, task: str | None, payload: bytes) -> None:
-        """An episode's bytes as published on `task`'s key (None: the key named no valid task)."""
+        """An episode's bytes as published on `task`'s key (None: the key was no task's episodes key, a
+        wildcard put say, and the episode is rejected with `bad_key`)."""
         try:
+            if task is None:
+                raise m.ProtocolError(m.BAD_KEY, "episodes are put on {prefix}/{task}/episodes, one task, no wildcard")
             msg = codec.decode_episode(payload, max_payload_bytes=self.max_payload_bytes)
-            if task is not None and msg.task != task:
+            if msg.task != task:
                 raise m.ProtocolError(m.BAD_FIELD, f"episode task {msg.task!r} does not match key task {task!r}")
         except m.ProtocolError as e:
             self.book.reject(task, e.code, e.message)
+            return
+        # A valid episode makes its task at once, so a bad one right behind it is counted under the task.
+        if self.book.create(msg.task) is None:
+            self._refuse_task(msg.task)
             return
         self.last_heard[(msg.task, msg.worker_id)] = time.monotonic()
         if self.queue.qsize() >= self.max_queue:
@@ -63,7 +70,10 @@ class Ingest:
 
     # ---- the ingest thread ---------------------------------------------------------------------
     def apply(self, msg: m.EpisodeMsg) -> None:
-        ts = self.book.get(msg.task)
+        ts = self.book.create(msg.task)
+        if ts is None:
+            self._refuse_task(msg.task)
+            return
         d = msg.achieved_goals.shape[1]
         with self.lock:
             # The seq is resolved even if the episode is then rejected, so a rejected episode is not a gap.
@@ -88,8 +98,14 @@ class Ingest:
         if had_holes:
             self.on_gap(msg.task, msg.worker_id)
 
+    def _refuse_task(self, task: str) -> None:
+        self.book.reject(None, m.TOO_MANY_TASKS, f"the planner serves {self.book.max_tasks} tasks already; "
+                                                 f"episode of {task!r} not taken")
+
     def mark_lost(self, item: MarkLost) -> None:
-        ts = self.book.get(item.task)
+        ts = self.book.find(item.task)
+        if ts is None:
+            return
         with self.lock:
             st = ts.tracker.streams.get((item.worker_id, item.stream))
             if st is not None:

@@ -29,6 +29,9 @@ class Queries:
     # ---- subgoals -------------------------------------------------------------------------------
     def on_subgoal_query(self, query: zenoh.Query) -> None:
         try:
+            if not keys.is_concrete(str(query.key_expr)):
+                # One error reply, from here: the status queryable stays silent on such a query.
+                raise m.ProtocolError(m.BAD_KEY, "a subgoal query names one task: {prefix}/{task}/subgoals, no wildcard")
             payload = query.payload
             if payload is None:
                 raise m.ProtocolError(m.BAD_FIELD, "a subgoal query needs a payload (SubgoalRequest)")
@@ -72,6 +75,13 @@ class Queries:
 
     def on_status_query(self, query: zenoh.Query) -> None:
         try:
+            key = str(query.key_expr)
+            if not keys.is_concrete(key):
+                # A wildcard query gets one reply in all: the subgoal queryable's error when it reaches that
+                # one too, else this one's.
+                if not zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(keys.all_subgoals_key(self.prefix))):
+                    self._error(query, m.BAD_KEY, "the status query is on {prefix}/status, no wildcard")
+                return
             query.reply(query.key_expr, codec.encode(self.status()))
         except Exception as e:
             log.exception("status query failed")

@@ -46,7 +46,9 @@ class Checkpoints:
             try:
                 keys.check_chunk(task, "task")
                 state = ckpt.load(ckpt.task_dir(self.root, task) / ckpt.FILE_NAME)
-                ts = self.book.get(task)
+                ts = self.book.create(task)
+                if ts is None:
+                    raise RuntimeError(f"more task checkpoints than --max-tasks ({self.book.max_tasks})")
                 p = TaskPlanner(self.settings_for(int(state["planner"]["settings_goal_dim"])))
                 p.load_state_dict(state["planner"])
                 ts.planner = p
@@ -142,9 +144,9 @@ class Repair:
 
     def repair(self, task: str, worker_id: str) -> int:
         """Ask one worker to resend what we have not seen; returns how many new episodes it brought."""
-        ts = self.book.get(task)
+        ts = self.book.find(task)
         with self.ingest.lock:
-            latest = ts.tracker.latest_stream(worker_id)
+            latest = ts.tracker.latest_stream(worker_id) if ts is not None else None
             stream, from_seq = (latest[0], latest[1].hi) if latest else ("", 0)
             holes_above = min(latest[1].above) if latest and latest[1].above else None
         if stream:

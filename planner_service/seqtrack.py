@@ -3,22 +3,33 @@
 from __future__ import annotations
 
 MAX_ABOVE = 200_000
+# A stream that jumps further ahead than this (a worker's default replay cache: no more could ever be
+# recovered) is flagged, and only the last MAX_SEQ_JUMP seqs it skipped count as holes (to be replayed, else
+# missing): one message must not be able to inflate `missing` by 2^53.
+MAX_SEQ_JUMP = 10_000
 
 
 class StreamSeqs:
-    __slots__ = ("hi", "above", "max_seen", "lost", "stamp")
+    __slots__ = ("hi", "above", "max_seen", "lost", "stamp", "jumps")
 
-    def __init__(self, hi=0, above=(), max_seen=-1, lost=0, stamp=0):
+    def __init__(self, hi=0, above=(), max_seen=-1, lost=0, stamp=0, jumps=0):
         self.hi = int(hi)  # every seq < hi is resolved (seen or declared lost)
         self.above = set(int(x) for x in above)  # seen seqs > hi
         self.max_seen = int(max_seen)
         self.lost = int(lost)
         self.stamp = int(stamp)
+        self.jumps = int(jumps)  # times the stream leapt more than MAX_SEQ_JUMP ahead
 
     def observe(self, seq: int) -> bool:
         """True if seq is new (and records it), False for a duplicate."""
         if seq < self.hi or seq in self.above:
             return False
+        if seq > max(self.max_seen, self.hi - 1) + MAX_SEQ_JUMP:
+            # Everything seen lies below seq - MAX_SEQ_JUMP: resolve it all, uncounted, and keep the last
+            # MAX_SEQ_JUMP seqs before this one as holes, which a replay from the worker's cache can fill.
+            self.jumps += 1
+            self.above.clear()
+            self.hi = seq - MAX_SEQ_JUMP
         self.max_seen = max(self.max_seen, seq)
         if seq == self.hi:
             self.hi += 1
@@ -50,7 +61,7 @@ class StreamSeqs:
             self.hi += 1
 
     def state(self) -> list:
-        return [self.hi, sorted(self.above), self.max_seen, self.lost, self.stamp]
+        return [self.hi, sorted(self.above), self.max_seen, self.lost, self.stamp, self.jumps]
 
 
 class SeqTracker:
@@ -83,6 +94,9 @@ class SeqTracker:
     def missing(self) -> int:
         return sum(st.missing() for st in self.streams.values())
 
+    def jumps(self) -> int:
+        return sum(st.jumps for st in self.streams.values())
+
     def state(self) -> dict:
         return {"clock": self._clock,
                 "streams": [[w, s, *st.state()] for (w, s), st in self.streams.items()]}
@@ -90,5 +104,5 @@ class SeqTracker:
     def load(self, st: dict) -> None:
         self._clock = int(st["clock"])
         self.streams = {}
-        for w, s, hi, above, max_seen, lost, stamp in st["streams"]:
-            self.streams[(w, s)] = StreamSeqs(hi, above, max_seen, lost, stamp)
+        for w, s, *fields in st["streams"]:  # older checkpoints lack the last field (jumps)
+            self.streams[(w, s)] = StreamSeqs(*fields)

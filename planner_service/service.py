@@ -38,7 +38,7 @@ class PlannerService:
         self.prefix = keys.check_prefix(config.prefix)
         self.stop = threading.Event()
         self.train_wake = threading.Event()
-        self.book = TaskBook()
+        self.book = TaskBook(config.max_tasks)
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
                              on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid))
         self.repair = Repair(self.prefix, self.book, self.ingest, config.repair_interval_s, config.max_payload_bytes,
@@ -59,7 +59,11 @@ class PlannerService:
 
     def on_episode(self, sample: zenoh.Sample) -> None:
         try:
-            self.ingest.submit_payload(keys.parse_task(self.prefix, str(sample.key_expr)), sample.payload.to_bytes())
+            key = str(sample.key_expr)
+            task = keys.parse_task(self.prefix, key)
+            if task is not None and key != keys.episodes_key(self.prefix, task):
+                task = None  # a put on a wildcard key that our subscription intersects: rejected (bad_key)
+            self.ingest.submit_payload(task, sample.payload.to_bytes())
         except Exception as e:  # never let a callback raise
             log.exception("episode callback failed: %s", e)
 
@@ -148,7 +152,9 @@ def run(config: PlannerServiceConfig, stop_event: threading.Event | None = None)
     with PlannerService(config) as svc:
         last = time.monotonic()
         while not stop_event.wait(0.2):
+            svc.book.log_summary()
             if time.monotonic() - last >= config.status_log_interval_s:
                 last = time.monotonic()
                 log.info(svc.status_line())
+        svc.book.log_summary(force=True)
         log.info(svc.status_line())

@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import Counter, OrderedDict
 from typing import Any
 
@@ -18,7 +19,6 @@ log = logging.getLogger("hp.planner")
 
 # Training groups seen per task (from the episodes' `group` info); the oldest is forgotten first.
 MAX_GROUPS_PER_TASK = 256
-MAX_GROUP_ID_CHARS = 128
 MAX_GROUP_SIZE = 4096
 
 
@@ -45,8 +45,7 @@ class TaskState:
         if "group" not in info:
             return
         gid, rank, size = info.get("group"), info.get("group_rank"), info.get("group_size")
-        if not (isinstance(gid, str) and 0 < len(gid) <= MAX_GROUP_ID_CHARS and gid.isprintable()
-                and type(rank) is int and type(size) is int and 0 <= rank < size <= MAX_GROUP_SIZE):
+        if not (keys.is_name(gid) and type(rank) is int and type(size) is int and 0 <= rank < size <= MAX_GROUP_SIZE):
             self.bad_group_info += 1
             return
         group = self.groups.get(gid)
@@ -72,6 +71,7 @@ class TaskState:
             "rejected_total": sum(self.rejected.values()),
             "duplicates": self.duplicates,
             "missing": self.tracker.missing(),
+            "seq_jumps": self.tracker.jumps(),
             "qualified": p.qualified if p else 0,
             "buffer_fill": p.filled if p else 0,
             "train_steps": p.train_steps if p else 0,
@@ -89,33 +89,62 @@ class TaskState:
 
 
 class TaskBook:
-    """The tasks, created on first sight, and the counters of messages whose task is unknown."""
+    """The tasks, and the counters of rejected messages that belong to no task.
 
-    def __init__(self) -> None:
+    A task is created only by a valid episode (or its checkpoint), and at most `max_tasks` of them:
+    junk, however much of it, cannot make tasks. Rejections are logged in full the first
+    `LOG_FIRST` times per code, then summed into one line every `LOG_EVERY_S` seconds."""
+
+    LOG_FIRST = 5
+    LOG_EVERY_S = 10.0
+
+    def __init__(self, max_tasks: int = 64) -> None:
         self.tasks: dict[str, TaskState] = {}
+        self.max_tasks = max_tasks
         self._lock = threading.Lock()
-        self.invalid: Counter = Counter()  # code -> rejected messages whose task could not be read
+        self.invalid: Counter = Counter()  # code -> rejected messages of no known task
+        self._logged: Counter = Counter()  # code -> rejections logged in full
+        self._unlogged: Counter = Counter()  # code -> rejections since the last summary line
+        self._last_summary = time.monotonic()
 
-    def get(self, task: str) -> TaskState:
+    def find(self, task: str) -> TaskState | None:
+        return self.tasks.get(task)
+
+    def create(self, task: str) -> TaskState | None:
+        """The task's state, made if it is new; None when the book is full (the caller rejects)."""
         st = self.tasks.get(task)
         if st is None:
+            keys.check_chunk(task, "task")  # a task name becomes a checkpoint directory
             with self._lock:
                 st = self.tasks.get(task)
                 if st is None:
+                    if len(self.tasks) >= self.max_tasks:
+                        return None
                     st = self.tasks[task] = TaskState(task)
         return st
 
     def reject(self, task: str | None, code: str, message: str) -> None:
-        """Counts a rejected episode under its task when the task is a valid name, else as invalid."""
-        ok_task = False
-        if task is not None:
-            try:
-                keys.check_chunk(task)
-                ok_task = True
-            except ValueError:
-                pass
-        if ok_task:
-            self.get(task).rejected[code] += 1
+        """Counts a rejected message under its task if that task exists, else under `invalid`."""
+        st = self.tasks.get(task) if task is not None else None
+        if st is not None:
+            st.rejected[code] += 1
         else:
             self.invalid[code] += 1
-        log.warning("rejected episode (task %s): %s: %s", task, code, message)
+        if self._logged[code] < self.LOG_FIRST:
+            self._logged[code] += 1
+            more = " (further ones of this code are summed every %.0f s)" if self._logged[code] == self.LOG_FIRST else ""
+            log.warning("rejected (task %s): %s: %s" + more, ascii(task), code, ascii(message[:300]),
+                        *([self.LOG_EVERY_S] if more else []))
+        else:
+            self._unlogged[code] += 1
+        self.log_summary()
+
+    def log_summary(self, force: bool = False) -> None:
+        """One line with the rejections not logged one by one, at most every LOG_EVERY_S seconds."""
+        now = time.monotonic()
+        if self._unlogged and (force or now - self._last_summary >= self.LOG_EVERY_S):
+            counts, self._unlogged = self._unlogged, Counter()
+            log.warning("rejected in the last %.0f s: %s", now - self._last_summary,
+                        ", ".join(f"{c} {n}" for c, n in sorted(counts.items())))
+        if force or now - self._last_summary >= self.LOG_EVERY_S:
+            self._last_summary = now

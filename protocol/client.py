@@ -42,7 +42,7 @@ class PlannerClient:
         self.max_payload_bytes = max_payload_bytes
         self.stream = secrets.token_hex(4)  # one per client instance: a restarted worker starts a new stream
         self.counters: dict[str, int] = {"ok": 0, "not_ready": 0, "timeout": 0, "error": 0, "no_reply": 0,
-                                         "published": 0, "replayed": 0}
+                                         "published": 0, "replayed": 0, "replay_wildcard_ignored": 0}
         self.last_error: m.ErrorReply | None = None
         self._seq = 0
         self._lock = threading.Lock()
@@ -65,6 +65,11 @@ class PlannerClient:
 
     def _on_replay(self, query: zenoh.Query) -> None:
         try:
+            if not keys.is_concrete(str(query.key_expr)):
+                # Not addressed to this worker (`hp/**` would have every worker resend its cache): no reply,
+                # so the planner's one answer to such a query stays the only one.
+                self.counters["replay_wildcard_ignored"] += 1
+                return
             req = codec.decode_replay_request(query.payload.to_bytes() if query.payload is not None else b"")
             with self._lock:
                 items = list(self._cache)

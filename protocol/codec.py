@@ -24,6 +24,7 @@ MAX_STR_LEN = 256
 MAX_K = 32
 MAX_GOAL_DIM = 64
 MAX_EPISODE_STEPS = 100_000
+MAX_SEQ = 2**53 - 1  # exact in a float64, so a controller in any language can count to it
 DTYPE_WHITELIST = {"<f4": np.float32, "<f8": np.float64, "<f2": np.float16, "<i4": np.int32, "<i8": np.int64}
 
 
@@ -79,10 +80,11 @@ def _get(obj: dict, name: str, types, *, required: bool = True, default=None):
 
 
 def _get_str(obj: dict, name: str, *, required: bool = True, default: str = "", chunk: bool = False) -> str:
+    """A string field; `chunk`: a name (keys.NAME_ALPHABET), which may be empty only if it is optional."""
     s = _get(obj, name, str, required=required, default=default)
     if len(s) > MAX_STR_LEN:
         raise ProtocolError(m.BAD_FIELD, f"field {name!r} longer than {MAX_STR_LEN} characters")
-    if chunk:
+    if chunk and (s or required):
         try:
             check_chunk(s, name)
         except ValueError as e:
@@ -164,10 +166,8 @@ def decode_episode(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLO
     _expect_type(obj, m.T_EPISODE)
     task = _get_str(obj, "task", chunk=True)
     worker_id = _get_str(obj, "worker_id", chunk=True)
-    stream = _get_str(obj, "stream", required=False, default="")
-    seq = _get(obj, "seq", int)
-    if seq < 0:
-        raise ProtocolError(m.BAD_FIELD, f"seq must be >= 0, got {seq}")
+    stream = _get_str(obj, "stream", required=False, default="", chunk=True)
+    seq = _get_seq(obj, "seq")
     success = _get(obj, "success", bool)
     length = _get(obj, "length", int)
     ag = decode_array(obj.get("achieved_goals") if "achieved_goals" in obj else _missing("achieved_goals"),
@@ -191,6 +191,13 @@ def decode_episode(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLO
             raise ProtocolError(m.BAD_FIELD, "info must map strings to scalars (str, int, float, bool)")
     return m.EpisodeMsg(task=task, worker_id=worker_id, seq=seq, achieved_goals=ag, desired_goal=dg,
                         success=success, length=length, stream=stream, info=dict(info))
+
+
+def _get_seq(obj: dict, name: str) -> int:
+    seq = _get(obj, name, int)
+    if not 0 <= seq <= MAX_SEQ:
+        raise ProtocolError(m.BAD_FIELD, f"{name} must be in 0..2^53-1, got {seq}")
+    return seq
 
 
 def _missing(name):
@@ -254,8 +261,11 @@ def decode_status(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLOA
 def decode_replay_request(payload: bytes) -> m.ReplayRequest:
     obj = _unpack(payload, 4096)
     _expect_type(obj, m.T_REPLAY_REQUEST)
-    return m.ReplayRequest(from_seq=_get(obj, "from_seq", int), max_count=_get(obj, "max_count", int),
-                           stream=_get_str(obj, "stream", required=False, default=""))
+    max_count = _get(obj, "max_count", int)
+    if not 0 <= max_count <= MAX_SEQ:
+        raise ProtocolError(m.BAD_FIELD, f"max_count must be in 0..2^53-1, got {max_count}")
+    return m.ReplayRequest(from_seq=_get_seq(obj, "from_seq"), max_count=max_count,
+                           stream=_get_str(obj, "stream", required=False, default="", chunk=True))
 
 
 def error_bytes(code: str, message: str) -> bytes:

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
 import os
 import signal
 import subprocess
@@ -16,7 +14,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from conftest import free_port, wait_for
+from conftest import wait_for
 from planner_service.config import PlannerServiceConfig
 from planner_service.planner import PlannerHyperParams
 from planner_service.service import PlannerService, run
@@ -168,6 +166,44 @@ def test_bad_inputs_get_error_codes_and_service_keeps_serving(port, client_sessi
         s.put(ek, ek_payload(worker_id="foreign", seq=0))
         assert wait_for(lambda: task_stats(svc)["episodes_received"] == 2)
         assert codec.decode_reply(raw_query(s, key, good)[0][1]).ready
+
+
+def test_wildcards_and_hostile_names_get_one_error_and_make_no_task(port, client_session_factory, tmp_path):
+    ckpt_dir = tmp_path / "ckpt"
+    with PlannerService(service_config(port, checkpoint_dir=str(ckpt_dir), warmup_episodes=1)) as svc:
+        s = client_session_factory(port)
+        worker = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
+        rng = np.random.default_rng(0)
+        worker.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: task_stats(svc).get("ready"), 30)
+        good_req = codec.encode(m.SubgoalRequest(TASK, np.zeros(3), np.ones(3)))
+        # A wildcard get reaches the subgoal and the status queryables (and the worker's replay cache): one
+        # reply in all, an error; before, `hp/**` had status and subgoals answer both.
+        for key in ("hp/**", "hp/*", "hp/*/subgoals", "hp/st$*"):
+            replies = raw_query(s, key, good_req)
+            assert [kind for kind, _ in replies] == ["err"], (key, replies)
+            assert [(kind, codec.decode_error(body).code) for kind, body in replies] == [("err", "bad_key")], key
+        assert worker.counters["replayed"] == 0
+        # A valid episode put on a wildcard key, or on a task named `..` (whose checkpoint would land in the
+        # parent directory), is refused, and so is one naming a task with a NUL.
+        ep = lambda task, seq: codec.encode(m.EpisodeMsg(task, "w9", seq, traj(rng), np.ones(3), True, 20))  # noqa: E731
+        s.put("hp/**", ep(TASK, 0))
+        s.put("hp/../episodes", ep("..", 0))
+        s.put(keys.episodes_key("hp", TASK), msgpack.packb({**msgpack.unpackb(ep(TASK, 1)), "task": "a\x00b"}))
+        # 1,000 junk puts on 1,000 task names make no task (they made 1,000 before).
+        for i in range(1000):
+            s.put(keys.episodes_key("hp", f"junk{i}"), b"\xc1")
+        assert wait_for(lambda: sum(svc.book.invalid.values()) == 4 + 1002, 30), dict(svc.book.invalid)
+        assert dict(svc.book.invalid) == {"query:bad_key": 4, "bad_key": 2, "not_msgpack": 1000}
+        assert wait_for(lambda: task_stats(svc)["rejected"] == {"bad_field": 1})
+        assert set(svc.tasks) == {TASK} and task_stats(svc)["episodes_received"] == 1
+        # One episode with seq 2^53 - 1 is a jump, flagged, not 2^53 missing; status still answers.
+        worker._seq = 2**53 - 1
+        worker.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: task_stats(svc)["seq_jumps"] == 1)
+        assert task_stats(svc)["missing"] <= 10_000 and codec.decode_status(raw_query(s, "hp/status", None)[0][1])
+        worker.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"] and sorted(p.name for p in ckpt_dir.iterdir()) == [TASK]
 
 
 def test_restart_from_checkpoint_same_subgoals_and_buffer(port, client_session_factory, tmp_path):

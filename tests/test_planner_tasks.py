@@ -1,4 +1,8 @@
 """The planner's per-task book: training groups read from the episodes' info, without Zenoh."""
+import logging
+
+import pytest
+
 from planner_service.tasks import MAX_GROUPS_PER_TASK, TaskBook, TaskState
 
 
@@ -45,10 +49,51 @@ def test_groups_per_task_are_bounded_oldest_forgotten_first():
     assert len(names) == MAX_GROUPS_PER_TASK and names[-1] == "g5" and "g4" not in names and "g6" in names
 
 
-def test_rejects_are_counted_under_their_task_or_as_invalid():
+def test_rejects_never_create_tasks_and_land_under_existing_ones():
     book = TaskBook()
+    book.create("FetchPush-v4")
     book.reject("FetchPush-v4", "non_finite", "nan")
-    book.reject("bad/task", "bad_field", "slash")
-    book.reject(None, "not_msgpack", "junk")
-    assert dict(book.get("FetchPush-v4").rejected) == {"non_finite": 1}
-    assert dict(book.invalid) == {"bad_field": 1, "not_msgpack": 1} and set(book.tasks) == {"FetchPush-v4"}
+    for i in range(1000):  # 1,000 junk puts on 1,000 names made 1,000 tasks before
+        book.reject(f"junk{i}", "not_msgpack", "junk")
+    book.reject(None, "bad_key", "wildcard")
+    assert dict(book.find("FetchPush-v4").rejected) == {"non_finite": 1}
+    assert dict(book.invalid) == {"not_msgpack": 1000, "bad_key": 1} and set(book.tasks) == {"FetchPush-v4"}
+
+
+def test_tasks_are_capped_and_named_safely():
+    book = TaskBook(max_tasks=2)
+    assert book.create("a") is not None and book.create("b") is not None
+    assert book.create("c") is None and book.create("a") is book.find("a")
+    with pytest.raises(ValueError):
+        book.create("..")
+
+
+def test_rejections_are_logged_in_full_a_few_times_then_summed(caplog):
+    book = TaskBook()
+    with caplog.at_level(logging.WARNING, logger="hp.planner"):
+        for _ in range(20_000):
+            book.reject(None, "not_msgpack", "junk\x00\u202e")
+        book.log_summary(force=True)
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == TaskBook.LOG_FIRST + 1, lines
+    assert lines[-1].endswith(f"not_msgpack {20_000 - TaskBook.LOG_FIRST}")
+    assert all("\x00" not in x and "\u202e" not in x for x in lines)  # control characters are escaped
+    assert book.invalid["not_msgpack"] == 20_000
+
+
+def test_ingest_refuses_a_task_beyond_the_cap_with_a_code():
+    import numpy as np
+
+    from planner_service.ingest import Ingest
+    from planner_service.planner import PlannerHyperParams, PlannerSettings
+    from protocol import codec
+    from protocol import messages as m
+
+    book = TaskBook(max_tasks=1)
+    ingest = Ingest(book, lambda d: PlannerSettings.for_task(PlannerHyperParams(), d), 1 << 20, 100,
+                    on_qualified=lambda: None, on_gap=lambda task, wid: None)
+    ag = np.linspace(0, 1, 9, dtype=np.float32).reshape(3, 3)
+    for task in ("FetchPush-v4", "FetchSlide-v4"):
+        ingest.submit_payload(task, codec.encode(m.EpisodeMsg(task, "w0", 0, ag, ag[-1], True, 2)))
+    assert set(book.tasks) == {"FetchPush-v4"} and dict(book.invalid) == {"too_many_tasks": 1}
+    assert ingest.queue.qsize() == 1

@@ -179,6 +179,34 @@ def test_keys():
         keys.status_key("hp/")
 
 
+def test_names_come_from_one_safe_alphabet():
+    for good in ("FetchPush-v4", "gymnasium_robotics:FetchPush-v4", "vm-l0", "worker-0", "_x", "a" * 128, "3f9a.b"):
+        assert keys.check_chunk(good) == good
+    # `..` would put a task's checkpoint in the parent directory; NUL breaks every checkpoint; the others
+    # are control or bidi characters that go raw into logs, or too long, or not ASCII
+    for bad in ("..", ".", ".hidden", "-rf", "a\x00b", "a\u202eb", "a\nb", "x" * 129, "caf\u00e9", "a b", "a\\b"):
+        with pytest.raises(ValueError, match="not a legal name"):
+            keys.check_chunk(bad)
+        assert code_of(codec.decode_episode, raw_episode(task=bad)) == "bad_field"
+        assert code_of(codec.decode_episode, raw_episode(stream=bad)) == "bad_field"
+    assert keys.parse_task("hp", "hp/../episodes") is None and keys.parse_task("hp", "hp/**") is None
+    assert keys.parse_task("hp", "hp/*/episodes") is None and keys.parse_presence("hp", "hp/T/workers/a\x00") is None
+    assert keys.is_concrete("hp/FetchPush-v4/subgoals") and not keys.is_concrete("hp/**")
+    for text, name in (("vm-l0", "vm-l0"), ("my host/42", "my_host_42"), ("..", "_.."), ("", "_"), ("é" * 200, "_" * 128)):
+        assert keys.as_name(text) == name and keys.is_name(name)
+    assert not keys.is_concrete("hp/Fetch$*/subgoals")
+
+
+def test_seq_is_bounded_so_gap_counts_cannot_overflow():
+    assert codec.decode_episode(raw_episode(seq=2**53 - 1)).seq == 2**53 - 1
+    assert code_of(codec.decode_episode, raw_episode(seq=2**53)) == "bad_field"
+    assert code_of(codec.decode_episode, raw_episode(seq=2**64 - 1)) == "bad_field"
+    big = codec.encode(m.ReplayRequest(from_seq=0, max_count=1))
+    d = msgpack.unpackb(big)
+    d["from_seq"] = 2**63
+    assert code_of(codec.decode_replay_request, msgpack.packb(d)) == "bad_field"
+
+
 # ---------------------------------------------------------------- the document's bytes are exact
 def _hex_blocks(text: str, name: str) -> bytes:
     mt = re.search(rf"<!-- hex:{name} -->\s*```\n(.*?)```", text, re.S)
