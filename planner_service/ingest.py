@@ -11,7 +11,10 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
 from planner_service.planner import PlannerSettings, TaskPlanner
+from planner_service.plausible import GoalBounds
 from planner_service.tasks import TaskBook
 from protocol import codec
 from protocol import messages as m
@@ -89,7 +92,14 @@ class Ingest:
                 return
             if ts.planner is None:
                 ts.planner = TaskPlanner(self.settings_for(d))
+                ts.bounds = GoalBounds(d)
                 log.info("new task %s: goal size %d, k %d", msg.task, d, ts.planner.s.k)
+            if not ts.bounds.admits(msg.achieved_goals):
+                lo, hi = ts.bounds.box()
+                self.book.reject(msg.task, m.IMPLAUSIBLE, f"achieved goals of {msg.worker_id} leave the task's plausible "
+                                                          f"range {np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()}")
+                return
+            ts.bounds.observe(msg.achieved_goals)
             ts.received += 1
             ts.note_group(msg.worker_id, msg.info)
             qualified = ts.planner.ingest(msg.achieved_goals)

@@ -21,6 +21,7 @@ import zenoh
 from planner_service import checkpoint as ckpt
 from planner_service.ingest import Ingest, MarkLost
 from planner_service.planner import PlannerSettings, TaskPlanner
+from planner_service.plausible import GoalBounds
 from planner_service.tasks import TaskBook, TaskState
 from protocol import codec, keys
 from protocol import messages as m
@@ -52,6 +53,9 @@ class Checkpoints:
                 p = TaskPlanner(self.settings_for(int(state["planner"]["settings_goal_dim"])))
                 p.load_state_dict(state["planner"])
                 ts.planner = p
+                ts.bounds = GoalBounds(p.s.goal_dim)
+                if "bounds" in state:  # older checkpoints learn them again
+                    ts.bounds.load(state["bounds"])
                 ts.tracker.load(state["tracker"])
                 ts.received = int(state["received"])
                 ts.duplicates = int(state["duplicates"])
@@ -67,7 +71,8 @@ class Checkpoints:
             return
         with self.ingest_lock:
             state = {"planner": ts.planner.state_dict(), "tracker": ts.tracker.state(), "received": ts.received,
-                     "duplicates": ts.duplicates, "rejected": dict(ts.rejected), "task": ts.task}
+                     "duplicates": ts.duplicates, "rejected": dict(ts.rejected), "task": ts.task,
+                     "bounds": ts.bounds.state()}
         path = ckpt.save(self.root, ts.task, state)
         ts.last_ckpt_step = state["planner"]["train_steps"]
         if self.keep_snapshots:

@@ -11,6 +11,7 @@ import time
 from collections import Counter, OrderedDict
 from typing import Any
 
+from planner_service.plausible import GoalBounds
 from planner_service.planner import TaskPlanner
 from planner_service.seqtrack import SeqTracker
 from protocol import keys
@@ -28,6 +29,7 @@ class TaskState:
     def __init__(self, task: str):
         self.task = task
         self.planner: TaskPlanner | None = None
+        self.bounds: GoalBounds | None = None  # made with the planner, from the task's goal size
         self.tracker = SeqTracker()
         self.rejected: Counter = Counter()
         self.duplicates = 0
@@ -81,6 +83,8 @@ class TaskState:
             "ready": bool(p.ready) if p else False,
             "goal_dim": p.s.goal_dim if p else None,
             "k": p.s.k if p else None,
+            "goal_bounds": None if self.bounds is None or not self.bounds.learned else
+            [[float(a), float(b)] for a, b in zip(*self.bounds.box())],
             "queries": dict(self.queries),
             "groups": {gid: {"size": g["size"], "members": dict(sorted(g["members"].items(), key=lambda wr: wr[1]))}
                        for gid, g in self.groups.items()},

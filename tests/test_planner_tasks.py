@@ -97,3 +97,57 @@ def test_ingest_refuses_a_task_beyond_the_cap_with_a_code():
         ingest.submit_payload(task, codec.encode(m.EpisodeMsg(task, "w0", 0, ag, ag[-1], True, 2)))
     assert set(book.tasks) == {"FetchPush-v4"} and dict(book.invalid) == {"too_many_tasks": 1}
     assert ingest.queue.qsize() == 1
+
+
+def test_goal_bounds_learn_a_box_then_refuse_what_leaves_it_far():
+    import numpy as np
+
+    from planner_service.plausible import ABS_LIMIT, LEARN_EPISODES, GoalBounds
+
+    rng = np.random.default_rng(0)
+    b = GoalBounds(3)
+    assert not b.admits(np.full((2, 3), 2 * ABS_LIMIT)) and b.admits(np.full((2, 3), 1e5))  # before learning
+    for _ in range(LEARN_EPISODES):
+        ag = rng.uniform([1.0, 0.4, 0.4], [1.6, 1.1, 0.5], (51, 3))
+        assert b.admits(ag)
+        b.observe(ag)
+    lo, hi = b.box()
+    assert np.all(b.hi - b.lo < 1)  # so the margin is 10 x 1 on each side
+    assert np.allclose(lo, b.lo - 10) and np.allclose(hi, b.hi + 10)
+    assert b.admits(np.full((2, 3), 5.0)) and not b.admits(np.array([[1.3, 0.7, 0.45], [1e3, 0.7, 0.45]]))
+    c = GoalBounds(3)
+    c.load(b.state())
+    assert np.array_equal(c.box()[0], lo) and c.learned
+
+
+def test_a_thousand_absurd_episodes_leave_the_plans_where_they_were():
+    import numpy as np
+
+    from planner_service.ingest import Ingest
+    from planner_service.planner import PlannerSettings
+    from protocol import codec
+    from protocol import messages as m
+
+    book = TaskBook()
+    settings = PlannerSettings(goal_dim=3, k=2, warmup_episodes=30, batch_size=16, buffer_episodes=100)
+    ingest = Ingest(book, lambda d: settings, 1 << 20, 10_000, on_qualified=lambda: None, on_gap=lambda t, w: None)
+    rng = np.random.default_rng(0)
+
+    def episode(seq, scale=1.0):
+        start = rng.uniform(-0.5, 0.5, 3)
+        ag = np.linspace(start, start + 0.3, 11).astype(np.float32) * scale
+        return codec.decode_episode(codec.encode(m.EpisodeMsg("T", "w", seq, ag, ag[-1], True, 10)))
+
+    for seq in range(40):
+        ingest.apply(episode(seq))
+    p = book.find("T").planner
+    for _ in range(50):
+        p.train_step()
+    p.publish()
+    before, stats_before = p.plan(np.zeros(3), np.ones(3)), dict(book.find("T").stats())
+    for seq in range(40, 1040):
+        ingest.apply(episode(seq, scale=1e30 if seq % 2 else 1e3))
+    after = p.plan(np.zeros(3), np.ones(3))
+    assert np.array_equal(before[0], after[0]) and p.filled == stats_before["buffer_fill"] and p.budget == stats_before["pending_updates"]
+    assert book.find("T").stats()["rejected"] == {"implausible": 1000}
+    assert np.all(np.abs(p.norm.mean) < 1)  # the normaliser never saw them
