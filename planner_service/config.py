@@ -40,6 +40,9 @@ class PlannerServiceConfig:
     """Largest accepted message in bytes (checked before decoding; Zenoh itself drops oversized messages silently)."""
     max_queue: int = 200_000
     """Episodes waiting for ingestion before new ones are refused (code overloaded)."""
+    max_queue_bytes: int = 256 * 2**20
+    """Bytes of achieved goals waiting for ingestion before new episodes are refused (code overloaded): the
+    queue is bounded in memory too, whatever the episodes' size."""
     max_tasks: int = 64
     """Tasks this planner serves at most; episodes of a further task are refused (code too_many_tasks)."""
     repair_interval_s: float = 1.0

@@ -21,6 +21,8 @@ from protocol import messages as m
 
 log = logging.getLogger("hp.planner")
 
+MAX_LAST_HEARD = 100_000  # (task, worker) pairs whose last episode time is kept for the repair sweep
+
 
 @dataclass(frozen=True)
 class MarkLost:
@@ -33,11 +35,15 @@ class MarkLost:
 
 class Ingest:
     def __init__(self, book: TaskBook, settings_for: Callable[[int], PlannerSettings], max_payload_bytes: int,
-                 max_queue: int, on_qualified: Callable[[], None], on_gap: Callable[[str, str], None]) -> None:
+                 max_queue: int, on_qualified: Callable[[], None], on_gap: Callable[[str, str], None],
+                 max_queue_bytes: int = 256 * 2**20) -> None:
         self.book = book
         self.settings_for = settings_for  # goal size -> the settings of a new task's planner
         self.max_payload_bytes = max_payload_bytes
         self.max_queue = max_queue
+        self.max_queue_bytes = max_queue_bytes
+        self._queued_bytes = 0  # achieved-goal bytes of the episodes in the queue
+        self._bytes_lock = threading.Lock()
         self.on_qualified = on_qualified  # an episode qualified: training has work
         self.on_gap = on_gap  # (task, worker_id) has a hole in its seqs: ask it to replay
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -61,15 +67,34 @@ class Ingest:
         if self.book.create(msg.task) is None:
             self._refuse_task(msg.task)
             return
-        self.last_heard[(msg.task, msg.worker_id)] = time.monotonic()
-        if self.queue.qsize() >= self.max_queue:
+        self._heard(msg.task, msg.worker_id)
+        nbytes = msg.achieved_goals.nbytes
+        with self._bytes_lock:
+            full = self.queue.qsize() >= self.max_queue or self._queued_bytes + nbytes > self.max_queue_bytes
+            if not full:
+                self._queued_bytes += nbytes
+        if full:
             self.book.reject(msg.task, m.OVERLOADED, "ingest queue full")
             return
         self.queue.put(msg)
 
+    def _heard(self, task: str, worker_id: str) -> None:
+        self.last_heard[(task, worker_id)] = time.monotonic()
+        if len(self.last_heard) > MAX_LAST_HEARD:  # forget the half heard from longest ago
+            keep = sorted(self.last_heard.items(), key=lambda kv: kv[1])[len(self.last_heard) // 2:]
+            self.last_heard = dict(keep)
+
     def enqueue(self, item: m.EpisodeMsg | MarkLost) -> None:
-        """A decoded episode (a replayed one) or a MarkLost, applied in order with the rest."""
+        """A decoded episode (a replayed one: at most one replay's worth) or a MarkLost, applied in order
+        with the rest."""
+        if isinstance(item, m.EpisodeMsg):
+            with self._bytes_lock:
+                self._queued_bytes += item.achieved_goals.nbytes
         self.queue.put(item)
+
+    @property
+    def queued_bytes(self) -> int:
+        return self._queued_bytes
 
     # ---- the ingest thread ---------------------------------------------------------------------
     def apply(self, msg: m.EpisodeMsg) -> None:
@@ -131,6 +156,8 @@ class Ingest:
                 if isinstance(item, MarkLost):
                     self.mark_lost(item)
                 else:
+                    with self._bytes_lock:
+                        self._queued_bytes -= item.achieved_goals.nbytes
                     self.apply(item)
             except Exception as e:
                 log.exception("ingest failed: %s", e)

@@ -29,6 +29,7 @@ from protocol import messages as m
 log = logging.getLogger("hp.planner")
 
 GIVE_UP_AFTER_REPLAYS = 3
+MAX_LIVE_WORKERS = 10_000  # presence tokens tracked (and swept for replays); more are counted and ignored
 
 
 class Checkpoints:
@@ -114,6 +115,9 @@ class Repair:
                 return
             with self.live_lock:
                 if sample.kind == zenoh.SampleKind.PUT:
+                    if len(self.live) >= MAX_LIVE_WORKERS and tw not in self.live:
+                        self.book.invalid["presence:too_many_workers"] += 1
+                        return
                     self.live.add(tw)
                     self.due.add(tw)
                     self.wake.set()

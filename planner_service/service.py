@@ -40,7 +40,8 @@ class PlannerService:
         self.train_wake = threading.Event()
         self.book = TaskBook(config.max_tasks)
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
-                             on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid))
+                             on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid),
+                             max_queue_bytes=config.max_queue_bytes)
         self.repair = Repair(self.prefix, self.book, self.ingest, config.repair_interval_s, config.max_payload_bytes,
                              self.stop)
         self.checkpoints = Checkpoints(config.checkpoint_dir, self.book, self.ingest.lock, config.keep_snapshots,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from conftest import wait_for
 from planner_service.config import PlannerServiceConfig
@@ -362,3 +364,33 @@ def test_an_invalid_episode_in_a_stream_is_not_refetched_forever(port, client_se
                         svc.tasks[TASK].tracker.streams[("w0", w.stream)].hi == 5, 20)
         assert task_stats(svc)["rejected"] == {"non_finite": 1}  # replays are not counted again
         w.close()
+
+
+def _rss_mib() -> float:
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS")
+
+
+def test_a_flood_of_junk_keeps_memory_and_log_bounded(port, client_session_factory, caplog):
+    with PlannerService(service_config(port)) as svc:
+        s = client_session_factory(port)
+        rng = np.random.default_rng(0)
+        good = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
+        good.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: task_stats(svc).get("episodes_received") == 1)
+        rss_before = _rss_mib()
+        junk = [b"\xc1" * 100, msgpack.packb({"v": 1, "type": "episode"}), msgpack.packb({"v": 7})]
+        with caplog.at_level(logging.INFO, logger="hp.planner"):
+            for i in range(20_000):
+                s.put(keys.episodes_key("hp", f"junk{i % 5000}" if i % 2 else TASK), junk[i % 3],
+                      congestion_control=zenoh.CongestionControl.BLOCK)
+            assert wait_for(lambda: sum(svc.book.invalid.values()) + task_stats(svc)["rejected_total"] == 20_000, 60)
+            svc.book.log_summary(force=True)
+        rss_growth = _rss_mib() - rss_before
+        log_bytes = sum(len(r.getMessage()) for r in caplog.records)
+        print(f"flood of 20,000 junk puts: RSS +{rss_growth:.1f} MiB, {len(caplog.records)} log lines, {log_bytes} bytes")
+        assert set(svc.tasks) == {TASK}  # 5,000 junk task names made no task
+        assert log_bytes < 10_000 and rss_growth < 50, (log_bytes, rss_growth)  # 4 MB of log before
+        assert good.plan(np.zeros(3), np.ones(3)) is None and good.counters["not_ready"] == 1  # still answering

@@ -151,3 +151,24 @@ def test_a_thousand_absurd_episodes_leave_the_plans_where_they_were():
     assert np.array_equal(before[0], after[0]) and p.filled == stats_before["buffer_fill"] and p.budget == stats_before["pending_updates"]
     assert book.find("T").stats()["rejected"] == {"implausible": 1000}
     assert np.all(np.abs(p.norm.mean) < 1)  # the normaliser never saw them
+
+
+def test_the_ingest_queue_is_bounded_in_bytes():
+    import numpy as np
+
+    from planner_service.ingest import Ingest
+    from planner_service.planner import PlannerHyperParams, PlannerSettings
+    from protocol import codec
+    from protocol import messages as m
+
+    book = TaskBook()
+    ag = np.zeros((1001, 3), np.float32)  # 12,012 bytes of achieved goals
+    ingest = Ingest(book, lambda d: PlannerSettings.for_task(PlannerHyperParams(), d), 1 << 20, 1000,
+                    on_qualified=lambda: None, on_gap=lambda task, wid: None, max_queue_bytes=30_000)
+    for seq in range(3):
+        ingest.submit_payload("T", codec.encode(m.EpisodeMsg("T", "w0", seq, ag, ag[-1], True, 1000)))
+    assert ingest.queue.qsize() == 2 and ingest.queued_bytes == 2 * ag.nbytes
+    assert dict(book.find("T").rejected) == {"overloaded": 1}
+    ingest.stop()
+    ingest.run()  # applies the two, then stops
+    assert ingest.queued_bytes == 0 and book.find("T").received == 2
