@@ -22,8 +22,10 @@ services:
     # Pinned to the version of the eclipse-zenoh wheel our processes use (1.10.2).
     image: eclipse/zenoh:1.10.2
     command: ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
+    # Published on this host's loopback only: the fabric has no authentication yet, so anyone who reaches
+    # the router can publish episodes. HP_ROUTER_BIND=0.0.0.0 opens it to the network, knowingly.
     ports:
-      - "${HP_ROUTER_PORT:-7447}:7447"
+      - "${HP_ROUTER_BIND:-127.0.0.1}:${HP_ROUTER_PORT:-7447}:7447"
     restart: unless-stopped
 
   planner:

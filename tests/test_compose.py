@@ -26,6 +26,8 @@ def test_router_pinned_to_our_zenoh_version_with_multicast_off():
     assert router["image"] == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
     assert "--no-multicast-scouting" in router["command"]
     assert any(str(c).startswith("tcp/") for c in router["command"])
+    # the fabric is unauthenticated: the host publishes the router on its loopback only, unless told otherwise
+    assert [interpolate(p) for p in router["ports"]] == ["127.0.0.1:7447:7447"]
 
 
 def agent_argv() -> tuple[list[str], list[str]]:
