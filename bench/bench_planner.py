@@ -82,7 +82,7 @@ def make_checkpoint(root: str, steps: int) -> None:
     from planner_service.planner import PlannerSettings, TaskPlanner
     from planner_service.seqtrack import SeqTracker
 
-    p = TaskPlanner(PlannerSettings(goal_dim=3, k=4, warmup_episodes=1))
+    p = TaskPlanner(PlannerSettings(goal_dim=3, k=4, warmup_episodes=1, min_train_steps=1))
     rng = np.random.default_rng(0)
     n = 0
     while n < 600:
@@ -183,7 +183,8 @@ def main(cfg: BenchConfig) -> dict:
         make_checkpoint(ck, cfg.train_steps)
         pp = free_port()
         planner = subprocess.Popen([sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{pp}",
-                                    "--checkpoint-dir", ck, "--warmup-episodes", "1", "--log-level", "WARNING",
+                                    "--checkpoint-dir", ck, "--warmup-episodes", "1", "--min-train-steps", "1",
+                                    "--log-level", "WARNING",
                                     "--max-backlog", "20000"], env=env, cwd=str(ROOT))
         try:
             wait_listening(pp)

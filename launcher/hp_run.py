@@ -216,6 +216,9 @@ class PlannerWatch:
             return "planner: no episode of this task yet"
         if st.get("ready"):
             return f"planner: plans v{st['model_version']} ({st['qualified']} qualified episodes)"
+        need = (st.get("ready_after") or {}).get("train_steps", 0)
+        if st["qualified"] >= warmup and st["model_version"] < need:
+            return f"planner: training {st['model_version']}/{need} steps ({st['qualified']} qualified episodes)"
         return f"planner: warm-up {st['qualified']}/{warmup} qualified episodes"
 
     def close(self) -> None:

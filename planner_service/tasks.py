@@ -81,6 +81,7 @@ class TaskState:
             "last_loss": None if not math.isfinite(loss) else loss,
             "model_version": p.model_version if p else 0,
             "ready": bool(p.ready) if p else False,
+            "ready_after": {"qualified": p.s.warmup_episodes, "train_steps": p.s.min_train_steps} if p else None,
             "goal_dim": p.s.goal_dim if p else None,
             "k": p.s.k if p else None,
             "goal_bounds": None if self.bounds is None or not self.bounds.learned else

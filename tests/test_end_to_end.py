@@ -32,7 +32,8 @@ def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
     endpoint = f"tcp/127.0.0.1:{port}"
     cfg = RunConfig(env=TASK, workers=2, epochs=EPOCHS, cycles=4, warmup_episodes=6, port=port, run_dir=tmp_path,
                     worker_args="--updates 4 --batch-size 64 --hidden 64 --test-episodes 2",
-                    planner_args="--qualify-factor 0.5 --updates-per-episode 4 --checkpoint-every 1000000")
+                    planner_args="--qualify-factor 0.5 --updates-per-episode 4 --checkpoint-every 1000000 "
+                                 "--min-train-steps 20")
     (tmp_path / "planner").mkdir()
     planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log", processes)
     wait_for_port(port, 60, planner)

@@ -148,7 +148,7 @@ def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
         [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "8", "--cycles", "3",
          "--warmup-episodes", "4", "--port", "0", "--run-dir", str(tmp_path / "run"), "--group-timeout-s", "60",
          "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard",
-         "--planner-args=--qualify-factor 0.5"],
+         "--planner-args=--qualify-factor 0.5 --min-train-steps 20"],
         stdout=open(out_path, "w"), stderr=subprocess.STDOUT, text=True)
     run = tmp_path / "run"
     try:
@@ -171,7 +171,7 @@ def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
     # One line per epoch of the group, with the planner's warm-up progress (or the model it plans with).
     lines = [line for line in out.splitlines() if line.startswith("group of 2 epoch")]
     assert len(lines) >= 8 and all("| planner: " in x for x in lines), out
-    assert sum(bool(re.search(r"planner: (warm-up \d+/4 qualified episodes|plans v\d+ \(\d+ qualified)", x))
+    assert sum(bool(re.search(r"planner: (warm-up \d+/4 qualified episodes|training \d+/20 steps|plans v\d+ \(\d+ qualified)", x))
                for x in lines) >= 4, out  # the lines printed while the planner was down say "not answering"
     assert "the planner exited (killed by SIGKILL); restarting it from its checkpoint" in out
     assert "the training group lost a member (worker-1 killed by SIGKILL)" in out and "restarting the group" in out

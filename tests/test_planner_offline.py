@@ -32,7 +32,7 @@ def corridor_episode(rng, T=50):
 
 def small_settings(**kw):
     base = dict(goal_dim=2, k=3, buffer_episodes=2000, batch_size=64, lr=3e-3, warmup_episodes=50, updates_per_episode=2,
-                publish_every=10, seed=0, distance_threshold=0.05)
+                publish_every=10, seed=0, distance_threshold=0.05, min_train_steps=1)
     base.update(kw)
     return PlannerSettings(**base)
 
@@ -76,15 +76,25 @@ def test_numpy_inference_matches_torch():
 
 
 def test_not_ready_until_warmup_and_training():
-    p = TaskPlanner(small_settings(warmup_episodes=10))
+    p = TaskPlanner(small_settings(warmup_episodes=10, min_train_steps=20))
     rng = np.random.default_rng(0)
     assert p.plan(np.zeros(2), np.ones(2)) is None
     for _ in range(9):
         p.ingest(corridor_episode(rng))
-    p.train_step()
-    assert not p.ready and p.plan(np.zeros(2), np.ones(2)) is None
+    for _ in range(20):
+        p.train_step()
+    assert not p.ready and p.plan(np.zeros(2), np.ones(2)) is None  # 20 steps, 9 of 10 warm-up episodes
     p.ingest(corridor_episode(rng))
     assert p.ready and p.plan(np.zeros(2), np.ones(2)) is not None
+    q = TaskPlanner(small_settings(warmup_episodes=1, min_train_steps=20))
+    q.ingest(corridor_episode(rng))
+    for _ in range(19):
+        q.train_step()
+    q.publish()
+    assert not q.ready  # the warm-up is reached, but one step short of the training it needs
+    q.train_step()
+    q.publish()
+    assert q.ready
 
 
 def test_unqualified_episodes_stay_out_of_the_buffer():
@@ -120,7 +130,8 @@ def test_ring_buffer_wraps():
 
 
 def test_quaternion_part_is_renormalised():
-    p = TaskPlanner(PlannerSettings(goal_dim=7, k=2, warmup_episodes=1, buffer_episodes=10, batch_size=8))
+    p = TaskPlanner(PlannerSettings(goal_dim=7, k=2, warmup_episodes=1, min_train_steps=1, buffer_episodes=10,
+                                   batch_size=8))
     rng = np.random.default_rng(0)
     ag = np.zeros((11, 7), np.float32)
     ag[:, 0] = np.linspace(0, 0.5, 11)

@@ -32,7 +32,7 @@ pytestmark = pytest.mark.timeout(120)
 def service_config(port, **kw) -> PlannerServiceConfig:
     """A small, fast service on loopback; keyword arguments may be service or planner fields."""
     planner_fields = {f.name for f in dataclasses.fields(PlannerHyperParams)}
-    planner = dict(warmup_episodes=10, updates_per_episode=2, batch_size=32)
+    planner = dict(warmup_episodes=10, updates_per_episode=2, batch_size=32, min_train_steps=1)
     planner.update({k: v for k, v in kw.items() if k in planner_fields})
     base = dict(zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]), repair_interval_s=0.3,
                 status_log_interval_s=1.0, checkpoint_every=10_000, planner=PlannerHyperParams(**planner))
@@ -92,6 +92,7 @@ def test_publish_query_status_and_presence(port, client_session_factory):
         # its first puts), and was counted once: nothing else may arrive twice.
         assert t["duplicates"] == worker.counters["replayed"] and t["missing"] == 0 and t["rejected_total"] == 0
         assert t["train_steps"] == 60 and t["ready"] is True and t["goal_dim"] == 3
+        assert t["ready_after"] == {"qualified": 10, "train_steps": 1}  # this test's thresholds, as configured
         assert t["groups"] == {} and t["bad_group_info"] == 0  # a lone worker names no training group
         assert st["workers"] == [f"{TASK}/w0"]
         worker.close()
@@ -304,7 +305,7 @@ def test_run_in_thread_and_hp_query(port, client_session_factory, capsys):
 
 def test_hp_planner_sigterm_writes_checkpoint_and_exits_0(port, client_session_factory, tmp_path):
     cmd = [sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}", "--warmup-episodes", "1",
-           "--checkpoint-dir", str(tmp_path), "--updates-per-episode", "2", "--batch-size", "16"]
+           "--min-train-steps", "1", "--checkpoint-dir", str(tmp_path), "--updates-per-episode", "2", "--batch-size", "16"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     try:

@@ -129,7 +129,7 @@ def test_a_thousand_absurd_episodes_leave_the_plans_where_they_were():
     from protocol import messages as m
 
     book = TaskBook()
-    settings = PlannerSettings(goal_dim=3, k=2, warmup_episodes=30, batch_size=16, buffer_episodes=100)
+    settings = PlannerSettings(goal_dim=3, k=2, warmup_episodes=30, min_train_steps=50, batch_size=16, buffer_episodes=100)
     ingest = Ingest(book, lambda d: settings, 1 << 20, 10_000, on_qualified=lambda: None, on_gap=lambda t, w: None)
     rng = np.random.default_rng(0)
 

@@ -60,7 +60,7 @@ def test_sigterm_stops_the_whole_system_with_checkpoints(tmp_path):
         [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "50",
          "--cycles", "3", "--warmup-episodes", "4", "--port", str(free_port()), "--run-dir", str(tmp_path),
          "--worker-args=--updates 2 --batch-size 32 --hidden 32 --test-episodes 2",
-         "--planner-args=--qualify-factor 0.5"],
+         "--planner-args=--qualify-factor 0.5 --min-train-steps 20"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     metrics = [tmp_path / f"worker-{i}" / "metrics.jsonl" for i in range(2)]
     try:
