@@ -179,7 +179,11 @@ class Repair:
             data = r.ok.payload.to_bytes()
             try:
                 msg = codec.decode_episode(data, max_payload_bytes=self.max_payload_bytes)
-            except m.ProtocolError as e:  # counted when it first arrived; do not count replays again
+            except m.ProtocolError as e:  # not in `rejected` again (it was, if it ever arrived), but counted
+                if ts is not None:
+                    ts.replay_invalid[e.code] += 1
+                else:
+                    self.book.invalid["replay:" + e.code] += 1
                 log.debug("replayed episode from %s/%s invalid: %s", task, worker_id, e)
                 continue
             if first_seq is None or (msg.stream == stream and msg.seq < first_seq):

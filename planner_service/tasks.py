@@ -33,6 +33,7 @@ class TaskState:
         self.tracker = SeqTracker()
         self.rejected: Counter = Counter()
         self.duplicates = 0
+        self.replay_invalid: Counter = Counter()  # code -> replies to replay requests that failed validation
         self.received = 0
         self.queries = Counter()
         self.last_ckpt_step = 0
@@ -72,6 +73,7 @@ class TaskState:
             "rejected": dict(self.rejected),
             "rejected_total": sum(self.rejected.values()),
             "duplicates": self.duplicates,
+            "replay_invalid": dict(self.replay_invalid),
             "missing": self.tracker.missing(),
             "seq_jumps": self.tracker.jumps(),
             "qualified": p.qualified if p else 0,

@@ -363,7 +363,8 @@ def test_an_invalid_episode_in_a_stream_is_not_refetched_forever(port, client_se
         # the hole at seq 1 is given up after a few replays and reported as missing
         assert wait_for(lambda: task_stats(svc)["missing"] == 1 and
                         svc.tasks[TASK].tracker.streams[("w0", w.stream)].hi == 5, 20)
-        assert task_stats(svc)["rejected"] == {"non_finite": 1}  # replays are not counted again
+        assert task_stats(svc)["rejected"] == {"non_finite": 1}  # replays are not counted again there,
+        assert task_stats(svc)["replay_invalid"].get("non_finite", 0) >= 1  # but in replay_invalid, each time
         w.close()
 
 
