@@ -163,6 +163,8 @@ class Repair:
             key = (task, worker_id, stream)
             last_hi, tries = self._tries.get(key, (-1, 0))
             tries = tries + 1 if last_hi == from_seq and holes_above is not None else 0
+            if len(self._tries) >= 2 * MAX_LIVE_WORKERS and key not in self._tries:
+                self._tries.clear()  # retry counts only: clearing them costs at most a few extra replays
             self._tries[key] = (from_seq, tries)
             if tries >= GIVE_UP_AFTER_REPLAYS:
                 self.ingest.enqueue(MarkLost(task, worker_id, stream, holes_above))
