@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
+
+from protocol import keys
 
 
 @dataclass
@@ -22,6 +25,22 @@ class ZenohSettings:
     """Open even when no connect endpoint answers yet, and keep trying them forever (peer mode;
     a client-mode session cannot open without a router). Workers use this so that they can
     start before the planner and survive its restarts."""
+    # --- security (Zenoh's own TLS, user/password authentication and access control) ---------
+    tls_ca: Path | None = None
+    """PEM of the CA that signed every process's certificate. Set: links are TLS with mutual authentication
+    (endpoints tls/<host>:<port>; tls_cert and tls_key are then required)."""
+    tls_cert: Path | None = None
+    """PEM certificate of this process (its common name is its identity in the access control)."""
+    tls_key: Path | None = None
+    """PEM private key of tls_cert."""
+    user: str | None = None
+    """User name this process authenticates with (the password is read from password_file)."""
+    password_file: Path | None = None
+    """File holding the password of user (not on the command line, where `ps` shows it)."""
+    users_file: Path | None = None
+    """Router only: the accepted `user:password` lines; set, every session must authenticate."""
+    access_control: bool = False
+    """Router only: deny by default and allow only what HP's roles need (`hp_access_control`)."""
 
 
 def make_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -44,6 +63,58 @@ def make_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         # its workers back within about a second.
         cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
                                                       "period_increase_factor": 2}))
+    _apply_security(cfg, settings)
     # A client whose router goes away keeps reconnecting (measured with zenoh 1.10.2); opening a client
     # session with no router reachable fails at once with zenoh.ZError.
     return cfg
+
+
+def _apply_security(cfg: zenoh.Config, s: ZenohSettings) -> None:
+    if s.tls_ca is not None:
+        if s.tls_cert is None or s.tls_key is None:
+            raise ValueError("TLS needs tls_cert and tls_key besides tls_ca (mutual TLS: every side proves who it is)")
+        side = "listen" if s.listen else "connect"
+        tls = {"root_ca_certificate": str(s.tls_ca), "enable_mtls": True,
+               f"{side}_certificate": str(s.tls_cert), f"{side}_private_key": str(s.tls_key)}
+        if s.listen and s.connect:  # a process that listens and dials out presents its certificate both ways
+            tls.update(connect_certificate=str(s.tls_cert), connect_private_key=str(s.tls_key))
+        cfg.insert_json5("transport/link/tls", json.dumps(tls))
+        plain = [e for e in [*s.listen, *s.connect] if not e.startswith("tls/")]
+        if plain:
+            raise ValueError(f"with TLS every endpoint must be tls/<host>:<port>, got {plain}")
+    usrpwd = {}
+    if s.user is not None:
+        if s.password_file is None:
+            raise ValueError("user needs password_file")
+        usrpwd.update(user=s.user, password=Path(s.password_file).read_text().strip())
+    if s.users_file is not None:
+        usrpwd["dictionary_file"] = str(s.users_file)
+    if usrpwd:
+        cfg.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    if s.access_control:
+        cfg.insert_json5("access_control", json.dumps(hp_access_control()))
+
+
+WORKER_IDENTITY = "worker"  # certificate common name and user name of agent workers (and other controllers)
+
+
+def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, worker: str = WORKER_IDENTITY) -> dict:
+    """The router's access control when the planner is the router: everything a remote session does is
+    denied unless it is a worker (certificate common name or user `worker`) doing what a worker does:
+    put episodes, announce its presence, serve its own replay cache, ask for subgoals and status. So a
+    worker cannot serve a rival `subgoals` or `status` queryable, or put anywhere else."""
+    p = keys.check_prefix(prefix)
+    rules = [
+        {"id": "episodes", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [f"{p}/*/episodes"]},
+        {"id": "presence", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [f"{p}/*/workers/*"]},
+        {"id": "replay", "messages": ["declare_queryable", "query", "reply"], "flows": ["ingress", "egress"],
+         "permission": "allow", "key_exprs": [f"{p}/*/replay/*"]},
+        {"id": "plans", "messages": ["query", "reply"], "flows": ["ingress", "egress"], "permission": "allow",
+         "key_exprs": [f"{p}/*/subgoals", f"{p}/status"]},
+    ]
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            # Two subjects: Zenoh matches a subject only if every attribute it lists matches.
+            "subjects": [{"id": "worker-cert", "cert_common_names": [worker]}, {"id": "worker-user", "usernames": [worker]}],
+            "policies": [{"rules": [r["id"] for r in rules], "subjects": ["worker-cert", "worker-user"]}]}

@@ -1,0 +1,100 @@
+"""The secure fabric, with real Zenoh sessions on loopback: mutual TLS, user/password authentication
+and the router's access control, configured from our settings (Zenoh's own mechanisms)."""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import free_port, wait_for
+from launcher.certs import make_run_pki
+from planner_service.config import PlannerServiceConfig
+from planner_service.planner import PlannerHyperParams
+from planner_service.service import PlannerService
+from protocol import codec, keys
+from protocol import messages as m
+from protocol.client import PlannerClient
+from protocol.zenoh_config import ZenohSettings, make_zenoh_config
+
+TASK = "FetchPush-v4"
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def fabric(tmp_path):
+    """A planner that is a secure router, and the settings a worker connects with."""
+    pki = make_run_pki(tmp_path / "pki")
+    port = free_port()
+    planner_id, worker_id = pki.identities["planner"], pki.identities["worker"]
+    router = ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], tls_ca=pki.ca, tls_cert=planner_id.cert,
+                           tls_key=planner_id.key, users_file=pki.users_file, access_control=True)
+    worker = ZenohSettings(mode="client", connect=[f"tls/localhost:{port}"], tls_ca=pki.ca, tls_cert=worker_id.cert,
+                           tls_key=worker_id.key, user="worker", password_file=worker_id.password_file)
+    cfg = PlannerServiceConfig(zenoh=router, repair_interval_s=0.3, planner=PlannerHyperParams(
+        warmup_episodes=3, updates_per_episode=2, batch_size=8, min_train_steps=1))
+    with PlannerService(cfg) as svc:
+        yield svc, worker, pki, tmp_path
+
+
+def traj(rng):
+    start = rng.uniform(-1, 1, 3)
+    return np.linspace(start, start + 0.4, 21).astype(np.float32)
+
+
+def test_a_worker_with_its_certificate_and_password_trains_and_gets_plans(fabric):
+    svc, worker, _, _ = fabric
+    with zenoh.open(make_zenoh_config(worker)) as s:
+        client = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
+        rng = np.random.default_rng(0)
+        for _ in range(5):
+            client.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: TASK in svc.tasks and svc.tasks[TASK].stats()["ready"], 30)
+        assert client.plan(np.zeros(3), np.ones(3)) is not None
+        assert wait_for(lambda: client.status() is not None and client.status()["workers"] == [f"{TASK}/w0"], 10)
+        client.close()
+
+
+@pytest.mark.parametrize("what", ["no certificate", "a certificate of another CA", "a wrong password", "no password"])
+def test_a_session_without_the_right_credentials_cannot_connect(fabric, what):
+    _, worker, _, tmp_path = fabric
+    if what == "no certificate":
+        bad = replace(worker, tls_cert=None, tls_key=None, tls_ca=None, connect=[e.replace("tls/", "tcp/") for e in worker.connect])
+    elif what == "a certificate of another CA":
+        other = make_run_pki(tmp_path / "other").identities["worker"]
+        bad = replace(worker, tls_cert=other.cert, tls_key=other.key)
+    elif what == "a wrong password":
+        (tmp_path / "wrong").write_text("not-the-password")
+        bad = replace(worker, password_file=tmp_path / "wrong")
+    else:
+        bad = replace(worker, user=None, password_file=None)
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(make_zenoh_config(bad))
+
+
+def test_a_worker_can_neither_serve_rival_plans_nor_put_outside_its_keys(fabric):
+    svc, worker, _, _ = fabric
+    with zenoh.open(make_zenoh_config(worker)) as rogue, zenoh.open(make_zenoh_config(worker)) as honest:
+        rng = np.random.default_rng(1)
+        client = PlannerClient(honest, TASK, worker_id="w1", timeout_s=1.0)
+        for _ in range(5):
+            client.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: TASK in svc.tasks and svc.tasks[TASK].stats()["ready"], 30)
+        rival = rogue.declare_queryable(keys.subgoals_key("hp", TASK), lambda q: q.reply(q.key_expr, b"rival plan"))
+        heard = []
+        tap = svc.session.declare_subscriber("hp/**", lambda sample: heard.append(str(sample.key_expr)))
+        rogue.put(f"hp/{TASK}/other", b"x")  # not a key a worker may put on
+        rogue.put(keys.episodes_key("hp", TASK), b"junk")  # an episodes key: delivered (and rejected as not_msgpack)
+        assert wait_for(lambda: keys.episodes_key("hp", TASK) in heard, 10)
+        time.sleep(0.3)
+        assert f"hp/{TASK}/other" not in heard
+        tap.undeclare()
+        req = codec.encode(m.SubgoalRequest(TASK, np.zeros(3), np.ones(3)))
+        for _ in range(3):
+            replies = [r.ok.payload.to_bytes() for r in honest.get(keys.subgoals_key("hp", TASK), payload=req, timeout=1.0)
+                       if r.ok is not None]
+            assert len(replies) == 1 and isinstance(codec.decode_reply(replies[0]), m.SubgoalReply)
+        rival.undeclare()
+        client.close()
