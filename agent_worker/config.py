@@ -11,6 +11,7 @@ import tyro
 from agent_worker.ddpg import DDPGHyperParams
 
 from agent_worker.her_buffer import GoalStrategy
+from protocol.zenoh_config import FabricSecurity
 
 
 class PlannerMode(str, enum.Enum):
@@ -94,6 +95,8 @@ class WorkerConfig:
     """Zenoh endpoints of the router (the planner itself acts as one by default)."""
     prefix: str = "hp"
     """Zenoh key prefix shared with the planner."""
+    security: Annotated[FabricSecurity, tyro.conf.OmitArgPrefixes] = field(default_factory=FabricSecurity)
+    """Secure fabric: this worker's certificate (common name `worker`) and password (PROTOCOL.md)."""
     worker_id: str | None = None
     """Name announced to the planner (default: <host>-<pid>)."""
     subgoals: int | None = None

@@ -39,7 +39,7 @@ class PlannerLink:
 def open_planner_link(config: WorkerConfig, worker_id: str) -> Iterator[PlannerLink]:
     # Peer mode with retries: the worker may start before the planner (its router) and must
     # ride out planner restarts; until connected, queries simply get no reply.
-    settings = ZenohSettings(mode="peer", connect=list(config.connect), retry_connect=True)
+    settings = ZenohSettings(mode="peer", connect=list(config.connect), retry_connect=True, security=config.security)
     with zenoh.open(make_zenoh_config(settings)) as session:
         client = PlannerClient(session, config.env, prefix=config.prefix, worker_id=worker_id, timeout_s=config.plan_timeout_s)
         try:

@@ -41,6 +41,7 @@ from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
 from agent_worker.plots import plot_learning_curves
 from planner_service.planner import Strategy  # the planner's own enum: one list of waypoint strategies
+from protocol.zenoh_config import FabricSecurity
 
 
 @dataclass
@@ -79,6 +80,37 @@ class RunConfig:
     """A group member that neither answers nor closes its connection for this long counts as lost."""
     stop_timeout_s: float = 60.0
     """How long to wait for processes to checkpoint and exit before killing them."""
+    secure: bool = False
+    """Secure fabric: make a throw-away CA, certificates and passwords for this run (<run_dir>/pki) and run
+    Zenoh with mutual TLS on tls/localhost:<port>, user/password authentication, and the planner's access
+    control (only workers put episodes; only the planner serves plans)."""
+
+
+@dataclass(frozen=True)
+class Fabric:
+    """How this run's processes reach the planner: its endpoint and, on a secure fabric, the flags that
+    carry each role's credentials."""
+    endpoint: str
+    planner_flags: tuple[str, ...] = ()
+    worker_flags: tuple[str, ...] = ()
+    watch_security: FabricSecurity = field(default_factory=FabricSecurity)
+
+
+def make_fabric(c: RunConfig, run_dir: Path, port: int) -> Fabric:
+    if not c.secure:
+        return Fabric(f"tcp/127.0.0.1:{port}")
+    from launcher.certs import make_run_pki
+
+    pki = make_run_pki(run_dir / "pki")
+    planner, worker = pki.identities["planner"], pki.identities["worker"]
+    worker_security = FabricSecurity(tls_ca=pki.ca, tls_cert=worker.cert, tls_key=worker.key, user=worker.name,
+                                     password_file=worker.password_file)
+    return Fabric(f"tls/localhost:{port}",
+                  planner_flags=("--tls-ca", str(pki.ca), "--tls-cert", str(planner.cert), "--tls-key", str(planner.key),
+                                 "--users-file", str(pki.users_file), "--access-control"),
+                  worker_flags=("--tls-ca", str(pki.ca), "--tls-cert", str(worker.cert), "--tls-key", str(worker.key),
+                                "--user", worker.name, "--password-file", str(worker.password_file)),
+                  watch_security=worker_security)
 
 
 def free_port() -> int:
@@ -100,13 +132,15 @@ def in_group(c: RunConfig) -> bool:
     return not c.independent and c.workers > 1
 
 
-def planner_command(c: RunConfig, endpoint: str, run_dir: Path) -> list[str]:
+def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: tuple[str, ...] = ()) -> list[str]:
     return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", endpoint,
             "--k", str(c.k), "--strategy", c.strategy.value, "--warmup-episodes", str(c.warmup_episodes),
-            "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *shlex.split(c.planner_args)]
+            "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *security_flags,
+            *shlex.split(c.planner_args)]
 
 
-def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvous_port: int | None = None) -> list[str]:
+def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvous_port: int | None = None,
+                   security_flags: tuple[str, ...] = ()) -> list[str]:
     cmd = [sys.executable, "-m", "agent_worker", "--env", c.env, "--seed", str(c.seed + i),
            "--epochs", str(c.epochs), "--cycles", str(c.cycles), "--planner", c.planner.value,
            "--connect", endpoint, "--worker-id", f"worker-{i}", "--run-dir", str(run_dir / f"worker-{i}"),
@@ -117,7 +151,7 @@ def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvou
         cmd += ["--group-size", str(c.workers), "--group-rank", str(i),
                 "--group-rendezvous", f"tcp://127.0.0.1:{rendezvous_port}", "--group-timeout-s", str(c.group_timeout_s),
                 "--group-id", run_dir.name]
-    return cmd + shlex.split(c.worker_args)
+    return cmd + list(security_flags) + shlex.split(c.worker_args)
 
 
 def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
@@ -197,13 +231,14 @@ class Child:
 class PlannerWatch:
     """Planner status for the epoch lines (warm-up progress), over a Zenoh session that rides out restarts."""
 
-    def __init__(self, endpoint: str, task: str) -> None:
+    def __init__(self, endpoint: str, task: str, security: FabricSecurity) -> None:
         import zenoh
 
         from protocol.client import PlannerClient
         from protocol.zenoh_config import ZenohSettings, make_zenoh_config
 
-        self.session = zenoh.open(make_zenoh_config(ZenohSettings(mode="peer", connect=[endpoint], retry_connect=True)))
+        self.session = zenoh.open(make_zenoh_config(ZenohSettings(mode="peer", connect=[endpoint], retry_connect=True,
+                                                                  security=security)))
         self.client = PlannerClient(self.session, task)
         self.task = task
 
@@ -226,10 +261,11 @@ class PlannerWatch:
 
 
 class Supervisor:
-    def __init__(self, c: RunConfig, run_dir: Path, endpoint: str) -> None:
+    def __init__(self, c: RunConfig, run_dir: Path, fabric: Fabric) -> None:
         self.c = c
         self.run_dir = run_dir
-        self.endpoint = endpoint
+        self.fabric = fabric
+        self.endpoint = fabric.endpoint
         self.planner: Child | None = None
         self.planner_restart_at: float | None = None
         self.workers: list[Child] = []
@@ -241,7 +277,8 @@ class Supervisor:
     # ---- planner ----------------------------------------------------------------------
     def start_planner(self) -> None:
         c = self.c
-        self.planner = Child("planner", planner_command(c, self.endpoint, self.run_dir), self.run_dir / "planner" / "planner.log")
+        self.planner = Child("planner", planner_command(c, self.endpoint, self.run_dir, self.fabric.planner_flags),
+                             self.run_dir / "planner" / "planner.log")
         self.planner.start()
         port = int(self.endpoint.rsplit(":", 1)[1])
         try:
@@ -250,7 +287,7 @@ class Supervisor:
             raise SystemExit(f"hp-run: the planner could not start ({exc}):\n  {self.planner.tail()}\n"
                              f"hp-run: nothing was trained; fix the above and run the same command again") from None
         say(f"planner listening on {self.endpoint} (log: {self.planner.log_path})")
-        self.watch = PlannerWatch(self.endpoint, c.env)
+        self.watch = PlannerWatch(self.endpoint, c.env, self.fabric.watch_security)
 
     def check_planner(self) -> None:
         p = self.planner
@@ -282,7 +319,7 @@ class Supervisor:
         if not self.workers:
             self.workers = [Child(f"worker-{i}", [], self.run_dir / f"worker-{i}" / "stdout.log") for i in range(c.workers)]
         for i, w in enumerate(self.workers):
-            w.command = worker_command(c, i, self.endpoint, self.run_dir, rendezvous)
+            w.command = worker_command(c, i, self.endpoint, self.run_dir, rendezvous, self.fabric.worker_flags)
             w.start()
 
     def check_workers(self) -> bool:
@@ -402,7 +439,7 @@ def main(c: RunConfig) -> int:
     run_dir = c.run_dir or Path("runs") / f"hp-{c.env}-{datetime.now():%Y%m%d-%H%M%S}"
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "run_config.json").write_text(json.dumps(asdict(c), indent=2, default=str))
-    endpoint = f"tcp/127.0.0.1:{c.port or free_port()}"
+    fabric = make_fabric(c, run_dir, c.port or free_port())
     shape = f"one training group of {c.workers}" if in_group(c) else f"{c.workers} independent worker(s)"
     say(f"{shape} on {c.env}, planner {c.planner.value}, run dir {run_dir}")
 
@@ -414,7 +451,7 @@ def main(c: RunConfig) -> int:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, on_signal)
 
-    sup = Supervisor(c, run_dir, endpoint)
+    sup = Supervisor(c, run_dir, fabric)
     try:
         if c.planner is PlannerMode.ON:
             sup.start_planner()

@@ -12,20 +12,9 @@ from protocol import keys
 
 
 @dataclass
-class ZenohSettings:
-    mode: str = "client"
-    """Zenoh session mode: client, peer or router (router = this process is the Zenoh router)."""
-    listen: list[str] = field(default_factory=list)
-    """Endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
-    connect: list[str] = field(default_factory=list)
-    """Endpoints to connect to, e.g. tcp/127.0.0.1:7447."""
-    multicast_scouting: bool = False
-    """Enable multicast scouting (off by default: explicit endpoints only)."""
-    retry_connect: bool = False
-    """Open even when no connect endpoint answers yet, and keep trying them forever (peer mode;
-    a client-mode session cannot open without a router). Workers use this so that they can
-    start before the planner and survive its restarts."""
-    # --- security (Zenoh's own TLS, user/password authentication and access control) ---------
+class FabricSecurity:
+    """Zenoh's own TLS, user/password authentication and access control; all off by default."""
+
     tls_ca: Path | None = None
     """PEM of the CA that signed every process's certificate. Set: links are TLS with mutual authentication
     (endpoints tls/<host>:<port>; tls_cert and tls_key are then required)."""
@@ -41,6 +30,24 @@ class ZenohSettings:
     """Router only: the accepted `user:password` lines; set, every session must authenticate."""
     access_control: bool = False
     """Router only: deny by default and allow only what HP's roles need (`hp_access_control`)."""
+
+
+@dataclass
+class ZenohSettings:
+    mode: str = "client"
+    """Zenoh session mode: client, peer or router (router = this process is the Zenoh router)."""
+    listen: list[str] = field(default_factory=list)
+    """Endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
+    connect: list[str] = field(default_factory=list)
+    """Endpoints to connect to, e.g. tcp/127.0.0.1:7447."""
+    multicast_scouting: bool = False
+    """Enable multicast scouting (off by default: explicit endpoints only)."""
+    retry_connect: bool = False
+    """Open even when no connect endpoint answers yet, and keep trying them forever (peer mode;
+    a client-mode session cannot open without a router). Workers use this so that they can
+    start before the planner and survive its restarts."""
+    security: FabricSecurity = field(default_factory=FabricSecurity)
+    """TLS, authentication and access control (all off by default)."""
 
 
 def make_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -69,17 +76,19 @@ def make_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return cfg
 
 
-def _apply_security(cfg: zenoh.Config, s: ZenohSettings) -> None:
+def _apply_security(cfg: zenoh.Config, settings: ZenohSettings) -> None:
+    s = settings.security
+    listen, connect = settings.listen, settings.connect
     if s.tls_ca is not None:
         if s.tls_cert is None or s.tls_key is None:
             raise ValueError("TLS needs tls_cert and tls_key besides tls_ca (mutual TLS: every side proves who it is)")
-        side = "listen" if s.listen else "connect"
+        side = "listen" if listen else "connect"
         tls = {"root_ca_certificate": str(s.tls_ca), "enable_mtls": True,
                f"{side}_certificate": str(s.tls_cert), f"{side}_private_key": str(s.tls_key)}
-        if s.listen and s.connect:  # a process that listens and dials out presents its certificate both ways
+        if listen and connect:  # a process that listens and dials out presents its certificate both ways
             tls.update(connect_certificate=str(s.tls_cert), connect_private_key=str(s.tls_key))
         cfg.insert_json5("transport/link/tls", json.dumps(tls))
-        plain = [e for e in [*s.listen, *s.connect] if not e.startswith("tls/")]
+        plain = [e for e in [*listen, *connect] if not e.startswith("tls/")]
         if plain:
             raise ValueError(f"with TLS every endpoint must be tls/<host>:<port>, got {plain}")
     usrpwd = {}

@@ -17,7 +17,7 @@ from planner_service.service import PlannerService
 from protocol import codec, keys
 from protocol import messages as m
 from protocol.client import PlannerClient
-from protocol.zenoh_config import ZenohSettings, make_zenoh_config
+from protocol.zenoh_config import FabricSecurity, ZenohSettings, make_zenoh_config
 
 TASK = "FetchPush-v4"
 pytestmark = pytest.mark.timeout(120)
@@ -29,10 +29,11 @@ def fabric(tmp_path):
     pki = make_run_pki(tmp_path / "pki")
     port = free_port()
     planner_id, worker_id = pki.identities["planner"], pki.identities["worker"]
-    router = ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], tls_ca=pki.ca, tls_cert=planner_id.cert,
-                           tls_key=planner_id.key, users_file=pki.users_file, access_control=True)
-    worker = ZenohSettings(mode="client", connect=[f"tls/localhost:{port}"], tls_ca=pki.ca, tls_cert=worker_id.cert,
-                           tls_key=worker_id.key, user="worker", password_file=worker_id.password_file)
+    router = ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], security=FabricSecurity(
+        tls_ca=pki.ca, tls_cert=planner_id.cert, tls_key=planner_id.key, users_file=pki.users_file, access_control=True))
+    worker = ZenohSettings(mode="client", connect=[f"tls/localhost:{port}"], security=FabricSecurity(
+        tls_ca=pki.ca, tls_cert=worker_id.cert, tls_key=worker_id.key, user="worker",
+        password_file=worker_id.password_file))
     cfg = PlannerServiceConfig(zenoh=router, repair_interval_s=0.3, planner=PlannerHyperParams(
         warmup_episodes=3, updates_per_episode=2, batch_size=8, min_train_steps=1))
     with PlannerService(cfg) as svc:
@@ -61,15 +62,16 @@ def test_a_worker_with_its_certificate_and_password_trains_and_gets_plans(fabric
 def test_a_session_without_the_right_credentials_cannot_connect(fabric, what):
     _, worker, _, tmp_path = fabric
     if what == "no certificate":
-        bad = replace(worker, tls_cert=None, tls_key=None, tls_ca=None, connect=[e.replace("tls/", "tcp/") for e in worker.connect])
+        bad = replace(worker, security=replace(worker.security, tls_cert=None, tls_key=None, tls_ca=None),
+                      connect=[e.replace("tls/", "tcp/") for e in worker.connect])
     elif what == "a certificate of another CA":
         other = make_run_pki(tmp_path / "other").identities["worker"]
-        bad = replace(worker, tls_cert=other.cert, tls_key=other.key)
+        bad = replace(worker, security=replace(worker.security, tls_cert=other.cert, tls_key=other.key))
     elif what == "a wrong password":
         (tmp_path / "wrong").write_text("not-the-password")
-        bad = replace(worker, password_file=tmp_path / "wrong")
+        bad = replace(worker, security=replace(worker.security, password_file=tmp_path / "wrong"))
     else:
-        bad = replace(worker, user=None, password_file=None)
+        bad = replace(worker, security=replace(worker.security, user=None, password_file=None))
     with pytest.raises(zenoh.ZError):
         zenoh.open(make_zenoh_config(bad))
 
@@ -98,3 +100,28 @@ def test_a_worker_can_neither_serve_rival_plans_nor_put_outside_its_keys(fabric)
             assert len(replies) == 1 and isinstance(codec.decode_reply(replies[0]), m.SubgoalReply)
         rival.undeclare()
         client.close()
+
+
+@pytest.mark.timeout(300)
+def test_hp_run_secure_trains_with_plans_over_mutual_tls(tmp_path):
+    import subprocess
+    import sys
+
+    from agent_worker.metrics import read_metrics
+
+    run = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "3", "--cycles", "3",
+         "--warmup-episodes", "4", "--port", "0", "--run-dir", str(run), "--secure",
+         "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard",
+         "--planner-args=--qualify-factor 0.5 --min-train-steps 5"],
+        capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "planner listening on tls/localhost:" in proc.stdout
+    assert sorted(p.name for p in (run / "pki").iterdir()) == sorted(
+        ["ca.pem", "users.txt"] + [f"{n}.{x}" for n in ("planner", "worker") for x in ("pem", "key", "password")])
+    assert oct((run / "pki" / "worker.key").stat().st_mode & 0o777) == "0o600"
+    # the workers' episodes reached the planner and its plans came back, over TLS, through the access control
+    assert any(r["plan_share"] > 0 for i in range(2) for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl"))
+    last = [x for x in (run / "planner" / "planner.log").read_text().splitlines() if "status: workers" in x][-1]
+    assert " eps 36 " in last and " miss 0" in last, last
