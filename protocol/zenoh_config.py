@@ -105,25 +105,44 @@ def _apply_security(cfg: zenoh.Config, settings: ZenohSettings) -> None:
 
 
 WORKER_IDENTITY = "worker"  # certificate common name and user name of agent workers (and other controllers)
+PLANNER_IDENTITY = "planner"  # ... of the planner service, when it is a client of a separate router
 
 
-def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, worker: str = WORKER_IDENTITY) -> dict:
-    """The router's access control when the planner is the router: everything a remote session does is
-    denied unless it is a worker (certificate common name or user `worker`) doing what a worker does:
-    put episodes, announce its presence, serve its own replay cache, ask for subgoals and status. So a
-    worker cannot serve a rival `subgoals` or `status` queryable, or put anywhere else."""
+def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, worker: str = WORKER_IDENTITY,
+                      planner: str = PLANNER_IDENTITY) -> dict:
+    """The router's access control: everything a remote session does is denied unless
+    - it is a worker (certificate common name or user `worker`) doing what a worker does: put episodes,
+      announce its presence, serve its own replay cache, ask for subgoals and status; so a worker cannot
+      serve a rival `subgoals` or `status` queryable, or put anywhere else;
+    - or it is the planner (`planner`), when it runs as a client of a separate router (zenohd, compose):
+      take the episodes, serve subgoals and status, watch presence, ask workers for replays.
+    When the planner is itself the router its own session is local and needs no rule."""
     p = keys.check_prefix(prefix)
-    rules = [
-        {"id": "episodes", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
+    both = ["ingress", "egress"]
+    worker_rules = [
+        {"id": "worker-episodes", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
          "key_exprs": [f"{p}/*/episodes"]},
-        {"id": "presence", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
+        {"id": "worker-presence", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
          "key_exprs": [f"{p}/*/workers/*"]},
-        {"id": "replay", "messages": ["declare_queryable", "query", "reply"], "flows": ["ingress", "egress"],
+        {"id": "worker-replay", "messages": ["declare_queryable", "query", "reply"], "flows": both,
          "permission": "allow", "key_exprs": [f"{p}/*/replay/*"]},
-        {"id": "plans", "messages": ["query", "reply"], "flows": ["ingress", "egress"], "permission": "allow",
+        {"id": "worker-plans", "messages": ["query", "reply"], "flows": both, "permission": "allow",
          "key_exprs": [f"{p}/*/subgoals", f"{p}/status"]},
     ]
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            # Two subjects: Zenoh matches a subject only if every attribute it lists matches.
-            "subjects": [{"id": "worker-cert", "cert_common_names": [worker]}, {"id": "worker-user", "usernames": [worker]}],
-            "policies": [{"rules": [r["id"] for r in rules], "subjects": ["worker-cert", "worker-user"]}]}
+    planner_rules = [
+        {"id": "planner-episodes", "messages": ["declare_subscriber", "put"], "flows": both, "permission": "allow",
+         "key_exprs": [f"{p}/*/episodes"]},
+        {"id": "planner-serves", "messages": ["declare_queryable", "query", "reply"], "flows": both,
+         "permission": "allow", "key_exprs": [f"{p}/*/subgoals", f"{p}/status"]},
+        {"id": "planner-presence", "messages": ["declare_liveliness_subscriber", "liveliness_token", "liveliness_query"],
+         "flows": both, "permission": "allow", "key_exprs": [f"{p}/*/workers/*"]},
+        {"id": "planner-replay", "messages": ["query", "reply"], "flows": both, "permission": "allow",
+         "key_exprs": [f"{p}/*/replay/*"]},
+    ]
+    # Two subjects per role: Zenoh matches a subject only if every attribute it lists matches.
+    subjects = [{"id": f"{role}-{kind}", attr: [name]} for role, name in (("worker", worker), ("planner", planner))
+                for kind, attr in (("cert", "cert_common_names"), ("user", "usernames"))]
+    return {"enabled": True, "default_permission": "deny", "rules": worker_rules + planner_rules,
+            "subjects": subjects,
+            "policies": [{"rules": [r["id"] for r in worker_rules], "subjects": ["worker-cert", "worker-user"]},
+                         {"rules": [r["id"] for r in planner_rules], "subjects": ["planner-cert", "planner-user"]}]}

@@ -125,3 +125,41 @@ def test_hp_run_secure_trains_with_plans_over_mutual_tls(tmp_path):
     assert any(r["plan_share"] > 0 for i in range(2) for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl"))
     last = [x for x in (run / "planner" / "planner.log").read_text().splitlines() if "status: workers" in x][-1]
     assert " eps 36 " in last and " miss 0" in last, last
+
+
+def test_the_planner_as_a_client_of_a_separate_secure_router(tmp_path):
+    """The compose layout: a router of its own (here a router-mode session, as zenohd would be), the planner
+    and the workers its clients, each with its own identity; the access control lets each do its part only."""
+    pki = make_run_pki(tmp_path / "pki", names=("router", "planner", "worker"))
+    port = free_port()
+    ident = pki.identities
+    router = ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], security=FabricSecurity(
+        tls_ca=pki.ca, tls_cert=ident["router"].cert, tls_key=ident["router"].key, users_file=pki.users_file,
+        access_control=True))
+
+    def client(name: str) -> ZenohSettings:
+        return ZenohSettings(mode="client", connect=[f"tls/localhost:{port}"], security=FabricSecurity(
+            tls_ca=pki.ca, tls_cert=ident[name].cert, tls_key=ident[name].key, user=name,
+            password_file=ident[name].password_file))
+
+    cfg = PlannerServiceConfig(zenoh=client("planner"), repair_interval_s=0.3, planner=PlannerHyperParams(
+        warmup_episodes=3, updates_per_episode=2, batch_size=8, min_train_steps=1))
+    with zenoh.open(make_zenoh_config(router)), PlannerService(cfg) as svc, \
+            zenoh.open(make_zenoh_config(client("worker"))) as s, zenoh.open(make_zenoh_config(client("worker"))) as rogue:
+        stolen = []
+        rogue.declare_subscriber(keys.episodes_key("hp", TASK), lambda sample: stolen.append(sample))  # eavesdropping
+        rival = rogue.declare_queryable(keys.subgoals_key("hp", TASK), lambda q: q.reply(q.key_expr, b"rival plan"))
+        time.sleep(0.5)
+        worker = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
+        rng = np.random.default_rng(2)
+        for _ in range(5):
+            worker.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: TASK in svc.tasks and svc.tasks[TASK].stats()["ready"], 30)
+        req = codec.encode(m.SubgoalRequest(TASK, np.zeros(3), np.ones(3)))
+        replies = [r.ok.payload.to_bytes() for r in s.get(keys.subgoals_key("hp", TASK), payload=req, timeout=1.0)
+                   if r.ok is not None]
+        assert len(replies) == 1 and isinstance(codec.decode_reply(replies[0]), m.SubgoalReply)
+        assert wait_for(lambda: worker.status() is not None and worker.status()["workers"] == [f"{TASK}/w0"], 10)
+        assert stolen == []  # a worker cannot subscribe to the others' episodes
+        rival.undeclare()
+        worker.close()
