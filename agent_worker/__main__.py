@@ -70,6 +70,7 @@ def run(config: WorkerConfig) -> list[dict]:
     """Train as configured; returns every epoch's metrics (also in run_dir/metrics.jsonl). Raises
     GroupLost when a member of its training group is lost; the last checkpoint is then left as it was."""
     torch.set_num_threads(config.num_threads)
+    torch.set_flush_denormal(config.flush_denormal)  # bench/update_denormals.py measures why
     if config.group_rendezvous is None and config.group_size == 1 and default_rendezvous_env():
         config.group_rendezvous = "env://"  # started by torchrun: the group is in its variables
     worker_id = config.worker_id = config.worker_id or default_worker_id()

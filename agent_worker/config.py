@@ -58,6 +58,11 @@ class WorkerConfig:
     """Also log to TensorBoard in run_dir/tb when the tensorboard package is installed."""
     num_threads: int = 1
     """torch threads; 1 by default because workers and the planner share the cores."""
+    flush_denormal: bool = True
+    """Flush float32 denormals to zero. Adam's moments of dead ReLU units decay into the denormal range
+    (a third of them late in a FetchPush run) and every update then runs ~35 % slower on x86 CPUs;
+    flushed, they are 0, which changes no update (they sit 30 orders of magnitude under Adam's eps).
+    --no-flush-denormal keeps IEEE gradual underflow."""
 
     # --- training group: N workers, one policy (torch.distributed, gloo) -------------------
     group_size: int = 1

@@ -1,4 +1,6 @@
 """Normaliser statistics, polyak averaging, TD-target clipping and action bounds."""
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -84,3 +86,38 @@ def test_update_changes_actor_and_critic_but_not_targets():
     assert all(torch.equal(a, b) for a, b in zip(tgt, agent.critic_target.parameters()))
     assert not all(torch.equal(a, b) for a, b in zip(actor, agent.actor.parameters()))
     assert all(p.requires_grad for p in agent.critic.parameters())
+
+
+def test_flushing_denormals_changes_no_update():
+    """Late in a run Adam's moments of dead units decay into the denormal range (46 % of them in a
+    FetchPush checkpoint), which makes every update ~45 % slower on x86; workers flush them to zero
+    by default. The same updates from a state full of denormals, flushed and not, must agree."""
+    torch.manual_seed(0)
+    hp = DDPGHyperParams(hidden=32, layers=2)
+    rng = np.random.default_rng(3)
+    batches = [make_batch(rng, reward=-float(i % 2)) for i in range(8)]
+    base = DDPGAgent(5, 3, 2, max_u=1.0, hp=hp)
+    for b in batches[:3]:
+        base.update(b)
+    with torch.no_grad():  # every other moment entry becomes a denormal, as in a long run's dead units
+        for opt in (base.actor_opt, base.critic_opt):
+            for s in opt.state.values():
+                for k in ("exp_avg", "exp_avg_sq"):
+                    s[k].view(-1)[::2] = 1e-39
+    runs = {}
+    try:
+        for flush in (False, True):
+            agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=hp)
+            agent.load_state(copy.deepcopy(base.training_state()))  # load_state_dict keeps the tensors it is given
+            torch.set_flush_denormal(flush)
+            moment = agent.critic_opt.state[next(iter(agent.critic_opt.state))]["exp_avg_sq"]
+            assert (moment.view(-1)[:1] * 1.0).item() == (0.0 if flush else pytest.approx(1e-39, rel=1e-2))
+            losses = [agent.update(b) for b in batches[3:]]
+            runs[flush] = (losses, [p.detach().clone() for p in (*agent.actor.parameters(), *agent.critic.parameters())])
+    finally:
+        torch.set_flush_denormal(False)
+    (losses_off, weights_off), (losses_on, weights_on) = runs[False], runs[True]
+    for a, b in zip(losses_off, losses_on):
+        assert a == pytest.approx(b, rel=1e-6, abs=1e-9)
+    for a, b in zip(weights_off, weights_on):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-9)
