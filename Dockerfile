@@ -1,5 +1,5 @@
 # One image for the planner service and the agent workers; the compose file picks the
-# command. Build: docker build -t hindsight-planner:0.1.0 .
+# command. Build: docker build -t hindsight-planner:0.1.0 .   (~1.9 GB, CPU torch)
 FROM python:3.11-slim
 
 # MuJoCo renders offscreen through EGL (only the subgoal figures need it).
@@ -9,17 +9,23 @@ RUN apt-get update \
 ENV PIP_NO_CACHE_DIR=1 MUJOCO_GL=egl PYTHONUNBUFFERED=1
 
 WORKDIR /app
-# torch first and pinned, as in the Makefile. For a CPU-only image, point pip at
-# PyTorch's CPU wheel index: docker build --build-arg PIP_EXTRA_INDEX_URL=<that index> .
-ARG PIP_EXTRA_INDEX_URL=""
+# torch first and pinned, from PyTorch's CPU wheel index by default: the plain PyPI wheel is the
+# CUDA build (a 5.9 GB image). A mirror: --build-arg PIP_EXTRA_INDEX_URL=<its CPU index>.
+ARG PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu
 RUN pip install torch==2.13.0
-COPY pyproject.toml README.md PROTOCOL.md ./
+# The dependencies in a layer of their own (read from pyproject.toml), so a change of our code
+# rebuilds only the last layers.
+COPY pyproject.toml ./
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
+      > /tmp/requirements.txt \
+ && pip install -r /tmp/requirements.txt && rm /tmp/requirements.txt
+COPY README.md PROTOCOL.md ./
 COPY protocol ./protocol
 COPY hp_common ./hp_common
 COPY planner_service ./planner_service
 COPY agent_worker ./agent_worker
 COPY launcher ./launcher
-RUN pip install .
+RUN pip install --no-deps . && hp-worker --help > /dev/null && hp-planner --help > /dev/null
 
 # Non-root, with the two data volumes writable.
 RUN useradd --create-home hp && mkdir -p /data /runs && chown hp /data /runs

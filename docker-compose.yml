@@ -26,6 +26,13 @@ services:
     # the router can publish episodes. HP_ROUTER_BIND=0.0.0.0 opens it to the network, knowingly.
     ports:
       - "${HP_ROUTER_BIND:-127.0.0.1}:${HP_ROUTER_PORT:-7447}:7447"
+    # Healthy once its port accepts connections (busybox nc in the official image, python in a stand-in);
+    # that it routes sessions is what the planner's healthcheck, a status query through it, shows.
+    healthcheck:
+      test: ["CMD-SHELL", "nc -z 127.0.0.1 7447 2>/dev/null || python3 -c 'import socket; socket.create_connection((\"127.0.0.1\", 7447), 2)'"]
+      interval: 2s
+      timeout: 5s
+      retries: 30
     restart: unless-stopped
 
   planner:
@@ -44,12 +51,24 @@ services:
       - ${HP_STRATEGY:-time}
       - --warmup-episodes
       - "${HP_WARMUP_EPISODES:-500}"
+      - --min-train-steps
+      - "${HP_MIN_TRAIN_STEPS:-1000}"
       - --checkpoint-dir
       - /data/planner
+      - --checkpoint-every
+      - "${HP_CHECKPOINT_EVERY:-1000}"
     volumes:
       - planner-data:/data
+    # Healthy when it answers a status query through the router (so the router routes, too).
+    healthcheck:
+      test: ["CMD", "hp-query", "--status", "--connect", "tcp/router:7447", "--prefix", "${HP_PREFIX:-hp}", "--timeout-s", "3"]
+      interval: 5s
+      timeout: 15s
+      retries: 24
+      start_period: 20s
     depends_on:
-      - router
+      router:
+        condition: service_healthy
     stop_signal: SIGTERM
     stop_grace_period: 60s
     restart: unless-stopped
@@ -58,6 +77,11 @@ services:
     <<: *hp-image
     # The key-value store the agents' torchrun meets at (none of the identical replicas can host it).
     command: ["hp-worker", "rendezvous", "--port", "29400"]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 29400), 2)"]
+      interval: 2s
+      timeout: 5s
+      retries: 30
     stop_signal: SIGTERM
     restart: unless-stopped
 
@@ -78,6 +102,8 @@ services:
       - ${HP_ENV:-FetchPush-v4}
       - --epochs
       - "${HP_EPOCHS:-50}"
+      - --cycles
+      - "${HP_CYCLES:-50}"
       - --planner
       - ${HP_PLANNER:-on}
       - --connect
@@ -97,10 +123,13 @@ services:
     working_dir: /runs
     volumes:
       - agent-runs:/runs
+    # Agents start once the planner answers and the rendezvous accepts: none trains a first epoch
+    # without plans because the planner was still loading.
     depends_on:
-      - router
-      - planner
-      - rendezvous
+      planner:
+        condition: service_healthy
+      rendezvous:
+        condition: service_healthy
     stop_signal: SIGTERM
     stop_grace_period: 60s
     # Not unless-stopped: an agent that finished its epochs exits 0 and stays down.

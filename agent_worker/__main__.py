@@ -18,7 +18,7 @@ from agent_worker import checkpoint
 from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError
-from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, default_rendezvous_env, open_group
+from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, default_rendezvous_env, open_group
 from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id
 from agent_worker.metrics import MetricsWriter, set_aside_rows_from
 
@@ -138,6 +138,13 @@ def run(config: WorkerConfig) -> list[dict]:
             except EpochInterrupted:
                 worker.save(ckpt_dir)
                 log.info("stopped at epoch %d; checkpoint written to %s", worker.epoch, ckpt_dir)
+                if not stop["requested"]:
+                    # Another member was asked to stop (its container restarted, say), not this one: exit as a
+                    # member of a group that lost one, so torchrun (or hp-run) restarts this worker and it waits
+                    # at the rendezvous for the other; exiting 0 would tell torchrun this member is done.
+                    raise PeerStopped(f"another member of the training group was asked to stop at epoch {worker.epoch} "
+                                      f"cycle {worker.progress.cycle}; this worker stopped with it, checkpoint written "
+                                      f"to {ckpt_dir}")
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -223,6 +230,11 @@ def main(argv: list[str] | None = None) -> None:
     except (EnvSpecError, GroupMismatch, RunDirInUse) as exc:  # a user error, not a crash: one clear line, exit code 2
         print(f"hp-worker: {exc}", file=sys.stderr)
         sys.exit(2)
+    except PeerStopped as exc:
+        log.warning("%s", exc)
+        print(f"hp-worker: {exc}. Start the group again with the same flags and it resumes from there (torchrun and "
+              f"hp-run do this by themselves).", file=sys.stderr)
+        sys.exit(EXIT_GROUP_LOST)
     except GroupLost as exc:
         ckpt = (config.run_dir or Path("<run dir>")) / "checkpoint"
         at = f"epoch {checkpoint.checkpoint_epoch(ckpt)}" if checkpoint.has_checkpoint(ckpt) else "none yet: from scratch"

@@ -1,25 +1,20 @@
 """Worker checkpoints: state_dicts via torch.save, loaded with weights_only=True; the replay
-buffer as a plain .npz (allow_pickle=False). Every file is written to a temporary name and
-renamed, so a crash mid-write never leaves a torn checkpoint."""
+buffer as a plain .npz (allow_pickle=False). Every file is written to a temporary name, fsynced and
+renamed (hp_common.atomic), so a crash mid-write never leaves a torn checkpoint."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from hp_common.atomic import atomic_write
+
 POLICY_FILE = "policy.pt"
 TRAINING_FILE = "training.pt"
 REPLAY_FILE = "replay.npz"
 META_FILE = "meta.json"
-
-
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
 
 
 def save_checkpoint(
@@ -30,16 +25,16 @@ def save_checkpoint(
     replay_state: dict[str, np.ndarray] | None = None,
 ) -> None:
     directory.mkdir(parents=True, exist_ok=True)
-    _atomic(directory / POLICY_FILE, lambda p: torch.save(policy_state, p))
+    atomic_write(directory / POLICY_FILE, lambda p: torch.save(policy_state, p))
     if training_state is not None:
-        _atomic(directory / TRAINING_FILE, lambda p: torch.save(training_state, p))
+        atomic_write(directory / TRAINING_FILE, lambda p: torch.save(training_state, p))
     if replay_state is not None:
         def write_npz(p: Path) -> None:
             with open(p, "wb") as f:
                 np.savez(f, **replay_state)
-        _atomic(directory / REPLAY_FILE, write_npz)
+        atomic_write(directory / REPLAY_FILE, write_npz)
     # meta last: its presence says the files beside it are complete.
-    _atomic(directory / META_FILE, lambda p: p.write_text(json.dumps(meta, indent=2, default=str)))
+    atomic_write(directory / META_FILE, lambda p: p.write_text(json.dumps(meta, indent=2, default=str)))
 
 
 def has_checkpoint(directory: Path) -> bool:

@@ -31,13 +31,19 @@ import torch
 
 log = logging.getLogger("hp.worker.group")
 
-# hp-worker's exit code when its group lost a member: its last checkpoint is intact and the
-# group resumes from it when restarted (hp-run does that; so does torchrun's elastic agent).
+# hp-worker's exit code when its group lost a member (or stopped because another member was asked
+# to): its last checkpoint is intact and the group resumes from it when restarted (hp-run does that;
+# so does torchrun's elastic agent).
 EXIT_GROUP_LOST = 3
 
 
 class GroupLost(RuntimeError):
     """A collective failed: a member died, hung past the timeout, or the rendezvous never completed."""
+
+
+class PeerStopped(RuntimeError):
+    """Another member was asked to stop, so the group stopped at one cycle and checkpointed; this member
+    was not asked, and exits with EXIT_GROUP_LOST so that whoever supervises it restarts it."""
 
 
 class GroupMismatch(ValueError):

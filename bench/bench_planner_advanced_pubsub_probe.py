@@ -6,7 +6,7 @@ router-mode subscriber (the planner) was restarting? Run it a few times:
 With zenoh-python 1.10.2 on this machine about 1 run in 4 lost the whole outage window (history never fetched
 after the restart), which is why the service uses its own replay queryable instead (see PROTOCOL.md).
 """
-import zenoh, zenoh.ext as ze, time, threading, json, socket, sys
+import zenoh, zenoh.ext as ze, time, threading, json, socket
 def port():
     s=socket.socket(); s.bind(("127.0.0.1",0)); p=s.getsockname()[1]; s.close(); return p
 P=port()

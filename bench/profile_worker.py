@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import tyro
 
@@ -71,7 +70,7 @@ def main(args: Args) -> None:
     t0 = time.perf_counter()
     steps = sum(cycle() for _ in range(args.cycles))
     wall = time.perf_counter() - t0
-    print(f"| part | ms per cycle | share |\n| --- | --- | --- |")
+    print("| part | ms per cycle | share |\n| --- | --- | --- |")
     for name, total in sorted(timer.total.items(), key=lambda kv: -kv[1]):
         print(f"| {name} | {1000 * total / args.cycles:.1f} | {total / wall:.0%} |")
     other = wall - sum(timer.total.values())

@@ -3,11 +3,12 @@ torch.save of tensors/primitive containers, loaded with ``weights_only=True``; w
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
 import torch
+
+from hp_common.atomic import atomic_write
 
 FILE_NAME = "planner.pt"
 
@@ -19,13 +20,7 @@ def task_dir(root: str | Path, task: str) -> Path:
 def save(root: str | Path, task: str, state: dict) -> Path:
     d = task_dir(root, task)
     d.mkdir(parents=True, exist_ok=True)
-    path = d / FILE_NAME
-    tmp = d / f".{FILE_NAME}.tmp.{os.getpid()}"
-    torch.save(state, tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
+    return atomic_write(d / FILE_NAME, lambda tmp: torch.save(state, tmp))
 
 
 def load(path: str | Path) -> dict:

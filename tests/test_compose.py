@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+from packaging.specifiers import SpecifierSet
+from packaging.version import Version
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
@@ -23,7 +25,14 @@ def interpolate(value: str) -> str:
 
 def test_router_pinned_to_our_zenoh_version_with_multicast_off():
     router = COMPOSE["services"]["router"]
-    assert router["image"] == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
+    # The router image is a release our pyproject accepts, of the same minor as the installed wheel
+    # (Zenoh keeps its wire protocol within a minor); pyproject allows any 1.10.x.
+    image, tag = router["image"].split(":")
+    assert image == "eclipse/zenoh"
+    pinned = next(d for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+                  if d.startswith("eclipse-zenoh"))
+    assert Version(tag) in SpecifierSet(pinned.removeprefix("eclipse-zenoh")), (tag, pinned)
+    assert Version(tag).release[:2] == Version(importlib.metadata.version("eclipse-zenoh")).release[:2]
     assert "--no-multicast-scouting" in router["command"]
     assert any(str(c).startswith("tcp/") for c in router["command"])
     # the fabric is unauthenticated: the host publishes the router on its loopback only, unless told otherwise
@@ -65,7 +74,25 @@ def test_service_commands_parse_with_our_clis(service):
     config = importlib.import_module(PARSERS[program]).parse_args(args)  # raises SystemExit on a bad flag
     connect = getattr(config, "connect", None) or getattr(getattr(config, "zenoh", None), "connect", None)
     assert connect == ["tcp/router:7447"]
-    assert "router" in spec["depends_on"]
+    assert "router" in waits_for(service)
+
+
+def waits_for(service: str) -> set[str]:
+    """The services `service` waits to be healthy before it starts, transitively."""
+    deps = COMPOSE["services"][service].get("depends_on", {})
+    assert isinstance(deps, dict), f"{service}: depends_on without conditions waits for nothing"
+    found = set()
+    for dep, cond in deps.items():
+        assert cond == {"condition": "service_healthy"}, f"{service} -> {dep}: {cond}"
+        assert "healthcheck" in COMPOSE["services"][dep], f"{dep} has no healthcheck to wait for"
+        found |= {dep} | waits_for(dep)
+    return found
+
+
+def test_agents_wait_for_a_planner_that_answers_and_a_rendezvous_that_accepts():
+    assert waits_for("agent") == {"planner", "rendezvous", "router"}
+    planner_check = [interpolate(a) for a in COMPOSE["services"]["planner"]["healthcheck"]["test"]]
+    assert planner_check[:3] == ["CMD", "hp-query", "--status"] and "tcp/router:7447" in planner_check
 
 
 def test_bad_flag_is_rejected_by_the_parser():
@@ -85,6 +112,8 @@ def test_dockerfile_installs_the_project_and_copies_every_package():
     text = (ROOT / "Dockerfile").read_text()
     for package in ("protocol", "hp_common", "planner_service", "agent_worker", "launcher"):
         assert f"COPY {package} ./{package}" in text
-    assert "pip install torch==2.13.0" in text and "pip install ." in text
+    assert "pip install torch==2.13.0" in text and "pip install --no-deps ." in text
+    # the CPU wheel by default: PyPI's torch is the CUDA build, a 5.9 GB image
+    assert "ARG PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu" in text
     volumes = {v.split(":")[1] for s in ("planner", "agent") for v in COMPOSE["services"][s]["volumes"]}
     assert volumes <= {"/data", "/runs"}

@@ -141,6 +141,25 @@ def test_a_killed_member_stops_the_others_at_once_with_their_checkpoints_intact(
     assert "training state from rank" in (tmp_path / "w1" / "worker.log").read_text()
 
 
+def test_a_member_asked_to_stop_stops_the_group_and_the_others_exit_to_be_restarted(tmp_path, processes):
+    """SIGTERM to one member (its container restarted, say): the whole group stops at one cycle and
+    checkpoints; the member asked exits 0, the others exit EXIT_GROUP_LOST so that torchrun or hp-run
+    restarts them to wait for it (exit 0 would tell torchrun they are done, and the group could never
+    form again)."""
+    processes += start_group(2, tmp_path, "--epochs", "1000")
+    assert wait_for(lambda: len(read_metrics(tmp_path / "w0" / "metrics.jsonl")) >= 1, timeout_s=200)
+    processes[1].send_signal(signal.SIGTERM)
+    assert [processes[0].wait(timeout=120), processes[1].wait(timeout=120)] == [EXIT_GROUP_LOST, 0]
+    assert "another member of the training group was asked to stop" in (tmp_path / "0.log").read_text()
+    metas = [load_meta(tmp_path / f"w{r}" / "checkpoint") for r in (0, 1)]
+    assert metas[0]["epoch"] == metas[1]["epoch"] and metas[0]["epoch_progress"] == metas[1]["epoch_progress"]
+    processes.clear()  # restarted together, they go on from that cycle
+    processes += start_group(2, tmp_path, "--epochs", str(metas[0]["epoch"] + 1))
+    assert [p.wait(timeout=200) for p in processes] == [0, 0]
+    assert "at epoch %d cycle %d" % (metas[0]["epoch"], metas[0]["epoch_progress"]["cycle"]) in \
+        (tmp_path / "w0" / "worker.log").read_text()
+
+
 @pytest.mark.timeout(600)
 def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
     out_path = tmp_path / "hp-run.out"

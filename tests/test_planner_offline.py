@@ -142,11 +142,27 @@ def test_quaternion_part_is_renormalised():
     np.testing.assert_allclose(np.linalg.norm(sg[:, 3:], axis=1), 1.0, atol=1e-5)
 
 
-def test_rho_weighting_trains():
+def test_rho_weighting_weights_each_episodes_likelihood_by_its_rho():
+    """Eq. 6: each sample's NLL is scaled by its episode's rho (normalised to batch mean 1). Episodes of
+    very different rho (straight T = 20, dawdling T = 200 over the same corridor) make the weighted loss
+    differ from the plain one; the step must return the weighted one, and then train on it."""
     p = TaskPlanner(small_settings(rho_weighting=True))
     rng = np.random.default_rng(0)
-    for _ in range(20):
-        p.ingest(corridor_episode(rng, T=int(rng.integers(20, 80))))
+    for i in range(40):
+        p.ingest(corridor_episode(rng, T=20 if i % 2 else 200))
+    assert p.rhos[:p.filled].max() > 5 * p.rhos[:p.filled].min()
+    state = p.rng.bit_generator.state
+    rows_n, rho = p._batch()
+    p.rng.bit_generator.state = state  # train_step draws this same batch
+    target = torch.from_numpy(rows_n[:, 2:])
+    with torch.no_grad():
+        mean = p.model(torch.from_numpy(rows_n[:, 0]), torch.from_numpy(rows_n[:, 1]), p.s.k, teacher=target)
+        log_std = p.model.log_std.clamp(-5.0, 2.0)
+        per_sample = (0.5 * ((target - mean) * torch.exp(-log_std)).pow(2) + log_std).sum(dim=(1, 2)).double()
+    weight = torch.from_numpy(rho).double() / float(np.mean(rho))
+    weighted, plain = float((per_sample * weight).mean()), float(per_sample.mean())
+    assert abs(weighted - plain) > 0.01 * abs(plain)  # far outside the tolerance below
+    assert p.train_step() == pytest.approx(weighted, rel=1e-4)
     losses = [p.train_step() for _ in range(50)]
     assert all(np.isfinite(losses)) and losses[-1] < losses[0]
 

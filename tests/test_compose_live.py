@@ -1,0 +1,176 @@
+"""docker-compose.yml run for real: build the image, `up --scale agent=2` (one training group of 2),
+and check what a user relies on: the agents get plans, a planner container killed and recreated
+resumes from its volume and loses nothing the workers still hold, an agent container restarted
+resumes its own run directory, every agent finishes with exit code 0 and `down` exits 0.
+
+Needs a Docker engine with compose v2. Where none runs and ../shared/tools/docker-here.sh exists
+(these project machines), the test starts one with it and serves the CPU torch wheel to the build
+from its loopback wheel index; elsewhere it is skipped, with the reason. Marker: compose_live
+(`pytest -m compose_live` runs only it; `-m 'not compose_live'` leaves it out).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from launcher.hp_run import free_port
+from protocol.client import PlannerClient
+from protocol.zenoh_config import ZenohSettings, make_zenoh_config
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKER_HERE = ROOT.parent / "shared" / "tools" / "docker-here.sh"
+WHEEL_INDEX_PORT = 8765  # fixed: the build argument is part of the layer cache's key
+TASK = "FetchReach-v4"
+EPOCHS = 6  # enough for both restarts to land mid-run (the agent restart lands at epoch 1-2)
+
+pytestmark = [pytest.mark.compose_live, pytest.mark.timeout(2400)]
+
+
+def _run(argv: list[str], timeout: float, env: dict | None = None, check: bool = True) -> subprocess.CompletedProcess:
+    p = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, env=env)
+    if check and p.returncode != 0:
+        raise AssertionError(f"{' '.join(argv)} exited {p.returncode}:\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
+    return p
+
+
+def _engine_runs() -> bool:
+    if shutil.which("docker") is None:
+        return False
+    try:
+        return _run(["docker", "info"], 30, check=False).returncode == 0
+    except subprocess.TimeoutExpired:
+        return False
+
+
+@pytest.fixture(scope="module")
+def engine():
+    """A running engine with compose v2; yields the extra index URL the build gets torch from."""
+    started_here = False
+    if not _engine_runs():
+        if not DOCKER_HERE.exists():
+            pytest.skip("no Docker engine runs here (and no ../shared/tools/docker-here.sh to start one)")
+        up = _run(["bash", str(DOCKER_HERE), "up"], 1800, check=False)
+        if up.returncode != 0 or not _engine_runs():
+            pytest.skip(f"docker-here.sh could not start an engine (exit {up.returncode}): {up.stderr[-500:]}")
+        started_here = True
+    if _run(["docker", "compose", "version"], 30, check=False).returncode != 0:
+        pytest.skip("the docker CLI has no compose v2 plugin")
+    index = None
+    if DOCKER_HERE.exists():  # no image registry nor PyTorch index here: the host's CPU wheel, served locally
+        _run(["bash", str(DOCKER_HERE), "wheel-index", "up", str(WHEEL_INDEX_PORT), "torch==2.13.0"], 900)
+        index = f"http://127.0.0.1:{WHEEL_INDEX_PORT}/simple"
+    yield index
+    if DOCKER_HERE.exists():
+        _run(["bash", str(DOCKER_HERE), "wheel-index", "down", str(WHEEL_INDEX_PORT)], 60, check=False)
+        if started_here:
+            _run(["bash", str(DOCKER_HERE), "down"], 120, check=False)
+
+
+class Stack:
+    """`docker compose` of this repository's file, as one project with its own volumes and port."""
+
+    def __init__(self, tmp: Path, index: str | None) -> None:
+        self.project = f"hp-live-{os.getpid()}"
+        self.port = free_port()
+        files = ["-f", str(ROOT / "docker-compose.yml")]
+        if index:  # the build reaches the host's loopback index only with host networking
+            override = tmp / "build-override.yml"
+            build = {"context": str(ROOT), "network": "host", "args": {"PIP_EXTRA_INDEX_URL": index}}
+            override.write_text(json.dumps({"services": {s: {"build": build} for s in ("planner", "rendezvous", "agent")}}))
+            files += ["-f", str(override)]
+        self.base = ["docker", "compose", "-p", self.project, *files]
+        self.env = {**os.environ, "HP_ENV": TASK, "HP_EPOCHS": str(EPOCHS), "HP_CYCLES": "5", "HP_GROUP_SIZE": "2",
+                    "HP_GROUP_ID": "live", "HP_WARMUP_EPISODES": "10", "HP_MIN_TRAIN_STEPS": "20",
+                    "HP_CHECKPOINT_EVERY": "50", "HP_ROUTER_PORT": str(self.port)}
+
+    def __call__(self, *args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
+        return _run([*self.base, *args], timeout, env=self.env, check=check)
+
+    def container(self, service: str, index: int = 1) -> str:
+        return f"{self.project}-{service}-{index}"
+
+    def inspect(self, container: str, fmt: str) -> str:
+        return _run(["docker", "inspect", "-f", fmt, container], 30).stdout.strip()
+
+    def logs(self, service: str) -> str:
+        return self("logs", "--no-color", service, check=False).stdout
+
+
+def _wait(pred, timeout_s: float, what: str, stack: Stack, interval_s: float = 2.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(interval_s)
+    tails = {s: stack.logs(s)[-2500:] for s in ("planner", "agent")}
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}\n" +
+                         "\n".join(f"--- {s} ---\n{t}" for s, t in tails.items()))
+
+
+def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine, tmp_path):
+    stack = Stack(tmp_path, engine)
+    if stack("build", timeout=1800, check=False).returncode != 0:
+        stack("build", timeout=1800)  # once more: a download that failed half-way is not a defect of ours
+    try:
+        # `up -d` returns once the planner answers status and the rendezvous accepts: the healthchecks.
+        stack("up", "-d", "--scale", "agent=2", timeout=600)
+        published = stack("port", "router", "7447").stdout.strip()
+        assert published == f"127.0.0.1:{stack.port}", published  # loopback only unless HP_ROUTER_BIND says so
+
+        settings = ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{stack.port}"])
+        with zenoh.open(make_zenoh_config(settings)) as session, PlannerClient(session, TASK) as client:
+            def task_status() -> dict | None:
+                st = client.status(timeout_s=3.0)
+                return st and st["tasks"].get(TASK)
+
+            t = _wait(lambda: (t := task_status()) and t["queries"].get("ok", 0) > 0 and t, 900,
+                      "the agents' first plans", stack)
+            assert t["ready"] and t["groups"]["live"]["size"] == 2, t
+            assert sorted(t["groups"]["live"]["members"].values()) == [0, 1]
+
+            # The planner killed and recreated: it restores its volume's checkpoint, and the workers replay
+            # what it had not saved.
+            _wait(lambda: "checkpoint " + TASK in stack.logs("planner"), 300, "a planner checkpoint", stack)
+            before = task_status()["episodes_received"]
+            stack("kill", "planner")
+            stack("rm", "-f", "planner")
+            stack("up", "-d", "--no-deps", "planner", timeout=300)
+            _wait(lambda: "restored " + TASK in stack.logs("planner"), 300, "the planner's restore", stack)
+            t = _wait(lambda: (t := task_status()) and t["episodes_received"] >= before and t["missing"] == 0 and t,
+                      600, f">= {before} episodes and none missing after the restart", stack)
+
+            # One agent container restarted mid-run: the group re-forms and both resume their own runs.
+            resumed_before = stack.logs("agent").count("resumed from")
+            if stack.inspect(stack.container("agent", 2), "{{.State.Running}}") != "true":
+                pytest.fail("agent 2 finished before it could be restarted: raise EPOCHS")
+            _run(["docker", "restart", stack.container("agent", 2)], 300)
+
+        # Every agent finishes its epochs and exits 0 (restart: on-failure leaves it down).
+        def exited() -> bool:
+            return all(stack.inspect(stack.container("agent", i), "{{.State.Status}}") == "exited" for i in (1, 2))
+        _wait(exited, 1200, "both agents to finish", stack, interval_s=5)
+        for i in (1, 2):
+            assert stack.inspect(stack.container("agent", i), "{{.State.ExitCode}}") == "0", stack.logs("agent")[-3000:]
+        assert stack.logs("agent").count("resumed from") >= resumed_before + 2, stack.logs("agent")[-3000:]
+
+        # Each replica kept one run directory, with every epoch in its metrics exactly once.
+        for i in (1, 2):
+            out = tmp_path / f"agent-{i}"
+            _run(["docker", "cp", f"{stack.container('agent', i)}:/runs/runs", str(out)], 120)
+            hostname = stack.inspect(stack.container("agent", i), "{{.Config.Hostname}}")
+            mine = [d for d in out.iterdir() if d.name.endswith(f"-{hostname}-l0")]
+            assert len(mine) == 1, sorted(d.name for d in out.iterdir())
+            epochs = [json.loads(line)["epoch"] for line in (mine[0] / "metrics.jsonl").read_text().splitlines()]
+            assert sorted(epochs) == list(range(min(epochs), min(epochs) + EPOCHS)), epochs
+        down = stack("down", check=False, timeout=300)
+        assert down.returncode == 0, down.stderr
+    finally:
+        stack("down", "-v", "--remove-orphans", "--timeout", "20", check=False, timeout=300)
