@@ -27,8 +27,8 @@ COPY agent_worker ./agent_worker
 COPY launcher ./launcher
 RUN pip install --no-deps . && hp-worker --help > /dev/null && hp-planner --help > /dev/null
 
-# Non-root, with the two data volumes writable.
-RUN useradd --create-home hp && mkdir -p /data /runs && chown hp /data /runs
+# Non-root, with the data volumes writable (/pki: the fabric's certificates, see docker-compose.yml).
+RUN useradd --create-home hp && mkdir -p /data /runs /pki && chown hp /data /runs /pki
 USER hp
-VOLUME ["/data", "/runs"]
+VOLUME ["/data", "/runs", "/pki"]
 CMD ["hp-planner", "--help"]

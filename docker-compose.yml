@@ -1,13 +1,14 @@
 # Hindsight Planner on Docker: a Zenoh router, the planner service and N agent workers,
-# all Zenoh clients of the router, multicast scouting off everywhere. The N agents are ONE
+# all Zenoh clients of the router, multicast scouting off everywhere, on a secure fabric: mutual
+# TLS, passwords and an access control, from the certificates the `pki` service makes. The N agents are ONE
 # training group (one policy, gradients averaged by torch.distributed): each agent's torchrun
 # meets the others at the `rendezvous` service, and they start once HP_GROUP_SIZE have arrived.
 #
 #   HP_GROUP_SIZE=4 docker compose up --build --scale agent=4
 #
 # Keep --scale and HP_GROUP_SIZE equal: with fewer agents the group waits for the missing ones;
-# a lost agent stops the others, which wait (torchrun re-rendezvous) until it is back (restart:
-# unless-stopped), then all resume from their checkpoints. A new size needs a new HP_GROUP_ID.
+# a lost or restarted agent stops the others, which wait (torchrun re-rendezvous) until it is back
+# (restart: on-failure), then all resume from their checkpoints. A new size needs a new HP_GROUP_ID.
 #
 # Every setting is an environment variable with a default (HP_ENV=FetchPickAndPlace-v4
 # docker compose up ...), and each one maps onto a flag of hp-planner / hp-worker / torchrun.
@@ -18,18 +19,37 @@ x-hp-image: &hp-image
   build: .
 
 services:
+  pki:
+    <<: *hp-image
+    # The fabric's CA, a certificate, key and password per identity (router, planner, worker) and the
+    # router's configuration (mutual TLS, passwords, the access control), in the `pki` volume. It makes only
+    # what is missing: a restarted stack keeps its identities; to bring your own CA, put ca.pem and the
+    # <identity>.pem/.key/.password files and users.txt in the volume before the first `up`.
+    command: ["python", "-m", "launcher.certs", "--out", "/pki", "--prefix", "${HP_PREFIX:-hp}"]
+    volumes:
+      - pki:/pki
+    restart: "no"
+
   router:
     # Pinned to the version of the eclipse-zenoh wheel our processes use (1.10.2).
     image: eclipse/zenoh:1.10.2
-    command: ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
-    # Published on this host's loopback only: the fabric has no authentication yet, so anyone who reaches
-    # the router can publish episodes. HP_ROUTER_BIND=0.0.0.0 opens it to the network, knowingly.
+    # TLS only, with mutual authentication; every session also needs a user and password, and the access
+    # control lets only the worker identity put episodes and only the planner serve subgoals and status.
+    command: ["-c", "/pki/router.json5", "-l", "tls/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
+    volumes:
+      - pki:/pki:ro
+    depends_on:
+      pki:
+        condition: service_completed_successfully
+    # Published on this host's loopback only. HP_ROUTER_BIND=0.0.0.0 opens it to the network: a client then
+    # still needs a certificate of the fabric's CA and a password (hp-query --tls-ca ... --user worker ...).
     ports:
       - "${HP_ROUTER_BIND:-127.0.0.1}:${HP_ROUTER_PORT:-7447}:7447"
-    # Healthy once its port accepts connections (busybox nc in the official image, python in a stand-in);
-    # that it routes sessions is what the planner's healthcheck, a status query through it, shows.
+    # Healthy once it listens on its port (7447 = 0x1D17 in /proc/net/tcp: no probe connection, so no failed TLS
+    # handshake in its log every interval); that it routes sessions is what the planner's healthcheck, a
+    # status query through it, shows.
     healthcheck:
-      test: ["CMD-SHELL", "nc -z 127.0.0.1 7447 2>/dev/null || python3 -c 'import socket; socket.create_connection((\"127.0.0.1\", 7447), 2)'"]
+      test: ["CMD-SHELL", "grep -qE '^ *[0-9]+: [0-9A-F]+:1D17 [0-9A-F]+:0000 0A' /proc/net/tcp /proc/net/tcp6"]
       interval: 2s
       timeout: 5s
       retries: 30
@@ -42,7 +62,17 @@ services:
       - --mode
       - client
       - --connect
-      - tcp/router:7447
+      - tls/router:7447
+      - --tls-ca
+      - /pki/ca.pem
+      - --tls-cert
+      - /pki/planner.pem
+      - --tls-key
+      - /pki/planner.key
+      - --user
+      - planner
+      - --password-file
+      - /pki/planner.password
       - --prefix
       - ${HP_PREFIX:-hp}
       - --k
@@ -59,9 +89,12 @@ services:
       - "${HP_CHECKPOINT_EVERY:-1000}"
     volumes:
       - planner-data:/data
+      - pki:/pki:ro
     # Healthy when it answers a status query through the router (so the router routes, too).
     healthcheck:
-      test: ["CMD", "hp-query", "--status", "--connect", "tcp/router:7447", "--prefix", "${HP_PREFIX:-hp}", "--timeout-s", "3"]
+      test: ["CMD", "hp-query", "--status", "--connect", "tls/router:7447", "--prefix", "${HP_PREFIX:-hp}", "--timeout-s", "3",
+             "--tls-ca", "/pki/ca.pem", "--tls-cert", "/pki/planner.pem", "--tls-key", "/pki/planner.key",
+             "--user", "planner", "--password-file", "/pki/planner.password"]
       interval: 5s
       timeout: 15s
       retries: 24
@@ -107,7 +140,17 @@ services:
       - --planner
       - ${HP_PLANNER:-on}
       - --connect
-      - tcp/router:7447
+      - tls/router:7447
+      - --tls-ca
+      - /pki/ca.pem
+      - --tls-cert
+      - /pki/worker.pem
+      - --tls-key
+      - /pki/worker.key
+      - --user
+      - worker
+      - --password-file
+      - /pki/worker.password
       - --prefix
       - ${HP_PREFIX:-hp}
       # -1: each replica derives its seed from its worker id (its container hostname).
@@ -123,6 +166,7 @@ services:
     working_dir: /runs
     volumes:
       - agent-runs:/runs
+      - pki:/pki:ro
     # Agents start once the planner answers and the rendezvous accepts: none trains a first epoch
     # without plans because the planner was still loading.
     depends_on:
@@ -138,3 +182,4 @@ services:
 volumes:
   planner-data:
   agent-runs:
+  pki:

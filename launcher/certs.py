@@ -7,7 +7,7 @@ import datetime
 import ipaddress
 import os
 import secrets
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cryptography import x509
@@ -81,3 +81,54 @@ def _is_ip(host: str) -> bool:
         return True
     except ValueError:
         return False
+
+
+@dataclass
+class PkiConfig:
+    """A CA, certificates and passwords for a fabric of a separate router (compose's), and the
+    router's zenohd configuration. Files already in --out are kept: a restarted stack keeps its
+    identities, and a deployment that brings its own CA puts its files there first."""
+
+    out: Path = Path("/pki")
+    """Directory to write ca.pem, <identity>.pem/.key/.password, users.txt and router.json5 into."""
+    hosts: list[str] = field(default_factory=lambda: ["router", "localhost", "127.0.0.1"])
+    """DNS names and addresses the certificates are valid for (the router's service name among them)."""
+    listen: str = "tls/0.0.0.0:7447"
+    """The router's listen endpoint."""
+    prefix: str = "hp"
+    """Key-expression prefix the router's access control guards."""
+
+
+ROUTER_IDENTITY = "router"
+
+
+def write_fabric_pki(c: PkiConfig) -> Path:
+    """Writes what is missing of the PKI, then the router's configuration; returns its path."""
+    from protocol.zenoh_config import (PLANNER_IDENTITY, WORKER_IDENTITY, FabricSecurity, ZenohSettings,
+                                       zenohd_config_file)
+
+    names = (ROUTER_IDENTITY, PLANNER_IDENTITY, WORKER_IDENTITY)
+    out = c.out
+    if not (out / "ca.pem").exists():
+        make_run_pki(out, names=names, hosts=tuple(c.hosts), days=3650)
+    missing = [f"{n}{ext}" for n in names for ext in (".pem", ".key", ".password") if not (out / f"{n}{ext}").exists()]
+    if missing or not (out / "users.txt").exists():
+        raise FileNotFoundError(f"{out} has a ca.pem but not {', '.join(missing) or 'users.txt'}: bring every file "
+                                f"of your own PKI, or empty the directory to have one made")
+    router = ZenohSettings(mode="router", listen=[c.listen], security=FabricSecurity(
+        tls_ca=out / "ca.pem", tls_cert=out / f"{ROUTER_IDENTITY}.pem", tls_key=out / f"{ROUTER_IDENTITY}.key",
+        users_file=out / "users.txt", access_control=True))
+    path = out / "router.json5"
+    _write_private(path, zenohd_config_file(router, c.prefix).encode())
+    return path
+
+
+def main() -> None:
+    import tyro
+
+    path = write_fabric_pki(tyro.cli(PkiConfig, prog="python -m launcher.certs"))
+    print(f"fabric PKI in {path.parent}; router configuration {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -25,7 +25,7 @@ from planner_service.queries import Queries
 from planner_service.recovery import Checkpoints, Repair
 from planner_service.tasks import TaskBook, TaskState
 from protocol import keys
-from protocol.zenoh_config import make_zenoh_config
+from protocol.zenoh_config import listened_endpoints, make_zenoh_config
 
 log = logging.getLogger("hp.planner")
 
@@ -96,7 +96,7 @@ class PlannerService:
     def start(self) -> None:
         torch.set_num_threads(max(1, self.cfg.num_threads))
         self.checkpoints.restore()
-        self.session = self.repair.session = zenoh.open(make_zenoh_config(self.cfg.zenoh))
+        self.session = self.repair.session = zenoh.open(make_zenoh_config(self.cfg.zenoh, self.cfg.prefix))
         s, p = self.session, self.prefix
         self._decl.append(s.declare_subscriber(keys.all_episodes_key(p), self.on_episode))
         self._decl.append(s.declare_queryable(keys.all_subgoals_key(p), self.queries.on_subgoal_query))
@@ -108,8 +108,8 @@ class PlannerService:
             t.start()
             self._threads.append(t)
         log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %d, strategy %s, warm-up %d",
-                 self.cfg.zenoh.mode, self.cfg.zenoh.listen, self.cfg.zenoh.connect, p, self.cfg.planner.k,
-                 self.cfg.planner.strategy.value, self.cfg.planner.warmup_episodes)
+                 self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none", self.cfg.zenoh.connect, p,
+                 self.cfg.planner.k, self.cfg.planner.strategy.value, self.cfg.planner.warmup_episodes)
 
     def status_line(self) -> str:
         return self.queries.status_line()

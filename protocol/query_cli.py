@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 import sys
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 import tyro
 import zenoh
 
 from protocol.client import PlannerClient
-from protocol.zenoh_config import ZenohSettings, make_zenoh_config
+from protocol.zenoh_config import FabricSecurity, ZenohSettings, make_zenoh_config
 
 
 @dataclass
@@ -34,10 +35,13 @@ class QueryConfig:
     """Deadline for the reply in seconds."""
     status: bool = False
     """Print the planner's status as JSON instead of asking for subgoals."""
+    security: Annotated[FabricSecurity, tyro.conf.OmitArgPrefixes] = field(default_factory=FabricSecurity)
+    """On a secure fabric: --tls-ca/--tls-cert/--tls-key, --user and --password-file (a worker identity may
+    ask for subgoals and status)."""
 
 
 def main_config(config: QueryConfig) -> int:
-    settings = ZenohSettings(mode=config.mode, connect=list(config.connect))
+    settings = ZenohSettings(mode=config.mode, connect=list(config.connect), security=config.security)
     try:
         session = zenoh.open(make_zenoh_config(settings))
     except Exception as e:  # zenoh.ZError: no router at the endpoints

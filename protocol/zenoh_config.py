@@ -50,35 +50,64 @@ class ZenohSettings:
     """TLS, authentication and access control (all off by default)."""
 
 
-def make_zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    if settings.mode not in ("client", "peer", "router"):
-        raise ValueError(f"zenoh mode must be client, peer or router, got {settings.mode!r}")
+def make_zenoh_config(settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX) -> zenoh.Config:
+    """`prefix`: the key prefix the access control (if on) guards."""
     cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(settings.mode))
-    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(settings.multicast_scouting)))
-    if settings.listen or settings.mode == "peer":
-        # A peer otherwise listens on every interface on a random port; ours only dial out.
-        cfg.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
-    if settings.connect:
-        cfg.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-    if settings.retry_connect:
-        if settings.mode != "peer":
-            raise ValueError("retry_connect needs mode peer: a client session cannot open without a router")
-        cfg.insert_json5("connect/exit_on_failure", "false")
-        cfg.insert_json5("connect/timeout_ms", "-1")
-        # Zenoh's default backoff grows to 4 s between tries; a restarted planner should get
-        # its workers back within about a second.
-        cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
-                                                      "period_increase_factor": 2}))
-    _apply_security(cfg, settings)
+    for key, value in zenoh_config_entries(settings, prefix).items():
+        cfg.insert_json5(key, json.dumps(value))
     # A client whose router goes away keeps reconnecting (measured with zenoh 1.10.2); opening a client
     # session with no router reachable fails at once with zenoh.ZError.
     return cfg
 
 
-def _apply_security(cfg: zenoh.Config, settings: ZenohSettings) -> None:
+def zenohd_config_file(settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX) -> str:
+    """The same settings as a configuration file for zenohd (`zenohd -c FILE`): what a separate router,
+    e.g. compose's, needs to enforce the fabric's TLS, authentication and access control. The password
+    of `user` and every path in it are written as they are: keep the file as private as the keys."""
+    tree: dict = {}
+    for key, value in zenoh_config_entries(settings, prefix).items():
+        *parents, leaf = key.split("/")
+        node = tree
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return json.dumps(tree, indent=2) + "\n"
+
+
+def zenoh_config_entries(settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX) -> dict[str, object]:
+    """Our settings as Zenoh configuration entries: key path -> JSON value, in the order they apply."""
+    if settings.mode not in ("client", "peer", "router"):
+        raise ValueError(f"zenoh mode must be client, peer or router, got {settings.mode!r}")
+    entries: dict[str, object] = {"mode": settings.mode,
+                                  "scouting/multicast/enabled": bool(settings.multicast_scouting)}
+    listen = listened_endpoints(settings)
+    if listen or settings.mode == "peer":
+        # A peer otherwise listens on every interface on a random port; ours only dial out.
+        entries["listen/endpoints"] = listen
+    if settings.connect:
+        entries["connect/endpoints"] = list(settings.connect)
+    if settings.retry_connect:
+        if settings.mode != "peer":
+            raise ValueError("retry_connect needs mode peer: a client session cannot open without a router")
+        entries["connect/exit_on_failure"] = False
+        entries["connect/timeout_ms"] = -1
+        # Zenoh's default backoff grows to 4 s between tries; a restarted planner should get
+        # its workers back within about a second.
+        entries["connect/retry"] = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+    entries.update(_security_entries(settings, prefix))
+    return entries
+
+
+def listened_endpoints(settings: ZenohSettings) -> list[str]:
+    """A client session never listens (Zenoh's client mode only dials out): its listen endpoints,
+    e.g. the planner's default when it is started with --mode client, are not used."""
+    return [] if settings.mode == "client" else list(settings.listen)
+
+
+def _security_entries(settings: ZenohSettings, prefix: str) -> dict[str, object]:
     s = settings.security
-    listen, connect = settings.listen, settings.connect
+    listen, connect = listened_endpoints(settings), settings.connect
+    entries: dict[str, object] = {}
     if s.tls_ca is not None:
         if s.tls_cert is None or s.tls_key is None:
             raise ValueError("TLS needs tls_cert and tls_key besides tls_ca (mutual TLS: every side proves who it is)")
@@ -87,7 +116,7 @@ def _apply_security(cfg: zenoh.Config, settings: ZenohSettings) -> None:
                f"{side}_certificate": str(s.tls_cert), f"{side}_private_key": str(s.tls_key)}
         if listen and connect:  # a process that listens and dials out presents its certificate both ways
             tls.update(connect_certificate=str(s.tls_cert), connect_private_key=str(s.tls_key))
-        cfg.insert_json5("transport/link/tls", json.dumps(tls))
+        entries["transport/link/tls"] = tls
         plain = [e for e in [*listen, *connect] if not e.startswith("tls/")]
         if plain:
             raise ValueError(f"with TLS every endpoint must be tls/<host>:<port>, got {plain}")
@@ -99,9 +128,10 @@ def _apply_security(cfg: zenoh.Config, settings: ZenohSettings) -> None:
     if s.users_file is not None:
         usrpwd["dictionary_file"] = str(s.users_file)
     if usrpwd:
-        cfg.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+        entries["transport/auth/usrpwd"] = usrpwd
     if s.access_control:
-        cfg.insert_json5("access_control", json.dumps(hp_access_control()))
+        entries["access_control"] = hp_access_control(prefix)
+    return entries
 
 
 WORKER_IDENTITY = "worker"  # certificate common name and user name of agent workers (and other controllers)

@@ -2,6 +2,7 @@
 every service command is a real invocation of our CLIs with flags they accept, the
 router image is pinned to our Zenoh wheel, and the image's entry points exist."""
 import importlib
+import json
 import importlib.metadata
 import re
 import tomllib
@@ -34,9 +35,40 @@ def test_router_pinned_to_our_zenoh_version_with_multicast_off():
     assert Version(tag) in SpecifierSet(pinned.removeprefix("eclipse-zenoh")), (tag, pinned)
     assert Version(tag).release[:2] == Version(importlib.metadata.version("eclipse-zenoh")).release[:2]
     assert "--no-multicast-scouting" in router["command"]
-    assert any(str(c).startswith("tcp/") for c in router["command"])
-    # the fabric is unauthenticated: the host publishes the router on its loopback only, unless told otherwise
+    cmd = router["command"]
+    assert cmd[cmd.index("-l") + 1] == "tls/0.0.0.0:7447" and cmd[cmd.index("-c") + 1] == "/pki/router.json5"
+    # healthy when a socket listens on the port it is told to listen on (hex, as /proc/net/tcp writes it)
+    check = router["healthcheck"]["test"][1]
+    assert int(re.search(r":([0-9A-F]{4}) ", check).group(1), 16) == int(cmd[cmd.index("-l") + 1].rsplit(":", 1)[1])
+    # the host publishes the router on its loopback only, unless told otherwise
     assert [interpolate(p) for p in router["ports"]] == ["127.0.0.1:7447:7447"]
+
+
+def test_the_pki_service_makes_every_file_the_others_name_and_a_router_config_zenoh_loads(tmp_path):
+    """Run the pki service's command into a directory, as the `pki` volume: every /pki/... path in the
+    compose file exists there, and the router's configuration is TLS + passwords + the access control."""
+    import zenoh
+
+    from launcher.certs import PkiConfig, write_fabric_pki
+
+    argv = [interpolate(a) for a in COMPOSE["services"]["pki"]["command"]]
+    assert argv[:3] == ["python", "-m", "launcher.certs"]
+    import tyro
+    config = tyro.cli(PkiConfig, args=argv[3:])
+    assert config.out == Path("/pki")
+    config.out = tmp_path
+    write_fabric_pki(config)
+    named = set(re.findall(r"/pki/([\w.]+)", (ROOT / "docker-compose.yml").read_text()))
+    assert {"router.json5", "ca.pem", "planner.key", "worker.password"} <= named
+    assert all((tmp_path / name).is_file() for name in named), named - {p.name for p in tmp_path.iterdir()}
+    router = json.loads((tmp_path / "router.json5").read_text())
+    assert router["transport"]["link"]["tls"]["enable_mtls"] is True
+    assert router["transport"]["auth"]["usrpwd"]["dictionary_file"] == str(tmp_path / "users.txt")
+    assert router["access_control"]["default_permission"] == "deny"
+    zenoh.Config.from_file(str(tmp_path / "router.json5"))  # raises on a key zenoh does not know
+    before = (tmp_path / "ca.pem").read_bytes()
+    write_fabric_pki(config)  # a restarted stack keeps its identities
+    assert (tmp_path / "ca.pem").read_bytes() == before
 
 
 def agent_argv() -> tuple[list[str], list[str]]:
@@ -73,26 +105,34 @@ def test_service_commands_parse_with_our_clis(service):
     assert callable(getattr(importlib.import_module(module), func))
     config = importlib.import_module(PARSERS[program]).parse_args(args)  # raises SystemExit on a bad flag
     connect = getattr(config, "connect", None) or getattr(getattr(config, "zenoh", None), "connect", None)
-    assert connect == ["tcp/router:7447"]
+    assert connect == ["tls/router:7447"]
     assert "router" in waits_for(service)
+    security = config.security if service == "agent" else config.zenoh.security
+    identity = "worker" if service == "agent" else "planner"
+    assert (security.user, security.tls_ca, security.tls_cert, security.password_file) == (
+        identity, Path("/pki/ca.pem"), Path(f"/pki/{identity}.pem"), Path(f"/pki/{identity}.password"))
+    assert "pki:/pki:ro" in spec["volumes"]
 
 
 def waits_for(service: str) -> set[str]:
-    """The services `service` waits to be healthy before it starts, transitively."""
+    """The services `service` waits for (healthy, or a one-shot job done) before it starts, transitively."""
     deps = COMPOSE["services"][service].get("depends_on", {})
     assert isinstance(deps, dict), f"{service}: depends_on without conditions waits for nothing"
     found = set()
     for dep, cond in deps.items():
-        assert cond == {"condition": "service_healthy"}, f"{service} -> {dep}: {cond}"
-        assert "healthcheck" in COMPOSE["services"][dep], f"{dep} has no healthcheck to wait for"
+        if cond == {"condition": "service_completed_successfully"}:  # a one-shot job (the pki)
+            assert COMPOSE["services"][dep].get("restart") == "no", dep
+        else:
+            assert cond == {"condition": "service_healthy"}, f"{service} -> {dep}: {cond}"
+            assert "healthcheck" in COMPOSE["services"][dep], f"{dep} has no healthcheck to wait for"
         found |= {dep} | waits_for(dep)
     return found
 
 
 def test_agents_wait_for_a_planner_that_answers_and_a_rendezvous_that_accepts():
-    assert waits_for("agent") == {"planner", "rendezvous", "router"}
+    assert waits_for("agent") == {"planner", "rendezvous", "router", "pki"}
     planner_check = [interpolate(a) for a in COMPOSE["services"]["planner"]["healthcheck"]["test"]]
-    assert planner_check[:3] == ["CMD", "hp-query", "--status"] and "tcp/router:7447" in planner_check
+    assert planner_check[:3] == ["CMD", "hp-query", "--status"] and "tls/router:7447" in planner_check
 
 
 def test_bad_flag_is_rejected_by_the_parser():
@@ -116,4 +156,4 @@ def test_dockerfile_installs_the_project_and_copies_every_package():
     # the CPU wheel by default: PyPI's torch is the CUDA build, a 5.9 GB image
     assert "ARG PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu" in text
     volumes = {v.split(":")[1] for s in ("planner", "agent") for v in COMPOSE["services"][s]["volumes"]}
-    assert volumes <= {"/data", "/runs"}
+    assert volumes <= {"/data", "/runs", "/pki"}

@@ -1,5 +1,6 @@
-"""docker-compose.yml run for real: build the image, `up --scale agent=2` (one training group of 2),
-and check what a user relies on: the agents get plans, a planner container killed and recreated
+"""docker-compose.yml run for real: build the image, `up --scale agent=2` (one training group of 2, on
+the secure fabric the compose file sets up), and check what a user relies on: a client without the
+fabric's certificate cannot connect, the agents get plans, a planner container killed and recreated
 resumes from its volume and loses nothing the workers still hold, an agent container restarted
 resumes its own run directory, every agent finishes with exit code 0 and `down` exits 0.
 
@@ -18,11 +19,12 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 import zenoh
 
 from launcher.hp_run import free_port
 from protocol.client import PlannerClient
-from protocol.zenoh_config import ZenohSettings, make_zenoh_config
+from protocol.zenoh_config import FabricSecurity, ZenohSettings, make_zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER_HERE = ROOT.parent / "shared" / "tools" / "docker-here.sh"
@@ -83,7 +85,9 @@ class Stack:
         if index:  # the build reaches the host's loopback index only with host networking
             override = tmp / "build-override.yml"
             build = {"context": str(ROOT), "network": "host", "args": {"PIP_EXTRA_INDEX_URL": index}}
-            override.write_text(json.dumps({"services": {s: {"build": build} for s in ("planner", "rendezvous", "agent")}}))
+            ours = [name for name, spec in yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"].items()
+                    if "build" in spec]  # every service built from our Dockerfile
+            override.write_text(json.dumps({"services": {s: {"build": build} for s in ours}}))
             files += ["-f", str(override)]
         self.base = ["docker", "compose", "-p", self.project, *files]
         self.env = {**os.environ, "HP_ENV": TASK, "HP_EPOCHS": str(EPOCHS), "HP_CYCLES": "5", "HP_GROUP_SIZE": "2",
@@ -125,7 +129,14 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
         published = stack("port", "router", "7447").stdout.strip()
         assert published == f"127.0.0.1:{stack.port}", published  # loopback only unless HP_ROUTER_BIND says so
 
-        settings = ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{stack.port}"])
+        # The fabric is secure: the host's client presents the worker identity the pki service made.
+        pki = tmp_path / "pki"
+        _run(["docker", "cp", f"{stack.container('planner')}:/pki", str(pki)], 60)
+        settings = ZenohSettings(mode="client", connect=[f"tls/localhost:{stack.port}"], security=FabricSecurity(
+            tls_ca=pki / "ca.pem", tls_cert=pki / "worker.pem", tls_key=pki / "worker.key", user="worker",
+            password_file=pki / "worker.password"))
+        with pytest.raises(zenoh.ZError):  # and nothing else gets in
+            zenoh.open(make_zenoh_config(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{stack.port}"])))
         with zenoh.open(make_zenoh_config(settings)) as session, PlannerClient(session, TASK) as client:
             def task_status() -> dict | None:
                 st = client.status(timeout_s=3.0)
