@@ -20,6 +20,7 @@ and plans as before. Prints markdown for docs/results.md.
 from __future__ import annotations
 
 import collections
+import itertools
 import subprocess
 import sys
 import tempfile
@@ -79,8 +80,12 @@ def episode_junk(rng: np.random.Generator, n: int) -> dict[str, list[bytes]]:
     """kind -> payloads for the episodes key."""
     base = raw(good_episode(rng, 1, "fuzz"))
 
+    fresh = itertools.count(2)
+
     def with_(**changes) -> bytes:
-        d = dict(base)
+        # a fresh seq each (unless the kind sets its own): a repeated one would stop at the duplicate check,
+        # before the validation this junk is meant to meet
+        d = {**base, "seq": next(fresh)}
         d.update(changes)
         return msgpack.packb({k: v for k, v in d.items() if v is not ...}, use_bin_type=True)
 
