@@ -64,6 +64,10 @@ def engine():
         started_here = True
     if _run(["docker", "compose", "version"], 30, check=False).returncode != 0:
         pytest.skip("the docker CLI has no compose v2 plugin")
+    for image in ("python:3.11-slim", "eclipse/zenoh:1.10.2"):  # the base images: local, or pullable
+        if _run(["docker", "image", "inspect", image], 30, check=False).returncode != 0 and \
+                _run(["docker", "pull", image], 600, check=False).returncode != 0:
+            pytest.skip(f"{image} is neither on this engine nor pullable (no registry reachable?)")
     index = None
     if DOCKER_HERE.exists():  # no image registry nor PyTorch index here: the host's CPU wheel, served locally
         _run(["bash", str(DOCKER_HERE), "wheel-index", "up", str(WHEEL_INDEX_PORT), "torch==2.13.0"], 900)
