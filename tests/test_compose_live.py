@@ -64,7 +64,8 @@ def engine():
         started_here = True
     if _run(["docker", "compose", "version"], 30, check=False).returncode != 0:
         pytest.skip("the docker CLI has no compose v2 plugin")
-    for image in ("python:3.11-slim", "eclipse/zenoh:1.10.2"):  # the base images: local, or pullable
+    router_image = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]["router"]["image"]
+    for image in ("python:3.11-slim", router_image):  # the base images: local, or pullable
         if _run(["docker", "image", "inspect", image], 30, check=False).returncode != 0 and \
                 _run(["docker", "pull", image], 600, check=False).returncode != 0:
             pytest.skip(f"{image} is neither on this engine nor pullable (no registry reachable?)")
