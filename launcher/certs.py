@@ -15,6 +15,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
+from protocol.zenoh_config import PLANNER_IDENTITY, WORKER_IDENTITY, FabricSecurity, ZenohSettings, zenohd_config_file
+
 
 @dataclass(frozen=True)
 class Identity:
@@ -104,9 +106,6 @@ ROUTER_IDENTITY = "router"
 
 def write_fabric_pki(c: PkiConfig) -> Path:
     """Writes what is missing of the PKI, then the router's configuration; returns its path."""
-    from protocol.zenoh_config import (PLANNER_IDENTITY, WORKER_IDENTITY, FabricSecurity, ZenohSettings,
-                                       zenohd_config_file)
-
     names = (ROUTER_IDENTITY, PLANNER_IDENTITY, WORKER_IDENTITY)
     out = c.out
     if not (out / "ca.pem").exists():
@@ -124,9 +123,15 @@ def write_fabric_pki(c: PkiConfig) -> Path:
 
 
 def main() -> None:
+    import sys
+
     import tyro
 
-    path = write_fabric_pki(tyro.cli(PkiConfig, prog="python -m launcher.certs"))
+    try:
+        path = write_fabric_pki(tyro.cli(PkiConfig, prog="python -m launcher.certs"))
+    except (FileNotFoundError, PermissionError) as e:  # a half-brought PKI, a read-only volume: one clear line
+        print(f"launcher.certs: {e}", file=sys.stderr)
+        sys.exit(2)
     print(f"fabric PKI in {path.parent}; router configuration {path}")
 
 
