@@ -53,12 +53,12 @@ class Args:
     stop_patience: int = 3
     """... for this many epochs in a row."""
     out: Path | None = None
-    """Output folder (default bench/results/group-<env>-<planner>)."""
+    """Output folder (default results/group-<env>-<planner>)."""
     aggregate_only: bool = False
     """Only re-aggregate the runs already in --out."""
     run_args: list[str] = field(default_factory=list)
     """Extra hp-run flags for every run."""
-    lone_runs: Path | None = Path("bench/results/worker-FetchPush-v4")
+    lone_runs: Path | None = Path("results/worker-FetchPush-v4")
     """bench_worker.py's output for the same env: its seeds' curves (one lone worker each) are drawn beside."""
 
 
@@ -191,7 +191,7 @@ def _plot(summaries: dict[int, list[dict]], lone: dict[int, list[tuple[int, floa
 
 
 def main(args: Args) -> None:
-    out = args.out or Path("bench/results") / f"group-{args.env}-{args.planner}"
+    out = args.out or Path("results") / f"group-{args.env}-{args.planner}"
     out.mkdir(parents=True, exist_ok=True)
     if not args.aggregate_only:
         for seed in args.seeds:

@@ -5,7 +5,7 @@ test success per epoch into a PNG and a markdown table: episodes to reach 0.5 an
 success, final success, and training throughput (env steps/s including the updates).
 
     python bench/bench_worker.py --env FetchPush-v4 --seeds 0 1 2 --epochs 100 --parallel 2
-    python bench/bench_worker.py --aggregate-only --out bench/results/worker-FetchPush-v4
+    python bench/bench_worker.py --aggregate-only --out results/worker-FetchPush-v4
 
 Running the same command again resumes unfinished runs from their checkpoints (replay
 buffer included) and extends finished ones when --epochs is raised.
@@ -36,7 +36,7 @@ class Args:
     parallel: int = 2
     """Runs at once (one core each)."""
     out: Path | None = None
-    """Output folder (default bench/results/worker-<env>)."""
+    """Output folder (default results/worker-<env>)."""
     aggregate_only: bool = False
     """Only re-aggregate the runs already in --out."""
     extra: list[str] = field(default_factory=list)
@@ -44,7 +44,7 @@ class Args:
 
 
 def main(args: Args) -> None:
-    out = args.out or Path("bench/results") / f"worker-{args.env}"
+    out = args.out or Path("results") / f"worker-{args.env}"
     out.mkdir(parents=True, exist_ok=True)
     if not args.aggregate_only:
         pending = list(args.seeds)

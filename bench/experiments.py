@@ -74,7 +74,7 @@ class Args:
     """Run the k ablation instead (k = 0..5 with time-sample; k = 0 is HER). Give its report command the runs'
     --stop-at-success too, or the runs that rule stopped have no Fig. 8 figure (with --report-success direct the
     rule is judged on the direct success, so a run it stopped on planned success may have none there either)."""
-    out: Path = Path("bench/results/experiments")
+    out: Path = Path("results/experiments")
     """Where every run directory and the aggregated reports go."""
     aggregate_only: bool = False
     """Only aggregate what is already there."""

@@ -10,7 +10,7 @@ seed would get its first plan for any warm-up: the episode of its W-th qualified
 Reads <run>/checkpoint/replay.npz (bench_worker.py keeps the replay in its checkpoints), which
 holds every episode in order as long as the run fitted in the buffer.
 
-    python bench/planner_start.py bench/results/worker-FetchPush-v4/seed* --warmups 20 50 100 200 500
+    python bench/planner_start.py results/worker-FetchPush-v4/seed* --warmups 20 50 100 200 500
 """
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ Reads <run>/checkpoint/replay.npz of a worker (bench_worker.py or experiments.py
 the goal of each episode is the stored desired goal, which is the task's goal only for workers
 run with the default `--stored-goal final`; runs that stored the pursued subgoal are refused.
 
-    python bench/push_progress.py bench/results/experiments/RestrictedFetchPush-v4/*/seed0/worker-0
+    python bench/push_progress.py results/experiments/RestrictedFetchPush-v4/*/seed0/worker-0
 """
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ the same 40 updates on it and on a fresh agent of the same shape, with `torch.se
 off and on, alternating, several rounds (the machine's noise is larger than a single round).
 Prints a markdown table for docs/results.md.
 
-    python bench/update_denormals.py bench/results/group-FetchPush-v4-off/g2-s1/worker-0/checkpoint/training.pt
+    python bench/update_denormals.py results/group-FetchPush-v4-off/g2-s1/worker-0/checkpoint/training.pt
 """
 from __future__ import annotations
 

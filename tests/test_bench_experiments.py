@@ -35,7 +35,7 @@ def test_a_warmup_variant_gets_its_own_run_directories():
     assert method_label("her", 50, StoredGoal.SUBGOAL) == "her"
     plan = runs_for(Args(tasks=["FetchPush-v4"], methods=["her", "hp-route"], seeds=[0], warmup_episodes=20))
     assert [r.label for r in plan] == ["her", "hp-route-w20"]
-    assert plan[1].run_dir == Path("bench/results/experiments/FetchPush-v4/hp-route-w20/seed0")
+    assert plan[1].run_dir == Path("results/experiments/FetchPush-v4/hp-route-w20/seed0")
 
 
 def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
