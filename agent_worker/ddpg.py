@@ -22,8 +22,9 @@ class DDPGHyperParams:
     """DDPG's settings; the defaults are those of Plappert et al. (2018). Part of WorkerConfig,
     where each field is a flag of its own (--gamma, --hidden, ...)."""
 
-    gamma: float = 0.98
-    """Discount factor (1 - 1/T for T = 50)."""
+    gamma: float | None = None
+    """Discount factor; default 1 - 1/T from the env's episode length T (the reference's rule: 0.98 for
+    Fetch, 0.99 for Hand, 0.9986 for the 700-step AntMaze U)."""
     polyak: float = 0.95
     """Target networks: target <- polyak * target + (1 - polyak) * online, once per cycle."""
     lr_actor: float = 1e-3
@@ -44,6 +45,14 @@ class DDPGHyperParams:
     """Hidden layers of actor and critic."""
 
 
+def td_target_range(reward_range: tuple[float, float], gamma: float) -> tuple[float, float]:
+    """The values a discounted return of rewards in [lo, hi] can take, over any horizon: the TD target is
+    clipped to them. -1/0 rewards (Fetch, Hand) give [-1/(1-gamma), 0]; 0/1 rewards (the mazes) give
+    [0, 1/(1-gamma)], so clipping never erases the success signal, whatever the env's reward values."""
+    lo, hi = reward_range
+    return min(lo, 0.0) / (1.0 - gamma), max(hi, 0.0) / (1.0 - gamma)
+
+
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, polyak: float) -> None:
     """target <- polyak * target + (1 - polyak) * source, parameter by parameter."""
@@ -53,7 +62,9 @@ def polyak_update(target: nn.Module, source: nn.Module, polyak: float) -> None:
 
 class DDPGAgent:
     def __init__(self, obs_dim: int, goal_dim: int, action_dim: int, max_u: float, hp: DDPGHyperParams,
-                 group: LoneGroup | None = None) -> None:
+                 group: LoneGroup | None = None, reward_range: tuple[float, float] = (-1.0, 0.0)) -> None:
+        if hp.gamma is None:
+            raise ValueError("DDPGHyperParams.gamma is unset: resolve it from the env's episode length first")
         self.hp = hp
         # A training group averages every gradient and sums every normaliser update over its
         # members; the LoneGroup (one worker) does neither.
@@ -74,8 +85,7 @@ class DDPGAgent:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=hp.lr_critic, fused=True)
         self.obs_norm = RunningNormalizer(obs_dim, hp.norm_eps, hp.clip_norm)
         self.goal_norm = RunningNormalizer(goal_dim, hp.norm_eps, hp.clip_norm)
-        # Returns are sums of rewards in [-1, 0]: the TD target can only lie in [-1/(1-gamma), 0].
-        self.clip_return = 1.0 / (1.0 - hp.gamma)
+        self.target_lo, self.target_hi = td_target_range(reward_range, hp.gamma)
 
     # ---- acting -------------------------------------------------------------------------
     def preprocess(self, obs: np.ndarray, goals: np.ndarray) -> torch.Tensor:
@@ -113,7 +123,7 @@ class DDPGAgent:
 
         with torch.no_grad():
             q_next = self.critic_target(x_next, self.actor_target(x_next))
-            target = (rewards + self.hp.gamma * q_next).clamp(-self.clip_return, 0.0)
+            target = (rewards + self.hp.gamma * q_next).clamp(self.target_lo, self.target_hi)
         q = self.critic(x, actions)
         critic_loss = (q - target).pow(2).mean()
         self.critic_opt.zero_grad(set_to_none=True)

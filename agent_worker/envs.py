@@ -9,6 +9,8 @@ from typing import Callable
 import gymnasium as gym
 import numpy as np
 
+from agent_worker.mazes import MAZES, register_mazes
+
 _REGISTERED = False
 
 
@@ -29,6 +31,8 @@ def register_envs() -> None:
     gym.register_envs(gymnasium_robotics)
     from agent_worker import restricted_push  # noqa: F401  (registers the RestrictedFetchPush*-v4 ids)
 
+    register_mazes()
+
     _REGISTERED = True
 
 
@@ -40,8 +44,19 @@ class GoalEnvInfo:
     action_dim: int
     max_u: float
     max_episode_steps: int
-    distance_threshold: float
+    distance_threshold: float  # success radius of the goal: the env's own, or found from its reward
     compute_reward: Callable[[np.ndarray, np.ndarray, object], np.ndarray]
+    reward_success: float = 0.0  # reward of a step that reaches the goal (Fetch, Hand: 0; mazes: 1)
+    reward_failure: float = -1.0  # reward of one that does not (Fetch, Hand: -1; mazes: 0)
+
+    @property
+    def reward_range(self) -> tuple[float, float]:
+        return min(self.reward_success, self.reward_failure), max(self.reward_success, self.reward_failure)
+
+    @property
+    def default_gamma(self) -> float:
+        """1 - 1/T, the reference's rule: 0.98 for Fetch (T = 50), 0.99 for Hand, 0.99857 for AntMaze U."""
+        return 1.0 - 1.0 / self.max_episode_steps
 
 
 def make_env(env_id: str, seed: int | None = None, **kwargs) -> gym.Env:
@@ -52,7 +67,8 @@ def make_env(env_id: str, seed: int | None = None, **kwargs) -> gym.Env:
         goal_envs = ", ".join(sorted(i for i in gym.registry if i.startswith(("Fetch", "Restricted")) and i.endswith("-v4")))
         raise EnvSpecError(
             f"unknown env id {env_id!r} ({exc}). Expected a goal-conditioned gymnasium-robotics id such as "
-            f"FetchReach-v4, FetchPush-v4, FetchSlide-v4, FetchPickAndPlace-v4; the Fetch ones registered here: {goal_envs}; Hand and AntMaze ids work too"
+            f"FetchReach-v4, FetchPush-v4, FetchSlide-v4, FetchPickAndPlace-v4; the Fetch ones registered here: {goal_envs}; "
+            f"our mazes: {', '.join(MAZES)}; Hand ids work too"
         ) from exc
     check_goal_env(env, env_id)
     if seed is not None:
@@ -77,18 +93,67 @@ def check_goal_env(env: gym.Env, env_id: str) -> None:
         raise EnvSpecError(f"{env_id}: expected a time limit (spec.max_episode_steps)")
 
 
+def episode_success(info: dict) -> float:
+    """The env's own verdict on a step: Fetch and Hand report info["is_success"], the mazes info["success"]."""
+    for key in ("is_success", "success"):
+        if key in info:
+            return float(info[key])
+    return 0.0
+
+
+def probe_rewards(compute_reward: Callable, goal: np.ndarray) -> tuple[float, float]:
+    """(reward of reaching `goal`, reward of missing it far away), read from the env's reward function,
+    so that nothing assumes Fetch's -1/0 (the mazes give 0/1)."""
+    goal = np.asarray(goal, np.float64)
+    achieved = np.stack([goal, goal + 1e3])
+    # + 0.0 turns Fetch's -0.0 (a negated distance test) into 0.0.
+    success, failure = (float(r) + 0.0 for r in compute_reward(achieved, np.stack([goal, goal]), None))
+    if success == failure:
+        raise EnvSpecError(f"the env's compute_reward gives {success} both at the goal and 1e3 away from it: "
+                           f"not a sparse goal reward")
+    return success, failure
+
+
+def probe_success_radius(compute_reward: Callable, goal: np.ndarray, reward_success: float,
+                         far: float = 1e3, iterations: int = 60) -> float:
+    """The largest distance from `goal`, along its first axis, that the reward still counts as reached
+    (bisection; a reward that counts within a Euclidean radius gives that radius)."""
+    goal = np.asarray(goal, np.float64)
+    axis = np.zeros_like(goal)
+    axis[0] = 1.0
+    near, away = 0.0, far
+    for _ in range(iterations):
+        mid = 0.5 * (near + away)
+        reward = float(compute_reward((goal + mid * axis)[None], goal[None], None)[0])
+        near, away = (mid, away) if reward == reward_success else (near, mid)
+    return float(f"{near:.9g}")  # 0.45, not the 0.44999999999999984 that float steps leave
+
+
 def env_info(env: gym.Env) -> GoalEnvInfo:
     space = env.observation_space
     high = env.action_space.high
     if not np.allclose(high, high.flat[0]) or not np.allclose(env.action_space.low, -high):
         raise EnvSpecError(f"{env.spec.id}: expected a symmetric action box [-u, u], got {env.action_space}")
+    unwrapped = env.unwrapped
+    goal_dim = int(space["desired_goal"].shape[0])
+    # A goal the env itself produced (after a reset), so that structured goals (the Hand's quaternions) make
+    # sense to its reward; zeros for an env not reset yet.
+    goal = np.asarray(getattr(unwrapped, "goal", np.zeros(goal_dim)), np.float64).reshape(-1)
+    if goal.shape != (goal_dim,):
+        goal = np.zeros(goal_dim)
+    success, failure = probe_rewards(unwrapped.compute_reward, goal)
+    threshold = getattr(unwrapped, "distance_threshold", None)
+    if threshold is None:  # the mazes hard-code their 0.45 inside compute_reward
+        threshold = probe_success_radius(unwrapped.compute_reward, goal, success)
     return GoalEnvInfo(
         env_id=env.spec.id,
         obs_dim=int(space["observation"].shape[0]),
-        goal_dim=int(space["desired_goal"].shape[0]),
+        goal_dim=goal_dim,
         action_dim=int(env.action_space.shape[0]),
         max_u=float(high.flat[0]),
         max_episode_steps=int(env.spec.max_episode_steps),
-        distance_threshold=float(getattr(env.unwrapped, "distance_threshold", 0.05)),
-        compute_reward=env.unwrapped.compute_reward,
+        distance_threshold=float(threshold),
+        compute_reward=unwrapped.compute_reward,
+        reward_success=success,
+        reward_failure=failure,
     )

@@ -11,7 +11,7 @@ import logging
 import os
 import socket
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Callable, Protocol
@@ -94,7 +94,9 @@ class Worker:
         self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i) for i in range(config.rollouts)]
         self.info = env_info(self.envs[0])
         i = self.info
-        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, config.ddpg, self.group)
+        # gamma unset: 1 - 1/T of this env (0.98 for Fetch's 50 steps).
+        self.hyper = config.ddpg if config.ddpg.gamma is not None else replace(config.ddpg, gamma=i.default_gamma)
+        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, self.hyper, self.group, i.reward_range)
         self.buffer = HerReplayBuffer(
             config.buffer_size, i.max_episode_steps, i.obs_dim, i.goal_dim, i.action_dim,
             i.compute_reward, config.replay_k, config.goal_strategy, seed=config.seed,
@@ -133,7 +135,8 @@ class Worker:
             ):
                 self.sink.publish_episode(
                     episode.achieved_goals, goal, bool(success),
-                    had_plan=bool(planned), subgoals_reached=int(reached), **self.group_info(),
+                    had_plan=bool(planned), subgoals_reached=int(reached),
+                    distance_threshold=self.info.distance_threshold, **self.group_info(),
                 )
                 self.published += 1
 
@@ -244,7 +247,7 @@ class Worker:
         c = self.config
         return {"env": c.env, "epochs": c.epochs, "cycles": c.cycles, "updates": c.updates, "rollouts": c.rollouts,
                 "batch_size": c.batch_size, "replay_k": c.replay_k, "goal_strategy": c.goal_strategy.value,
-                "ddpg": asdict(c.ddpg), "planner": c.planner.value, "stored_goal": c.stored_goal.value,
+                "ddpg": asdict(self.hyper), "planner": c.planner.value, "stored_goal": c.stored_goal.value,
                 "noise_eps": c.noise_eps, "random_eps": c.random_eps, "group_size": self.group.size}
 
     def join_group(self) -> int:
@@ -277,7 +280,7 @@ class Worker:
         return source
 
     def evaluate(self, n_episodes: int, use_planner: bool = True) -> dict:
-        """Deterministic episodes on the test envs; success is info['is_success'] at the end."""
+        """Deterministic episodes on the test envs; success is the env's verdict at the last step."""
         successes, had_plan = [], []
         while len(successes) < n_episodes:
             envs = self.test_envs[: min(len(self.test_envs), n_episodes - len(successes))]

@@ -14,6 +14,7 @@ import numpy as np
 
 from agent_worker.config import StoredGoal
 from agent_worker.ddpg import DDPGAgent
+from agent_worker.envs import episode_success
 from agent_worker.her_buffer import Episode
 from agent_worker.subgoals import advance_subgoal, goal_sequence
 
@@ -31,7 +32,7 @@ class SubgoalSource(Protocol):
 class RolloutBatch:
     episodes: list[Episode]
     final_goals: np.ndarray  # (n, goal_dim) the desired goal g of each episode
-    successes: np.ndarray  # (n,) info["is_success"] at the last step
+    successes: np.ndarray  # (n,) the env's success verdict at the last step (envs.episode_success)
     had_plan: np.ndarray  # (n,) bool
     subgoals_reached: np.ndarray  # (n,) int: how many planned subgoals were passed
     plan_versions: list[int] = field(default_factory=list)  # model versions of the plans used
@@ -84,7 +85,7 @@ def run_episodes(
             goal_hist[i].append(final_goals[i] if stored_goal is StoredGoal.FINAL else pursued[i])
             if terminated or truncated:
                 active[i] = False
-                successes[i] = float(info.get("is_success", 0.0))
+                successes[i] = episode_success(info)
 
     episodes = [
         Episode(

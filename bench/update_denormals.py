@@ -54,9 +54,9 @@ def main(args: Args) -> None:
     goal_dim = state["goal_norm"]["sum"].shape[0]
     action_dim = state["actor"][f"net.{2 * DDPGHyperParams().layers}.weight"].shape[0]
     obs_dim = in_dim - goal_dim
-    late = DDPGAgent(obs_dim, goal_dim, action_dim, 1.0, DDPGHyperParams())
+    late = DDPGAgent(obs_dim, goal_dim, action_dim, 1.0, DDPGHyperParams(gamma=0.98))
     late.load_state(state)
-    fresh = DDPGAgent(obs_dim, goal_dim, action_dim, 1.0, DDPGHyperParams())
+    fresh = DDPGAgent(obs_dim, goal_dim, action_dim, 1.0, DDPGHyperParams(gamma=0.98))
 
     rng = np.random.default_rng(0)
     batches = [{

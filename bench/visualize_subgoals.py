@@ -4,7 +4,7 @@ Loads planner snapshots (`hp-planner --keep-snapshots` writes <checkpoint-dir>/<
 step-<N>.pt), asks each for subgoals for one fixed set of (start, goal) pairs taken from the
 env's own resets, and draws one panel per snapshot: start (black), final goal (red star),
 subgoals in order (brown, yellow, green, blue, ...), joined by a line; x-y plane of the goal
-space (for Fetch: the table seen from above).
+space (for Fetch: the table seen from above; for a maze: the maze from above, walls in grey).
 
     python bench/visualize_subgoals.py --checkpoint-dir runs/<run>/planner --task FetchPush-v4 --panels 4
 """
@@ -91,6 +91,23 @@ def sample_pairs(task: str, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(starts, np.float32), np.array(goals, np.float32)
 
 
+def draw_maze_walls(ax, task: str) -> None:
+    """The walls of a maze task (its `maze_map`, 1 = wall) as grey squares in goal coordinates; nothing for
+    an env without a maze."""
+    from matplotlib.patches import Rectangle
+
+    env = make_env(task)
+    maze = getattr(env.unwrapped, "maze", None)
+    if maze is not None:
+        size = maze.maze_size_scaling
+        for r, row in enumerate(maze.maze_map):
+            for c, cell in enumerate(row):
+                if cell == 1:
+                    x, y = maze.cell_rowcol_to_xy((r, c))
+                    ax.add_patch(Rectangle((x - size / 2, y - size / 2), size, size, color="0.75", zorder=0))
+    env.close()
+
+
 def main(args: Args) -> Path:
     import matplotlib
 
@@ -107,6 +124,7 @@ def main(args: Args) -> Path:
         metrics = [json.loads(line) for line in args.worker_metrics.read_text().splitlines() if line.strip()]
     fig, axes = plt.subplots(1, len(picks), figsize=(max(3.2 * len(picks), 8.0), 3.9), dpi=120, squeeze=False)
     for ax, path in zip(axes[0], picks):
+        draw_maze_walls(ax, args.task)
         planner = load_planner(path, args.reverse_decoding)
         for s, g in zip(starts, goals):
             subgoals, version = planner.plan(s, g)

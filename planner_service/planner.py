@@ -60,7 +60,8 @@ class PlannerHyperParams:
     qualify_factor: float = 2.0
     """An episode qualifies when its achieved goal moves more than qualify_factor x distance_threshold."""
     distance_threshold: float = 0.05
-    """The environment's success distance threshold delta (0.05 for Fetch)."""
+    """The environment's success distance threshold delta (0.05 for Fetch), for tasks whose workers do not
+    declare their own (episode info `distance_threshold`; ours do: 0.45 for the mazes)."""
     clip: float = 5.0
     """Normalised goals are clipped to +-clip."""
     publish_every: int = 10
@@ -77,8 +78,14 @@ class PlannerSettings(PlannerHyperParams):
     goal_dim: int
 
     @classmethod
-    def for_task(cls, params: PlannerHyperParams, goal_dim: int) -> "PlannerSettings":
-        return cls(goal_dim=goal_dim, **dataclasses.asdict(params))
+    def for_task(cls, params: PlannerHyperParams, goal_dim: int, distance_threshold: float | None = None
+                 ) -> "PlannerSettings":
+        """`distance_threshold`: the task's own success radius, as its first episode declared it (None: the
+        service-wide one)."""
+        s = cls(goal_dim=goal_dim, **dataclasses.asdict(params))
+        if distance_threshold is not None:
+            s.distance_threshold = float(distance_threshold)
+        return s
 
     @property
     def has_quaternion(self) -> bool:
@@ -233,6 +240,7 @@ class TaskPlanner:
         with self.lock:
             return {
                 "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
+                "settings_distance_threshold": float(self.s.distance_threshold),
                 "model": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
                 "optim": self.optim.state_dict(),
                 "norm": {k: torch.as_tensor(v) for k, v in self.norm.state_dict().items()},

@@ -34,7 +34,7 @@ MAX_LIVE_WORKERS = 10_000  # presence tokens tracked (and swept for replays); mo
 
 class Checkpoints:
     def __init__(self, root: Path | None, book: TaskBook, ingest_lock: threading.Lock, keep_snapshots: bool,
-                 settings_for: Callable[[int], PlannerSettings]) -> None:
+                 settings_for: Callable[[int, float | None], PlannerSettings]) -> None:
         self.root = root
         self.book = book
         self.ingest_lock = ingest_lock
@@ -51,7 +51,9 @@ class Checkpoints:
                 ts = self.book.create(task)
                 if ts is None:
                     raise RuntimeError(f"more task checkpoints than --max-tasks ({self.book.max_tasks})")
-                p = TaskPlanner(self.settings_for(int(state["planner"]["settings_goal_dim"])))
+                saved = state["planner"]
+                # Older checkpoints have no threshold of their own: they keep the service-wide one.
+                p = TaskPlanner(self.settings_for(int(saved["settings_goal_dim"]), saved.get("settings_distance_threshold")))
                 p.load_state_dict(state["planner"])
                 ts.planner = p
                 ts.bounds = GoalBounds(p.s.goal_dim)

@@ -21,6 +21,7 @@ log = logging.getLogger("hp.planner")
 # Training groups seen per task (from the episodes' `group` info); the oldest is forgotten first.
 MAX_GROUPS_PER_TASK = 256
 MAX_GROUP_SIZE = 4096
+MAX_DISTANCE_THRESHOLD = 1e3  # largest success radius an episode may declare for its task
 
 
 class TaskState:
@@ -40,6 +41,19 @@ class TaskState:
         # group id -> {"size": n, "members": {worker_id: rank}}, from each member's latest episode
         self.groups: OrderedDict[str, dict] = OrderedDict()
         self.bad_group_info = 0
+        self.bad_threshold_info = 0  # episodes whose `distance_threshold` info was not a usable radius
+        self.threshold_mismatch = 0  # episodes that declared another radius than the task's
+
+    def declared_threshold(self, info: dict[str, Any]) -> float | None:
+        """The success radius an episode declares for its task's goals (optional info `distance_threshold`),
+        or None. A value that is not a finite number in (0, MAX_DISTANCE_THRESHOLD] is counted and ignored."""
+        value = info.get("distance_threshold")
+        if value is None:
+            return None
+        if type(value) not in (int, float) or not (0.0 < value <= MAX_DISTANCE_THRESHOLD):  # NaN fails too
+            self.bad_threshold_info += 1
+            return None
+        return float(value)
 
     def note_group(self, worker_id: str, info: dict[str, Any]) -> None:
         """Records which training group an episode's worker belongs to (its optional `group`,
@@ -86,6 +100,9 @@ class TaskState:
             "ready_after": {"qualified": p.s.warmup_episodes, "train_steps": p.s.min_train_steps} if p else None,
             "goal_dim": p.s.goal_dim if p else None,
             "k": p.s.k if p else None,
+            "distance_threshold": p.s.distance_threshold if p else None,
+            "bad_threshold_info": self.bad_threshold_info,
+            "threshold_mismatch": self.threshold_mismatch,
             "goal_bounds": None if self.bounds is None or not self.bounds.learned else
             [[float(a), float(b)] for a, b in zip(*self.bounds.box())],
             "queries": dict(self.queries),

@@ -53,7 +53,7 @@ def make_batch(rng, n=256, reward=-1.0):
 
 def test_critic_regresses_onto_clipped_target():
     torch.manual_seed(0)
-    agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=32, layers=2))
+    agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=32, layers=2, gamma=0.98))
     rng = np.random.default_rng(0)
     batch = make_batch(rng, reward=0.0)
     # Push the target critic's output far above 0: the clipped target must still be 0,
@@ -68,7 +68,7 @@ def test_critic_regresses_onto_clipped_target():
 
 
 def test_actions_respect_bounds_with_and_without_noise():
-    agent = DDPGAgent(5, 3, 2, max_u=0.5, hp=DDPGHyperParams(hidden=16, layers=1))
+    agent = DDPGAgent(5, 3, 2, max_u=0.5, hp=DDPGHyperParams(hidden=16, layers=1, gamma=0.98))
     rng = np.random.default_rng(1)
     obs, goals = rng.standard_normal((500, 5)) * 10, rng.standard_normal((500, 3))
     for noise, rand in ((0.0, 0.0), (0.2, 0.3), (5.0, 1.0)):
@@ -78,7 +78,7 @@ def test_actions_respect_bounds_with_and_without_noise():
 
 
 def test_update_changes_actor_and_critic_but_not_targets():
-    agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=16, layers=2))
+    agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=16, layers=2, gamma=0.98))
     tgt = [p.clone() for p in agent.critic_target.parameters()]
     actor = [p.clone() for p in agent.actor.parameters()]
     m = agent.update(make_batch(np.random.default_rng(2)))
@@ -93,7 +93,7 @@ def test_flushing_denormals_changes_no_update():
     FetchPush checkpoint), which makes every update ~45 % slower on x86; workers flush them to zero
     by default. The same updates from a state full of denormals, flushed and not, must agree."""
     torch.manual_seed(0)
-    hp = DDPGHyperParams(hidden=32, layers=2)
+    hp = DDPGHyperParams(hidden=32, layers=2, gamma=0.98)
     rng = np.random.default_rng(3)
     batches = [make_batch(rng, reward=-float(i % 2)) for i in range(8)]
     base = DDPGAgent(5, 3, 2, max_u=1.0, hp=hp)

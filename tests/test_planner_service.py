@@ -396,3 +396,36 @@ def test_a_flood_of_junk_keeps_memory_and_log_bounded(port, client_session_facto
         assert set(svc.tasks) == {TASK}  # 5,000 junk task names made no task
         assert log_bytes < 10_000 and rss_growth < 50, (log_bytes, rss_growth)  # 4 MB of log before
         assert good.plan(np.zeros(3), np.ones(3)) is None and good.counters["not_ready"] == 1  # still answering
+
+
+def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_session_factory, tmp_path):
+    """One planner, a Fetch task (radius 0.05) and a maze task (0.45, 2-D goals): an episode qualifies when it
+    moves more than 2 x its own task's radius, the radius survives a restart, and bad or other radii are
+    counted without costing the episode."""
+    cfg = service_config(port, checkpoint_dir=str(tmp_path))
+    maze = "PointMazeU-v3"
+
+    def moved(distance, d):  # a straight line of the given length
+        return np.linspace(np.zeros(d), np.full(d, distance / np.sqrt(d)), 21).astype(np.float32)
+
+    with PlannerService(cfg) as svc:
+        s = client_session_factory(port)
+        fetch_w = PlannerClient(s, TASK, worker_id="fetch", timeout_s=1.0)
+        maze_w = PlannerClient(s, maze, worker_id="maze", timeout_s=1.0)
+        for _ in range(3):
+            fetch_w.publish_episode(moved(0.5, 3), np.ones(3), False, distance_threshold=0.05)  # 0.5 > 0.1
+            maze_w.publish_episode(moved(0.5, 2), np.ones(2), False, distance_threshold=0.45)  # 0.5 < 0.9
+            maze_w.publish_episode(moved(1.2, 2), np.ones(2), False, distance_threshold=0.45)  # 1.2 > 0.9
+        maze_w.publish_episode(moved(1.2, 2), np.ones(2), False, distance_threshold=float("nan"))
+        maze_w.publish_episode(moved(1.2, 2), np.ones(2), False, distance_threshold=0.05)
+        assert wait_for(lambda: task_stats(svc).get("episodes_received") == 3
+                        and task_stats(svc, maze).get("episodes_received") == 8)
+        fetch, mz = task_stats(svc), task_stats(svc, maze)
+        assert fetch["distance_threshold"] == 0.05 and fetch["qualified"] == 3
+        assert mz["distance_threshold"] == 0.45 and mz["qualified"] == 5  # 3 long ones + the 2 with odd radii
+        assert mz["bad_threshold_info"] == 1 and mz["threshold_mismatch"] == 1
+        fetch_w.close()
+        maze_w.close()
+    with PlannerService(cfg) as svc2:
+        assert task_stats(svc2, maze)["distance_threshold"] == 0.45
+        assert task_stats(svc2)["distance_threshold"] == 0.05

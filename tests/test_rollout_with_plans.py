@@ -84,7 +84,7 @@ def test_epoch_publishes_every_episode_and_reports_planner_metrics():
     assert len(sink.episodes) == 6 == m["episodes"] == m["episodes_published"]
     ag, g, success, extra = sink.episodes[0]
     assert ag.shape == (51, 3) and g.shape == (3,) and isinstance(success, bool)
-    assert extra == {"had_plan": True, "subgoals_reached": 1}
+    assert extra == {"had_plan": True, "subgoals_reached": 1, "distance_threshold": 0.05}  # the env's radius, declared
     assert m["plan_share"] == 1.0 and m["subgoals_reached"] == 1.0 and m["planner_version"] == 7
     assert m["test_success_direct"] in (0.0, 0.5, 1.0) and m["test_plan_share"] == 1.0  # over its 2 test episodes
 

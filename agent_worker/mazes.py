@@ -1,0 +1,66 @@
+"""The paper's ant mazes (Sec. 5.1, Fig. 3a-b), and their point-mass twins, registered under our ids.
+
+An episode is one attempt at one goal, as in the paper: the agent starts in one fixed cell of the
+maze (the end of the U, the tip of the G), a goal is drawn in one of the other free cells at every
+reset, and the episode runs its whole time limit (`continuing_task=True`, `reset_target=False`: it
+never terminates early, and a goal once reached stays where it is, so success is judged at the last
+step exactly as in Fetch). gymnasium-robotics adds uniform noise of +-0.25 cell to both the start and
+the goal, so "fixed" means fixed to within a quarter of a cell.
+
+- `AntMazeU-v5`, `AntMazeG-v5`: gymnasium-robotics' AntMaze v5 (8-DoF ant, cells of 4 m, success
+  within 0.45 m, reward 0/1). The observation leaves out the contact forces (27 numbers, not 105):
+  the gym ant the paper built on reported them as zeros under MuJoCo 2, and they are large and noisy.
+- `PointMazeU-v3`, `PointMazeG-v3`: the same maps with a point mass (cells of 1 m), whose steps are
+  an order of magnitude cheaper: the cheap replicate and the CI learning test of the 0/1 path.
+
+The U map is gymnasium-robotics' own U-maze. The G map is ours: the paper shows its G-maze only as a
+picture, so this is the letter G drawn on a grid (top bar, left side, bottom bar, right side up to
+the middle, a short bar inwards), 13 cells of corridor from the start to the far end against the
+U's 6. Its time limits grow with the corridor: 650 steps for the point (300 on the U), 1,500 for the
+ant (700 on the U).
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+
+RESET = "r"  # the start cell (gymnasium-robotics' map legend: 1 wall, 0 free, "r" reset cell)
+
+# Rows top to bottom. The start is the top-left end of the U; goals lie anywhere else in it.
+U_MAP = [
+    [1, 1, 1, 1, 1],
+    [1, RESET, 0, 0, 1],
+    [1, 1, 1, 0, 1],
+    [1, 0, 0, 0, 1],
+    [1, 1, 1, 1, 1],
+]
+
+# The start is the tip of the G's top bar; the corridor runs left, down, right, up, then in to (3, 3).
+G_MAP = [
+    [1, 1, 1, 1, 1, 1],
+    [1, 0, 0, 0, RESET, 1],
+    [1, 0, 1, 1, 1, 1],
+    [1, 0, 1, 0, 0, 1],
+    [1, 0, 1, 1, 0, 1],
+    [1, 0, 0, 0, 0, 1],
+    [1, 1, 1, 1, 1, 1],
+]
+
+_EPISODE = {"reward_type": "sparse", "continuing_task": True, "reset_target": False}
+_ANT = "gymnasium_robotics.envs.maze.ant_maze_v5:AntMazeEnv"
+_POINT = "gymnasium_robotics.envs.maze.point_maze:PointMazeEnv"
+
+MAZES = {
+    # id: (entry point, map, time limit, extra kwargs)
+    "AntMazeU-v5": (_ANT, U_MAP, 700, {"include_cfrc_ext_in_observation": False}),
+    "AntMazeG-v5": (_ANT, G_MAP, 1500, {"include_cfrc_ext_in_observation": False}),
+    "PointMazeU-v3": (_POINT, U_MAP, 300, {}),
+    "PointMazeG-v3": (_POINT, G_MAP, 650, {}),
+}
+
+
+def register_mazes() -> None:
+    for env_id, (entry_point, maze_map, steps, extra) in MAZES.items():
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point=entry_point, max_episode_steps=steps,
+                         kwargs={"maze_map": maze_map, **_EPISODE, **extra})
+

@@ -1,0 +1,123 @@
+"""The mazes' 0/1 path: reward range, success key, success radius and gamma read from the env; our maze
+ids' episode semantics; a TD target that keeps the maze's positive reward. No Zenoh."""
+import numpy as np
+import pytest
+import torch
+
+from agent_worker.ddpg import DDPGAgent, DDPGHyperParams, td_target_range
+from agent_worker.envs import env_info, episode_success, make_env, probe_rewards, probe_success_radius
+from agent_worker.mazes import G_MAP, MAZES, U_MAP
+
+FETCH = ["FetchReach-v4", "FetchPush-v4"]
+
+
+@pytest.mark.parametrize("env_id", FETCH)
+def test_fetch_geometry_is_what_it_always_was(env_id):
+    """The Fetch path is unchanged: -1/0 rewards, radius 0.05, gamma exactly the 0.98 of before, and a TD
+    range bit-equal to the old clamp(-1/(1-gamma), 0)."""
+    info = env_info(make_env(env_id, seed=0))
+    assert (info.reward_failure, info.reward_success) == (-1.0, 0.0)
+    assert info.distance_threshold == 0.05
+    assert info.default_gamma == 0.98
+    lo, hi = td_target_range(info.reward_range, info.default_gamma)
+    assert lo == -(1.0 / (1.0 - 0.98)) and hi == 0.0 and str(hi) == "0.0"  # not -0.0
+
+
+@pytest.mark.parametrize("env_id", list(MAZES))
+def test_maze_geometry_is_read_from_the_env(env_id):
+    info = env_info(make_env(env_id, seed=0))
+    assert (info.reward_failure, info.reward_success) == (0.0, 1.0)
+    assert info.distance_threshold == 0.45  # hard-coded in gymnasium-robotics' compute_reward, found by probing
+    assert info.goal_dim == 2
+    assert info.default_gamma == 1.0 - 1.0 / info.max_episode_steps
+    assert td_target_range(info.reward_range, info.default_gamma) == (0.0, 1.0 / (1.0 - info.default_gamma))
+
+
+def test_td_target_range_covers_every_horizon():
+    gamma = 0.9
+    for rewards in ((-1.0, 0.0), (0.0, 1.0), (-2.0, 3.0), (0.5, 1.0)):
+        lo, hi = td_target_range(rewards, gamma)
+        for horizon in (1, 5, 200):
+            for r in rewards:
+                ret = r * (1 - gamma ** horizon) / (1 - gamma)  # a constant reward for `horizon` steps
+                assert lo <= ret <= hi
+
+
+def test_success_is_read_from_either_key():
+    assert episode_success({"is_success": 1.0}) == 1.0  # Fetch, Hand
+    assert episode_success({"success": True}) == 1.0  # the mazes
+    assert episode_success({"success": False, "x_position": 3.0}) == 0.0
+    assert episode_success({}) == 0.0
+
+
+def test_probes_find_rewards_and_radius_of_any_distance_reward():
+    def reward(achieved, desired, info):  # reward 5 within 0.3, else 2
+        return np.where(np.linalg.norm(achieved - desired, axis=-1) <= 0.3, 5.0, 2.0)
+
+    goal = np.array([1.0, -2.0, 0.5])
+    assert probe_rewards(reward, goal) == (5.0, 2.0)
+    assert probe_success_radius(reward, goal, 5.0) == 0.3
+
+    with pytest.raises(ValueError, match="not a sparse goal reward"):
+        probe_rewards(lambda a, d, i: np.zeros(len(a)), goal)
+
+
+def test_critic_keeps_the_positive_reward_of_a_zero_one_task():
+    """With 0/1 rewards, the old [-1/(1-gamma), 0] clip turned every target into 0; the range from the env's
+    rewards lets the critic learn the value of a rewarded transition."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    n = 64
+    batch = {"obs": rng.standard_normal((n, 5)).astype(np.float32), "goals": rng.standard_normal((n, 3)).astype(np.float32),
+             "next_obs": rng.standard_normal((n, 5)).astype(np.float32),
+             "actions": rng.uniform(-1, 1, (n, 2)).astype(np.float32), "rewards": np.ones(n, np.float32)}
+    hp = DDPGHyperParams(hidden=32, layers=2, gamma=0.5)  # targets 1 + 0.5 Q' -> Q = 2 at the fixed point
+    q_learnt = {}
+    for name, rewards in (("maze", (0.0, 1.0)), ("fetch", (-1.0, 0.0))):
+        torch.manual_seed(0)
+        agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=hp, reward_range=rewards)
+        for i in range(400):
+            agent.update(batch)
+            if i % 20 == 19:
+                agent.update_targets()
+        x = agent.preprocess(batch["obs"], batch["goals"])
+        with torch.no_grad():
+            q_learnt[name] = float(agent.critic(x, torch.as_tensor(batch["actions"])).mean())
+    assert q_learnt["maze"] > 0.8  # targets of 1 + gamma Q' >= ~1: the reward is learnt (1.17 measured)
+    assert abs(q_learnt["fetch"]) < 0.2  # the same transitions under Fetch's clip: erased to 0
+
+
+def _cell_of(env, xy):
+    maze = env.unwrapped.maze
+    col = int(np.floor((xy[0] + maze.x_map_center) / maze.maze_size_scaling))
+    row = int(np.floor((maze.y_map_center - xy[1]) / maze.maze_size_scaling))
+    return row, col
+
+
+@pytest.mark.parametrize("env_id", list(MAZES))
+def test_an_episode_is_one_attempt_at_one_goal_from_a_fixed_cell(env_id):
+    env = make_env(env_id, seed=0)
+    maze_map = U_MAP if "U-" in env_id else G_MAP
+    reset_cell = next((r, c) for r, row in enumerate(maze_map) for c, v in enumerate(row) if v == "r")
+    goal_cells = set()
+    for _ in range(40):
+        obs, _ = env.reset()
+        assert _cell_of(env, obs["achieved_goal"]) == reset_cell  # the start: one cell, with gymnasium's noise
+        goal_cell = _cell_of(env, obs["desired_goal"])
+        assert maze_map[goal_cell[0]][goal_cell[1]] == 0  # a free cell other than the start
+        goal_cells.add(goal_cell)
+    free = sum(v == 0 for row in maze_map for v in row)
+    assert len(goal_cells) >= free - 1  # goals come from (nearly) every free cell in 40 draws
+
+    obs, _ = env.reset()
+    goal = obs["desired_goal"].copy()
+    steps = 0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        steps += 1
+        assert reward in (0.0, 1.0) and "success" in info
+        np.testing.assert_array_equal(obs["desired_goal"], goal)  # the goal never moves within the episode
+        if terminated or truncated:
+            break
+    assert not terminated and steps == env.spec.max_episode_steps  # never ends early: judged at the last step
+    env.close()
