@@ -121,3 +121,29 @@ def test_an_episode_is_one_attempt_at_one_goal_from_a_fixed_cell(env_id):
             break
     assert not terminated and steps == env.spec.max_episode_steps  # never ends early: judged at the last step
     env.close()
+
+
+@pytest.mark.timeout(600)
+def test_a_point_maze_run_through_hp_run_gets_plans_on_the_zero_one_path(tmp_path):
+    """PointMazeU-v3 through hp-run with the planner on, a few short epochs: the worker declares the maze's
+    radius, the planner qualifies at 2 x 0.45 and plans, the plans (2-D) are followed, and the critic's values
+    are those of a 0/1 task (>= 0; the old [-1/(1-gamma), 0] clip held them at <= 0). Not a learning test:
+    PointMaze U did not learn within 260 episodes here (docs/results.md, section 7)."""
+    import subprocess
+    import sys
+
+    from agent_worker.metrics import read_metrics
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "launcher", "--env", "PointMazeU-v3", "--workers", "1", "--planner", "on",
+         "--epochs", "3", "--cycles", "5", "--warmup-episodes", "5", "--port", "0", "--run-dir", str(tmp_path),
+         "--worker-args=--test-episodes 4 --no-tensorboard", "--planner-args=--min-train-steps 20"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=540)
+    assert proc.returncode == 0, proc.stdout[-3000:]
+    planner_log = (tmp_path / "planner" / "planner.log").read_text()
+    assert "new task PointMazeU-v3: goal size 2, k 4, distance threshold 0.45 (declared by its worker)" in planner_log
+    rows = read_metrics(tmp_path / "worker-0" / "metrics.jsonl")
+    assert [r["episodes"] for r in rows] == [10, 20, 30]
+    assert rows[-1]["plan_share"] > 0 and rows[-1]["planner_version"] >= 20  # plans arrived and were followed
+    # Measured 0.59, 0.71, 0.79; under the old clip every target of this task was <= 0, and so was Q.
+    assert all(r["q_mean"] > 0.3 for r in rows)
