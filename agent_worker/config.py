@@ -29,7 +29,8 @@ class WorkerConfig:
     # --- task and run -------------------------------------------------------------------
     env: str = "FetchReach-v4"
     """gymnasium-robotics goal-conditioned env id (FetchReach-v4, FetchPush-v4, FetchSlide-v4,
-    FetchPickAndPlace-v4, RestrictedFetchPush-v4, RestrictedFetchPushStraight-v4, Hand*/AntMaze* ids)."""
+    FetchPickAndPlace-v4, Hand* ids) or one of ours: RestrictedFetchPush-v4, RestrictedFetchPushStraight-v4,
+    AntMazeU-v5, AntMazeG-v5, PointMazeU-v3, PointMazeG-v3."""
     seed: int = 0
     """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i);
     -1 derives one from the worker id (for replicas started with identical flags)."""
