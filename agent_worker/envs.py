@@ -61,6 +61,12 @@ class GoalEnvInfo:
 
 def make_env(env_id: str, seed: int | None = None, **kwargs) -> gym.Env:
     register_envs()
+    if env_id.startswith("HandManipulatePen"):
+        # Its batched reward overwrites a row instead of a column (a batch of 1-2 raises, a larger one gives
+        # wrong rewards), and HER recomputes every reward in batches.
+        raise EnvSpecError(f"{env_id}: gymnasium-robotics 1.4.2's batched compute_reward for the Pen tasks is wrong "
+                           f"(HandManipulatePen*/_goal_distance indexes a batch as one goal), and HER needs it; the "
+                           f"Pen tasks are left out. The Block and Egg tasks work")
     try:
         env = gym.make(env_id, **kwargs)
     except gym.error.Error as exc:  # NameNotFound, VersionNotFound, ... are all gym.error.Error
@@ -101,17 +107,28 @@ def episode_success(info: dict) -> float:
     return 0.0
 
 
-def probe_rewards(compute_reward: Callable, goal: np.ndarray) -> tuple[float, float]:
-    """(reward of reaching `goal`, reward of missing it far away), read from the env's reward function,
-    so that nothing assumes Fetch's -1/0 (the mazes give 0/1)."""
+def probe_rewards(compute_reward: Callable, goal: np.ndarray, other_goals: Callable[[], np.ndarray] | None = None,
+                  tries: int = 10) -> tuple[float, float]:
+    """(reward of reaching `goal`, reward of missing it), read from the env's reward function, so that nothing
+    assumes Fetch's -1/0 (the mazes give 0/1). A miss is first looked for 1e3 away from the goal; where that is
+    no miss (a Hand goal's quaternion part, shifted, is no orientation at all), among goals `other_goals()`
+    draws, as the env's own goal sampler does."""
     goal = np.asarray(goal, np.float64)
-    achieved = np.stack([goal, goal + 1e3])
-    # + 0.0 turns Fetch's -0.0 (a negated distance test) into 0.0.
-    success, failure = (float(r) + 0.0 for r in compute_reward(achieved, np.stack([goal, goal]), None))
-    if success == failure:
-        raise EnvSpecError(f"the env's compute_reward gives {success} both at the goal and 1e3 away from it: "
-                           f"not a sparse goal reward")
-    return success, failure
+
+    def reward(achieved: np.ndarray) -> float:
+        # A batch of 2 (some envs' batched rewards break on batches of 1); + 0.0 turns Fetch's -0.0 into 0.0.
+        return float(compute_reward(np.stack([achieved, goal]), np.stack([goal, goal]), None)[0]) + 0.0
+
+    success = reward(goal)
+    candidates = [goal + 1e3]
+    if other_goals is not None:
+        candidates += [lambda: np.asarray(other_goals(), np.float64)] * tries
+    for candidate in candidates:
+        failure = reward(candidate() if callable(candidate) else candidate)
+        if failure != success:
+            return success, failure
+    raise EnvSpecError(f"the env's compute_reward gives {success} at the goal, 1e3 away from it and at {tries} other "
+                       f"goals: not a sparse goal reward")
 
 
 def probe_success_radius(compute_reward: Callable, goal: np.ndarray, reward_success: float,
@@ -141,7 +158,7 @@ def env_info(env: gym.Env) -> GoalEnvInfo:
     goal = np.asarray(getattr(unwrapped, "goal", np.zeros(goal_dim)), np.float64).reshape(-1)
     if goal.shape != (goal_dim,):
         goal = np.zeros(goal_dim)
-    success, failure = probe_rewards(unwrapped.compute_reward, goal)
+    success, failure = probe_rewards(unwrapped.compute_reward, goal, getattr(unwrapped, "_sample_goal", None))
     threshold = getattr(unwrapped, "distance_threshold", None)
     if threshold is None:  # the mazes hard-code their 0.45 inside compute_reward
         threshold = probe_success_radius(unwrapped.compute_reward, goal, success)

@@ -21,6 +21,11 @@ def test_unknown_env_id_names_what_was_expected():
         make_env("FetchTeleport-v4")
 
 
+def test_pen_tasks_are_refused_with_the_reason():
+    with pytest.raises(EnvSpecError, match="batched compute_reward for the Pen tasks is wrong"):
+        make_env("HandManipulatePenRotate-v1")
+
+
 def test_env_without_goal_interface_is_rejected():
     with pytest.raises(EnvSpecError, match="not goal-conditioned.*achieved_goal"):
         make_env("Pendulum-v1")
@@ -58,3 +63,11 @@ def test_a_scripted_pusher_reaches_the_restricted_goals_in_one_episode(env_id):
     env = make_env(env_id)
     successes = [run_episode(env, seed)[0] for seed in range(10)]
     assert sum(successes) >= 7, successes
+
+
+def test_hand_tasks_read_their_geometry_from_the_env():
+    """A Hand goal shifted by 1e3 is no orientation (its reward calls it reached): the miss is found among the
+    env's own goal draws. T = 100 gives gamma 0.99."""
+    info = env_info(make_env("HandManipulateBlockRotateZ-v1", seed=0))
+    assert info.goal_dim == 7 and (info.reward_failure, info.reward_success) == (-1.0, 0.0)
+    assert info.max_episode_steps == 100 and info.default_gamma == 0.99 and info.distance_threshold == 0.01

@@ -147,3 +147,14 @@ def test_a_point_maze_run_through_hp_run_gets_plans_on_the_zero_one_path(tmp_pat
     assert rows[-1]["plan_share"] > 0 and rows[-1]["planner_version"] >= 20  # plans arrived and were followed
     # Measured 0.59, 0.71, 0.79; under the old clip every target of this task was <= 0, and so was Q.
     assert all(r["q_mean"] > 0.3 for r in rows)
+
+
+def test_a_miss_is_looked_for_among_other_goals_when_far_away_is_no_miss():
+    def reward(achieved, desired, info):  # only the sign pattern counts, as a broken quaternion would
+        return np.where(np.all(np.sign(achieved) == np.sign(desired), axis=-1), 0.0, -1.0)
+
+    goal = np.array([0.5, 0.5])
+    draws = iter([np.array([0.2, 0.1]), np.array([-0.3, 0.4])])
+    assert probe_rewards(reward, goal, lambda: next(draws)) == (0.0, -1.0)
+    with pytest.raises(ValueError, match="not a sparse goal reward"):
+        probe_rewards(reward, goal)
