@@ -11,7 +11,7 @@ the goal, so "fixed" means fixed to within a quarter of a cell.
   within 0.45 m, reward 0/1). The observation leaves out the contact forces (27 numbers, not 105):
   the gym ant the paper built on reported them as zeros under MuJoCo 2, and they are large and noisy.
 - `PointMazeU-v3`, `PointMazeG-v3`: the same maps with a point mass (cells of 1 m), whose steps are
-  an order of magnitude cheaper: the cheap replicate and the CI learning test of the 0/1 path.
+  an order of magnitude cheaper: the cheap replicate, and the CI run of the 0/1 path.
 
 The U map is gymnasium-robotics' own U-maze. The G map is ours: the paper shows its G-maze only as a
 picture, so this is the letter G drawn on a grid (top bar, left side, bottom bar, right side up to

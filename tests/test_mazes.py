@@ -1,5 +1,6 @@
 """The mazes' 0/1 path: reward range, success key, success radius and gamma read from the env; our maze
-ids' episode semantics; a TD target that keeps the maze's positive reward. No Zenoh."""
+ids' episode semantics; a TD target that keeps the maze's positive reward (pure, no Zenoh); and one short
+PointMaze run through hp-run with the planner on."""
 import numpy as np
 import pytest
 import torch
