@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 
 from agent_worker.mazes import MAZES, register_mazes
+from hp_common.goal_geometry import GoalGeometry
 
 _REGISTERED = False
 
@@ -48,6 +49,13 @@ class GoalEnvInfo:
     compute_reward: Callable[[np.ndarray, np.ndarray, object], np.ndarray]
     reward_success: float = 0.0  # reward of a step that reaches the goal (Fetch, Hand: 0; mazes: 1)
     reward_failure: float = -1.0  # reward of one that does not (Fetch, Hand: -1; mazes: 0)
+    rotation_threshold: float | None = None  # the Hand's orientation success angle (0.1 rad); None: no quaternion
+    ignore_position: bool = False  # the Hand tasks that judge orientation only (RotateZ, Parallel, XYZ)
+
+    @property
+    def geometry(self) -> GoalGeometry:
+        return GoalGeometry.for_goal_size(self.goal_dim, self.distance_threshold, self.rotation_threshold,
+                                          self.ignore_position)
 
     @property
     def reward_range(self) -> tuple[float, float]:
@@ -162,6 +170,9 @@ def env_info(env: gym.Env) -> GoalEnvInfo:
     threshold = getattr(unwrapped, "distance_threshold", None)
     if threshold is None:  # the mazes hard-code their 0.45 inside compute_reward
         threshold = probe_success_radius(unwrapped.compute_reward, goal, success)
+    # The Hand: a position + quaternion goal, judged on orientation (and on position unless ignored).
+    rotation = getattr(unwrapped, "rotation_threshold", None)
+    judges_rotation = goal_dim == 7 and rotation is not None and getattr(unwrapped, "target_rotation", None) != "ignore"
     return GoalEnvInfo(
         env_id=env.spec.id,
         obs_dim=int(space["observation"].shape[0]),
@@ -173,4 +184,6 @@ def env_info(env: gym.Env) -> GoalEnvInfo:
         compute_reward=unwrapped.compute_reward,
         reward_success=success,
         reward_failure=failure,
+        rotation_threshold=float(rotation) if judges_rotation else None,
+        ignore_position=judges_rotation and getattr(unwrapped, "target_position", None) == "ignore",
     )

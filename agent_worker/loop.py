@@ -101,7 +101,6 @@ class Worker:
             config.buffer_size, i.max_episode_steps, i.obs_dim, i.goal_dim, i.action_dim,
             i.compute_reward, config.replay_k, config.goal_strategy, seed=config.seed,
         )
-        self.subgoal_threshold = config.subgoal_threshold_factor * i.distance_threshold
         self.epoch = 0
         self.episodes = 0
         self.env_steps = 0
@@ -118,7 +117,7 @@ class Worker:
             noise_eps=c.noise_eps if explore else 0.0,
             random_eps=c.random_eps if explore else 0.0,
             planner=self.planner if use_planner else None,
-            subgoal_threshold=self.subgoal_threshold,
+            subgoal_geometry=self.info.geometry, subgoal_factor=c.subgoal_threshold_factor,
             stored_goal=c.stored_goal,
         )
 
@@ -135,8 +134,7 @@ class Worker:
             ):
                 self.sink.publish_episode(
                     episode.achieved_goals, goal, bool(success),
-                    had_plan=bool(planned), subgoals_reached=int(reached),
-                    distance_threshold=self.info.distance_threshold, **self.group_info(),
+                    had_plan=bool(planned), subgoals_reached=int(reached), **self.geometry_info(), **self.group_info(),
                 )
                 self.published += 1
 
@@ -234,6 +232,14 @@ class Worker:
         if direct_success is not None:
             out["group_test_success_direct"] = total[2] / total[1]
         return out
+
+    def geometry_info(self) -> dict:
+        """The task's success thresholds, declared with every episode (PROTOCOL.md, episode `info`), so that
+        the planner qualifies this task's episodes by its own geometry."""
+        info = {"distance_threshold": self.info.distance_threshold}
+        if self.info.rotation_threshold is not None:
+            info["rotation_threshold"] = self.info.rotation_threshold
+        return info
 
     def group_info(self) -> dict:
         """What an episode says of its worker's training group (PROTOCOL.md, episode `info`)."""

@@ -17,6 +17,7 @@ from agent_worker.ddpg import DDPGAgent
 from agent_worker.envs import episode_success
 from agent_worker.her_buffer import Episode
 from agent_worker.subgoals import advance_subgoal, goal_sequence
+from hp_common.goal_geometry import GoalGeometry
 
 
 class PlanLike(Protocol):
@@ -50,7 +51,8 @@ def run_episodes(
     noise_eps: float = 0.0,
     random_eps: float = 0.0,
     planner: SubgoalSource | None = None,
-    subgoal_threshold: float = 0.1,
+    subgoal_geometry: GoalGeometry,
+    subgoal_factor: float = 2.0,
     stored_goal: StoredGoal = StoredGoal.FINAL,
 ) -> RolloutBatch:
     """One episode in each env, stepped in lock-step so the actor runs batched."""
@@ -73,7 +75,7 @@ def run_episodes(
 
     while active.any():
         for i in np.flatnonzero(active):  # Algorithm 1, step 7: switch before acting
-            index[i] = advance_subgoal(int(index[i]), ag[i], schedules[i], subgoal_threshold)
+            index[i] = advance_subgoal(int(index[i]), ag[i], schedules[i], subgoal_geometry, subgoal_factor)
         pursued = np.stack([schedules[i][index[i]] for i in range(n)])
         actions = agent.act(obs, pursued, rng, noise_eps, random_eps)
         for i in np.flatnonzero(active):

@@ -2,12 +2,15 @@
 
 The agent pursues goals[j]; when goals[j] is reached it moves on to goals[j + 1], at most
 one switch per step. The last entry is always the final goal g and is never left (the env's
-own success test, within delta, judges it). Subgoals count as reached within
-`subgoal_threshold`: the paper loosens delta to 2 x delta for them.
+own success test, within delta, judges it). Subgoals count as reached within `factor` x the task's
+thresholds: the paper loosens delta to 2 x delta for them (position, and for the Hand's quaternion goals
+orientation too, q and -q being one orientation; hp_common.goal_geometry).
 """
 from __future__ import annotations
 
 import numpy as np
+
+from hp_common.goal_geometry import GoalGeometry, reached
 
 
 def goal_sequence(subgoals: np.ndarray | None, final_goal: np.ndarray) -> np.ndarray:
@@ -19,11 +22,12 @@ def goal_sequence(subgoals: np.ndarray | None, final_goal: np.ndarray) -> np.nda
     return np.concatenate([subgoals, final_goal], axis=0)
 
 
-def advance_subgoal(index: int, achieved_goal: np.ndarray, goals: np.ndarray, subgoal_threshold: float) -> int:
+def advance_subgoal(index: int, achieved_goal: np.ndarray, goals: np.ndarray, geometry: GoalGeometry,
+                    factor: float = 2.0) -> int:
     """Index of the goal to pursue after observing `achieved_goal`: index or index + 1."""
     last = len(goals) - 1
     if index >= last:
         return last
-    if np.linalg.norm(np.asarray(achieved_goal, np.float64) - goals[index]) <= subgoal_threshold:
+    if reached(achieved_goal, goals[index], geometry, factor):
         return index + 1
     return index

@@ -22,7 +22,7 @@ import numpy as np
 import tyro
 
 from agent_worker.checkpoint import load_replay
-from planner_service.waypoints import is_qualified
+from hp_common.goal_geometry import GoalGeometry, moved
 
 
 @dataclass
@@ -53,7 +53,8 @@ def episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
 
 def qualified_flags(achieved_goals: np.ndarray, lengths: np.ndarray, distance_threshold: float,
                     factor: float = 2.0) -> np.ndarray:
-    return np.array([is_qualified(ag[: n + 1], distance_threshold, factor) for ag, n in zip(achieved_goals, lengths)])
+    return np.array([moved(ag[: n + 1], GoalGeometry(ag.shape[1], distance_threshold), factor)
+                     for ag, n in zip(achieved_goals, lengths)])
 
 
 def planner_start_episode(qualified: np.ndarray, warmup: int) -> int | None:

@@ -60,8 +60,8 @@ class RunConfig:
     """Worker i gets seed + i (its envs, exploration and replay sampling); the planner gets seed."""
     planner: PlannerMode = PlannerMode.ON
     """off: the same workers run vanilla HER and no planner is started."""
-    k: int = 4
-    """Subgoals per plan."""
+    k: int | None = None
+    """Subgoals per plan; default 2 for the Hand tasks and 4 for the others (the paper's)."""
     strategy: Strategy = Strategy.time
     """Waypoint strategy the planner learns from: time-sample or route-sample."""
     warmup_episodes: int = 500
@@ -132,9 +132,16 @@ def in_group(c: RunConfig) -> bool:
     return not c.independent and c.workers > 1
 
 
+def subgoals_per_plan(c: RunConfig) -> int:
+    """k: as set, else the paper's 2 for the Hand tasks and 4 for Fetch and the mazes."""
+    if c.k is not None:
+        return c.k
+    return 2 if c.env.startswith("HandManipulate") else 4
+
+
 def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: tuple[str, ...] = ()) -> list[str]:
     return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", endpoint,
-            "--k", str(c.k), "--strategy", c.strategy.value, "--warmup-episodes", str(c.warmup_episodes),
+            "--k", str(subgoals_per_plan(c)), "--strategy", c.strategy.value, "--warmup-episodes", str(c.warmup_episodes),
             "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *security_flags,
             *shlex.split(c.planner_args)]
 

@@ -34,11 +34,12 @@ class MarkLost:
 
 
 class Ingest:
-    def __init__(self, book: TaskBook, settings_for: Callable[[int, float | None], PlannerSettings], max_payload_bytes: int,
+    def __init__(self, book: TaskBook, settings_for: Callable[[int, float | None, float | None], PlannerSettings],
+                 max_payload_bytes: int,
                  max_queue: int, on_qualified: Callable[[], None], on_gap: Callable[[str, str], None],
                  max_queue_bytes: int = 256 * 2**20) -> None:
         self.book = book
-        self.settings_for = settings_for  # goal size, declared threshold -> the settings of a new task's planner
+        self.settings_for = settings_for  # goal size, declared radius, angle -> the settings of a new task's planner
         self.max_payload_bytes = max_payload_bytes
         self.max_queue = max_queue
         self.max_queue_bytes = max_queue_bytes
@@ -115,14 +116,17 @@ class Ingest:
                 log.warning("rejected episode of %s from %s: goal size %d, task has %d", msg.task, msg.worker_id, d,
                             ts.planner.s.goal_dim)
                 return
-            declared = ts.declared_threshold(msg.info)
+            radius, angle = ts.declared_thresholds(msg.info)
             if ts.planner is None:
-                ts.planner = TaskPlanner(self.settings_for(d, declared))
+                ts.planner = TaskPlanner(self.settings_for(d, radius, angle))
                 ts.bounds = GoalBounds(d)
-                log.info("new task %s: goal size %d, k %d, distance threshold %g%s", msg.task, d, ts.planner.s.k,
-                         ts.planner.s.distance_threshold, " (declared by its worker)" if declared is not None else "")
-            elif declared is not None and declared != ts.planner.s.distance_threshold:
-                ts.threshold_mismatch += 1  # the episode is still good; the task keeps its first threshold
+                s = ts.planner.s
+                log.info("new task %s: goal size %d, k %d, distance threshold %g%s%s", msg.task, d, s.k,
+                         s.distance_threshold, " (declared by its worker)" if radius is not None else "",
+                         f", rotation threshold {s.rotation_threshold:g} rad" if s.rotation_threshold is not None else "")
+            elif ((radius is not None and radius != ts.planner.s.distance_threshold)
+                  or (angle is not None and angle != ts.planner.s.rotation_threshold)):
+                ts.threshold_mismatch += 1  # the episode is still good; the task keeps its first thresholds
             if not ts.bounds.admits(msg.achieved_goals):
                 lo, hi = ts.bounds.box()
                 self.book.reject(msg.task, m.IMPLAUSIBLE, f"achieved goals of {msg.worker_id} leave the task's plausible "

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hp_common.goal_geometry import GoalGeometry, canonical, moved
 from hp_common.normalizer import RunningNormalizer
 from planner_service import waypoints as wp
 from planner_service.model import NumpyPlanner, Seq2SeqPlanner
@@ -62,6 +63,10 @@ class PlannerHyperParams:
     distance_threshold: float = 0.05
     """The environment's success distance threshold delta (0.05 for Fetch), for tasks whose workers do not
     declare their own (episode info `distance_threshold`; ours do: 0.45 for the mazes)."""
+    rotation_threshold: float | None = None
+    """The orientation success angle in radians for 7-D position + quaternion goals (the Hand's 0.1), for tasks
+    whose workers do not declare their own (episode info `rotation_threshold`; ours do). None: such goals
+    qualify by their position alone."""
     clip: float = 5.0
     """Normalised goals are clipped to +-clip."""
     publish_every: int = 10
@@ -78,18 +83,29 @@ class PlannerSettings(PlannerHyperParams):
     goal_dim: int
 
     @classmethod
-    def for_task(cls, params: PlannerHyperParams, goal_dim: int, distance_threshold: float | None = None
-                 ) -> "PlannerSettings":
-        """`distance_threshold`: the task's own success radius, as its first episode declared it (None: the
-        service-wide one)."""
+    def for_task(cls, params: PlannerHyperParams, goal_dim: int, distance_threshold: float | None = None,
+                 rotation_threshold: float | None = None) -> "PlannerSettings":
+        """`distance_threshold`, `rotation_threshold`: the task's own, as its first episode declared them (None:
+        the service-wide ones)."""
         s = cls(goal_dim=goal_dim, **dataclasses.asdict(params))
         if distance_threshold is not None:
             s.distance_threshold = float(distance_threshold)
+        if rotation_threshold is not None:
+            s.rotation_threshold = float(rotation_threshold)
         return s
 
     @property
     def has_quaternion(self) -> bool:
         return self.goal_dim == 7
+
+    @property
+    def geometry(self) -> GoalGeometry:
+        """How the task's episodes qualify (moved by more than qualify_factor x the thresholds) and how its
+        labels and plans write orientations: position + quaternion for 7-D goals with a rotation threshold; a
+        7-D goal without one qualifies by its position (the first 3 numbers) alone."""
+        if self.has_quaternion:
+            return GoalGeometry(3, self.distance_threshold, self.rotation_threshold)
+        return GoalGeometry(self.goal_dim, self.distance_threshold)
 
 
 class _Snapshot:
@@ -126,14 +142,13 @@ class TaskPlanner:
         ag = np.asarray(achieved_goals, np.float32)
         if ag.ndim != 2 or ag.shape[1] != s.goal_dim or ag.shape[0] < 2:
             raise ValueError(f"achieved_goals must be (T+1>=2, {s.goal_dim}), got {ag.shape}")
-        pos_dims = 3 if s.has_quaternion else None
-        q = wp.is_qualified(ag, s.distance_threshold, s.qualify_factor, position_dims=pos_dims)
+        q = moved(ag, s.geometry, s.qualify_factor)
         with self.lock:
             self.counters["received"] += 1
             if not q:
                 self.counters["unqualified"] += 1
                 return False
-            row = wp.label_row(ag, s.k, s.strategy)
+            row = canonical(wp.label_row(ag, s.k, s.strategy), s.geometry)  # quaternions (if any): unit, w >= 0
             self.labels[self.ptr] = row
             self.rhos[self.ptr] = wp.rho(ag)
             self.ptr = (self.ptr + 1) % s.buffer_episodes
@@ -229,10 +244,7 @@ class TaskPlanner:
         if self.s.reverse_decoding:
             out = out[::-1]
         out = out * snap.std + snap.mean
-        if self.s.has_quaternion:
-            q = out[:, 3:]
-            n = np.linalg.norm(q, axis=-1, keepdims=True)
-            out[:, 3:] = np.where(n > 1e-8, q / np.maximum(n, 1e-8), np.array([1, 0, 0, 0], np.float32))
+        out = canonical(out, self.s.geometry)  # quaternions (if any): unit, w >= 0, whatever the network's output
         return np.ascontiguousarray(out, dtype=np.float32), snap.version
 
     # ------------------------------------------------------------ state
@@ -241,6 +253,7 @@ class TaskPlanner:
             return {
                 "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
                 "settings_distance_threshold": float(self.s.distance_threshold),
+                "settings_rotation_threshold": self.s.rotation_threshold,
                 "model": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
                 "optim": self.optim.state_dict(),
                 "norm": {k: torch.as_tensor(v) for k, v in self.norm.state_dict().items()},

@@ -55,8 +55,9 @@ class PlannerService:
     def tasks(self) -> dict[str, TaskState]:
         return self.book.tasks
 
-    def _settings(self, goal_dim: int, distance_threshold: float | None = None) -> PlannerSettings:
-        return PlannerSettings.for_task(self.cfg.planner, goal_dim, distance_threshold)
+    def _settings(self, goal_dim: int, distance_threshold: float | None = None,
+                  rotation_threshold: float | None = None) -> PlannerSettings:
+        return PlannerSettings.for_task(self.cfg.planner, goal_dim, distance_threshold, rotation_threshold)
 
     def on_episode(self, sample: zenoh.Sample) -> None:
         try:

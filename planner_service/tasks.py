@@ -41,19 +41,21 @@ class TaskState:
         # group id -> {"size": n, "members": {worker_id: rank}}, from each member's latest episode
         self.groups: OrderedDict[str, dict] = OrderedDict()
         self.bad_group_info = 0
-        self.bad_threshold_info = 0  # episodes whose `distance_threshold` info was not a usable radius
-        self.threshold_mismatch = 0  # episodes that declared another radius than the task's
+        self.bad_threshold_info = 0  # episodes whose threshold info was not a usable radius or angle
+        self.threshold_mismatch = 0  # episodes that declared other thresholds than the task's
 
-    def declared_threshold(self, info: dict[str, Any]) -> float | None:
-        """The success radius an episode declares for its task's goals (optional info `distance_threshold`),
-        or None. A value that is not a finite number in (0, MAX_DISTANCE_THRESHOLD] is counted and ignored."""
-        value = info.get("distance_threshold")
-        if value is None:
-            return None
-        if type(value) not in (int, float) or not (0.0 < value <= MAX_DISTANCE_THRESHOLD):  # NaN fails too
-            self.bad_threshold_info += 1
-            return None
-        return float(value)
+    def declared_thresholds(self, info: dict[str, Any]) -> tuple[float | None, float | None]:
+        """(success radius, orientation success angle) an episode declares for its task's goals (optional info
+        `distance_threshold`, `rotation_threshold`), None where absent. A radius that is not a finite number in
+        (0, MAX_DISTANCE_THRESHOLD], or an angle not in (0, pi], is counted and ignored."""
+        out = []
+        for key, limit in (("distance_threshold", MAX_DISTANCE_THRESHOLD), ("rotation_threshold", math.pi)):
+            value = info.get(key)
+            if value is not None and (type(value) not in (int, float) or not (0.0 < value <= limit)):  # NaN fails
+                self.bad_threshold_info += 1
+                value = None
+            out.append(None if value is None else float(value))
+        return out[0], out[1]
 
     def note_group(self, worker_id: str, info: dict[str, Any]) -> None:
         """Records which training group an episode's worker belongs to (its optional `group`,
@@ -101,6 +103,7 @@ class TaskState:
             "goal_dim": p.s.goal_dim if p else None,
             "k": p.s.k if p else None,
             "distance_threshold": p.s.distance_threshold if p else None,
+            "rotation_threshold": p.s.rotation_threshold if p else None,
             "bad_threshold_info": self.bad_threshold_info,
             "threshold_mismatch": self.threshold_mismatch,
             "goal_bounds": None if self.bounds is None or not self.bounds.learned else

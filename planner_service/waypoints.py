@@ -1,4 +1,5 @@
-"""Hindsight waypoint sampling (paper Sec. 3.2.2) and the qualified-trajectory filter. Pure numpy."""
+"""Hindsight waypoint sampling (paper Sec. 3.2.2). Pure numpy. (Which trajectories qualify is the goal
+geometry's `moved`: hp_common.goal_geometry.)"""
 
 from __future__ import annotations
 
@@ -53,17 +54,6 @@ def label_row(achieved_goals: np.ndarray, k: int, strategy: str) -> np.ndarray:
     """(k+2, d) training row: [start = ag[0], destination = ag[-1], k waypoints]."""
     ag = np.asarray(achieved_goals, dtype=np.float32)
     return np.concatenate([ag[:1], ag[-1:], sample_waypoints(ag, k, strategy).astype(np.float32)], axis=0)
-
-
-def is_qualified(achieved_goals: np.ndarray, distance_threshold: float, factor: float = 2.0,
-                 position_dims: int | None = None) -> bool:
-    """True when the achieved goal moved more than factor x distance_threshold away from its start at some step.
-    ``position_dims`` restricts the distance to the first dims (e.g. 3 for a 7-D position+quaternion goal)."""
-    ag = np.asarray(achieved_goals, dtype=np.float64)
-    if position_dims is not None:
-        ag = ag[:, :position_dims]
-    dist = np.linalg.norm(ag - ag[:1], axis=-1)
-    return bool(dist.max() > factor * distance_threshold)
 
 
 def rho(achieved_goals: np.ndarray) -> float:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from agent_worker.envs import EnvSpecError, env_info, make_env
+from hp_common.goal_geometry import GoalGeometry
 
 
 @pytest.mark.parametrize("env_id", ["FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4"])
@@ -71,3 +72,8 @@ def test_hand_tasks_read_their_geometry_from_the_env():
     info = env_info(make_env("HandManipulateBlockRotateZ-v1", seed=0))
     assert info.goal_dim == 7 and (info.reward_failure, info.reward_success) == (-1.0, 0.0)
     assert info.max_episode_steps == 100 and info.default_gamma == 0.99 and info.distance_threshold == 0.01
+    # Judged on orientation alone (its target position is "ignore"), within 0.1 rad.
+    assert info.geometry == GoalGeometry(3, 0.01, rotation_threshold=0.1, ignore_position=True)
+    full = env_info(make_env("HandManipulateBlockFull-v1", seed=0)).geometry
+    assert full == GoalGeometry(3, 0.01, rotation_threshold=0.1, ignore_position=False)
+    assert env_info(make_env("FetchPush-v4", seed=0)).geometry == GoalGeometry(3, 0.05)

@@ -399,11 +399,19 @@ def test_a_flood_of_junk_keeps_memory_and_log_bounded(port, client_session_facto
 
 
 def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_session_factory, tmp_path):
-    """One planner, a Fetch task (radius 0.05) and a maze task (0.45, 2-D goals): an episode qualifies when it
-    moves more than 2 x its own task's radius, the radius survives a restart, and bad or other radii are
-    counted without costing the episode."""
+    """One planner, a Fetch task (radius 0.05), a maze task (0.45, 2-D goals) and a Hand task (0.01 m and
+    0.1 rad, position + quaternion): an episode qualifies when it moves (or turns) by more than 2 x its own
+    task's thresholds, the thresholds survive a restart, bad or other ones are counted without costing the
+    episode, and the Hand's plans are unit quaternions with w >= 0."""
     cfg = service_config(port, checkpoint_dir=str(tmp_path))
-    maze = "PointMazeU-v3"
+    maze, hand = "PointMazeU-v3", "HandManipulateBlockRotateZ-v1"
+
+    def turned(angle, rng):  # the block stays put and turns about z by `angle` over the episode
+        t = np.linspace(0, angle, 21)[:, None]
+        axis = np.array([0.0, 0.0, 1.0]) if rng is None else rng.standard_normal(3)
+        axis = axis / np.linalg.norm(axis)
+        q = np.concatenate([np.cos(t / 2), np.sin(t / 2) * axis], axis=1)
+        return np.concatenate([np.tile([1.0, 0.87, 0.17], (21, 1)), -q], axis=1).astype(np.float32)  # as -q
 
     def moved(distance, d):  # a straight line of the given length
         return np.linspace(np.zeros(d), np.full(d, distance / np.sqrt(d)), 21).astype(np.float32)
@@ -418,14 +426,31 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
             maze_w.publish_episode(moved(1.2, 2), np.ones(2), False, distance_threshold=0.45)  # 1.2 > 0.9
         maze_w.publish_episode(moved(1.2, 2), np.ones(2), False, distance_threshold=float("nan"))
         maze_w.publish_episode(moved(1.2, 2), np.ones(2), False, distance_threshold=0.05)
+        hand_w = PlannerClient(s, hand, worker_id="hand", timeout_s=1.0)
+        rng = np.random.default_rng(0)
+        hand_w.publish_episode(turned(0.15, None), turned(0.15, None)[-1], False, distance_threshold=0.01,
+                               rotation_threshold=0.1)  # 0.15 rad < 2 x 0.1: does not qualify
+        for _ in range(12):  # 0.5 rad > 2 x 0.1, position still: qualifies, as a turn
+            ep = turned(0.5, rng)
+            hand_w.publish_episode(ep, ep[-1], False, distance_threshold=0.01, rotation_threshold=0.1)
         assert wait_for(lambda: task_stats(svc).get("episodes_received") == 3
-                        and task_stats(svc, maze).get("episodes_received") == 8)
-        fetch, mz = task_stats(svc), task_stats(svc, maze)
-        assert fetch["distance_threshold"] == 0.05 and fetch["qualified"] == 3
+                        and task_stats(svc, maze).get("episodes_received") == 8
+                        and task_stats(svc, hand).get("episodes_received") == 13)
+        fetch, mz, hd = task_stats(svc), task_stats(svc, maze), task_stats(svc, hand)
+        assert fetch["distance_threshold"] == 0.05 and fetch["qualified"] == 3 and fetch["rotation_threshold"] is None
         assert mz["distance_threshold"] == 0.45 and mz["qualified"] == 5  # 3 long ones + the 2 with odd radii
         assert mz["bad_threshold_info"] == 1 and mz["threshold_mismatch"] == 1
+        assert (hd["distance_threshold"], hd["rotation_threshold"], hd["qualified"]) == (0.01, 0.1, 12)
+        plans = []
+        assert wait_for(lambda: plans.append(hand_w.plan(np.concatenate([[1.0, 0.87, 0.17], [1.0, 0, 0, 0]]),
+                                                         np.concatenate([[1.0, 0.87, 0.17], [0.0, 0, 0, 1.0]])))
+                        or plans[-1] is not None)
+        q = plans[-1].subgoals[:, 3:]
+        assert q.shape == (4, 4) and np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5) and np.all(q[:, 0] >= 0)
         fetch_w.close()
         maze_w.close()
+        hand_w.close()
     with PlannerService(cfg) as svc2:
         assert task_stats(svc2, maze)["distance_threshold"] == 0.45
         assert task_stats(svc2)["distance_threshold"] == 0.05
+        assert (task_stats(svc2, hand)["distance_threshold"], task_stats(svc2, hand)["rotation_threshold"]) == (0.01, 0.1)

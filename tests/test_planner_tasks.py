@@ -90,7 +90,7 @@ def test_ingest_refuses_a_task_beyond_the_cap_with_a_code():
     from protocol import messages as m
 
     book = TaskBook(max_tasks=1)
-    ingest = Ingest(book, lambda d, threshold: PlannerSettings.for_task(PlannerHyperParams(), d, threshold), 1 << 20, 100,
+    ingest = Ingest(book, lambda d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle), 1 << 20, 100,
                     on_qualified=lambda: None, on_gap=lambda task, wid: None)
     ag = np.linspace(0, 1, 9, dtype=np.float32).reshape(3, 3)
     for task in ("FetchPush-v4", "FetchSlide-v4"):
@@ -130,7 +130,7 @@ def test_a_thousand_absurd_episodes_leave_the_plans_where_they_were():
 
     book = TaskBook()
     settings = PlannerSettings(goal_dim=3, k=2, warmup_episodes=30, min_train_steps=50, batch_size=16, buffer_episodes=100)
-    ingest = Ingest(book, lambda d, threshold: settings, 1 << 20, 10_000, on_qualified=lambda: None, on_gap=lambda t, w: None)
+    ingest = Ingest(book, lambda d, radius, angle: settings, 1 << 20, 10_000, on_qualified=lambda: None, on_gap=lambda t, w: None)
     rng = np.random.default_rng(0)
 
     def episode(seq, scale=1.0):
@@ -163,7 +163,7 @@ def test_the_ingest_queue_is_bounded_in_bytes():
 
     book = TaskBook()
     ag = np.zeros((1001, 3), np.float32)  # 12,012 bytes of achieved goals
-    ingest = Ingest(book, lambda d, threshold: PlannerSettings.for_task(PlannerHyperParams(), d, threshold), 1 << 20, 1000,
+    ingest = Ingest(book, lambda d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle), 1 << 20, 1000,
                     on_qualified=lambda: None, on_gap=lambda task, wid: None, max_queue_bytes=30_000)
     for seq in range(3):
         ingest.submit_payload("T", codec.encode(m.EpisodeMsg("T", "w0", seq, ag, ag[-1], True, 1000)))

@@ -8,6 +8,7 @@ from agent_worker.config import StoredGoal, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.loop import Worker
 from agent_worker.rollout import run_episodes
+from hp_common.goal_geometry import GoalGeometry
 
 
 @dataclass
@@ -47,7 +48,7 @@ TINY = dict(env="FetchReach-v4", cycles=1, updates=2, batch_size=16, test_episod
 def test_subgoals_are_pursued_in_order_and_the_final_goal_stored():
     planner = StartIsFirstSubgoal()
     w = Worker(WorkerConfig(**TINY), planner=planner)
-    batch = run_episodes(w.envs, w.agent, w.rng, planner=planner, subgoal_threshold=0.1)
+    batch = run_episodes(w.envs, w.agent, w.rng, planner=planner, subgoal_geometry=GoalGeometry(3, 0.05))
     assert planner.calls == 1 and batch.had_plan.all()
     assert (batch.subgoals_reached == 1).all()  # the start is reached, the far one never
     assert batch.plan_versions == [7, 7]
@@ -59,7 +60,7 @@ def test_subgoals_are_pursued_in_order_and_the_final_goal_stored():
 def test_stored_goal_subgoal_stores_the_goal_being_pursued():
     planner = StartIsFirstSubgoal()
     w = Worker(WorkerConfig(**TINY), planner=planner)
-    batch = run_episodes(w.envs, w.agent, w.rng, planner=planner, subgoal_threshold=0.1,
+    batch = run_episodes(w.envs, w.agent, w.rng, planner=planner, subgoal_geometry=GoalGeometry(3, 0.05),
                          stored_goal=StoredGoal.SUBGOAL)
     for episode in batch.episodes:
         start = episode.achieved_goals[0]
@@ -70,7 +71,7 @@ def test_stored_goal_subgoal_stores_the_goal_being_pursued():
 def test_no_plan_means_acting_on_the_final_goal():
     planner = StartIsFirstSubgoal(ready=False)
     w = Worker(WorkerConfig(**TINY), planner=planner)
-    batch = run_episodes(w.envs, w.agent, w.rng, planner=planner, subgoal_threshold=0.1,
+    batch = run_episodes(w.envs, w.agent, w.rng, planner=planner, subgoal_geometry=GoalGeometry(3, 0.05),
                          stored_goal=StoredGoal.SUBGOAL)
     assert not batch.had_plan.any() and (batch.subgoals_reached == 0).all() and batch.plan_versions == []
     for episode, g in zip(batch.episodes, batch.final_goals):

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from hp_common.goal_geometry import GoalGeometry, moved
 from planner_service import waypoints as wp
 
 
@@ -61,19 +62,20 @@ def test_label_row_layout():
 
 
 def test_qualified_filter():
+    fetch = GoalGeometry(3, 0.05)
     still = np.zeros((51, 3))
-    assert not wp.is_qualified(still, 0.05)
+    assert not moved(still, fetch)
     small = still.copy()
     small[10:, 0] = 0.09  # moved less than 2 x 0.05
-    assert not wp.is_qualified(small, 0.05)
+    assert not moved(small, fetch)
     big = still.copy()
     big[30, 1] = 0.11  # moved away and back: the max distance counts
-    assert wp.is_qualified(big, 0.05)
-    assert not wp.is_qualified(big, 0.05, factor=3.0)
+    assert moved(big, fetch)
+    assert not moved(big, fetch, factor=3.0)
     quat = np.zeros((5, 7))
     quat[:, 3] = 1.0
     quat[2, 4:] = 5.0  # a huge "distance" in the quaternion part only
-    assert not wp.is_qualified(quat, 0.05, position_dims=3)
+    assert not moved(quat, GoalGeometry(3, 0.05))  # a 7-D goal without a rotation threshold: position only
 
 
 def test_rho():
