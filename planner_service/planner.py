@@ -57,7 +57,8 @@ class PlannerHyperParams:
     reverse_decoding: bool = False
     """Decode subgoals nearest-to-destination first (the authors' code), then flip them."""
     rho_weighting: bool = False
-    """Weight each episode's likelihood by rho = |end - start| / steps (Eq. 6), normalised to batch mean 1."""
+    """Weight each episode's likelihood by rho = |end - start| / completion time (Eq. 6; the completion time is the
+    first step within delta of the episode's end), normalised to batch mean 1."""
     qualify_factor: float = 2.0
     """An episode qualifies when its achieved goal moves more than qualify_factor x distance_threshold."""
     distance_threshold: float = 0.05
@@ -150,7 +151,7 @@ class TaskPlanner:
                 return False
             row = canonical(wp.label_row(ag, s.k, s.strategy), s.geometry)  # quaternions (if any): unit, w >= 0
             self.labels[self.ptr] = row
-            self.rhos[self.ptr] = wp.rho(ag)
+            self.rhos[self.ptr] = wp.rho(ag, s.geometry)
             self.ptr = (self.ptr + 1) % s.buffer_episodes
             self.filled = min(self.filled + 1, s.buffer_episodes)
             self.norm.update(row)

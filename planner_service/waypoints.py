@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hp_common.goal_geometry import GoalGeometry, goal_errors, reached
+
 
 def time_sample_indices(T: int, k: int) -> np.ndarray:
     """Indices of k waypoints at equal time intervals T/(k+1), excluding the start (0) and the end (T)."""
@@ -56,8 +58,21 @@ def label_row(achieved_goals: np.ndarray, k: int, strategy: str) -> np.ndarray:
     return np.concatenate([ag[:1], ag[-1:], sample_waypoints(ag, k, strategy).astype(np.float32)], axis=0)
 
 
-def rho(achieved_goals: np.ndarray) -> float:
-    """Eq. 6 weight: straight-line distance start -> end over the number of steps taken."""
+def completion_step(achieved_goals: np.ndarray, geometry: GoalGeometry) -> int:
+    """The first step at which the episode's final achieved goal is reached, within the task's thresholds
+    (delta, not the loosened 2 x delta); at least 1."""
     ag = np.asarray(achieved_goals, dtype=np.float64)
-    T = ag.shape[0] - 1
-    return float(np.linalg.norm(ag[-1] - ag[0]) / max(T, 1))
+    at_end = reached(ag, ag[-1], geometry, factor=1.0)  # at_end[-1] is true: argmax finds the first
+    return max(int(np.argmax(at_end)), 1)
+
+
+def rho(achieved_goals: np.ndarray, geometry: GoalGeometry) -> float:
+    """Eq. 6 weight: how far the episode got from its start, over its completion time (the paper: "the distance
+    between start and termination divided by completion time", the agility of the agent), so an episode that
+    arrives and then waits is weighted by when it arrived. For position + quaternion goals an orientation
+    change counts in position units, one rotation threshold as one distance threshold."""
+    ag = np.asarray(achieved_goals, dtype=np.float64)
+    distance, angle = goal_errors(ag[-1], ag[0], geometry)
+    if geometry.has_rotation:
+        distance = distance + angle * geometry.distance_threshold / geometry.rotation_threshold
+    return float(distance) / completion_step(ag, geometry)

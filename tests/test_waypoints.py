@@ -78,9 +78,27 @@ def test_qualified_filter():
     assert not moved(quat, GoalGeometry(3, 0.05))  # a 7-D goal without a rotation threshold: position only
 
 
-def test_rho():
+def test_rho_is_distance_over_completion_time_not_episode_length():
+    plane = GoalGeometry(2, 0.05)
     ag = np.stack([np.linspace(0, 1, 11), np.zeros(11)], 1)
-    assert wp.rho(ag) == pytest.approx(0.1)
+    assert wp.completion_step(ag, plane) == 10 and wp.rho(ag, plane) == pytest.approx(0.1)
+    # The same 1 m in 10 steps, then 40 steps of waiting at the end: completed at step 10, not 50.
+    waits = np.concatenate([ag, np.tile(ag[-1:], (40, 1))])
+    assert wp.completion_step(waits, plane) == 10 and wp.rho(waits, plane) == pytest.approx(0.1)
+    # Within delta of the end counts as arrived: 0.96 m at step 9 is 0.04 from the end
+    near = ag.copy()
+    near[9, 0] = 0.96
+    assert wp.completion_step(near, plane) == 9
+    still = np.zeros((5, 2))
+    assert wp.completion_step(still, plane) == 1 and wp.rho(still, plane) == 0.0
+
+
+def test_rho_of_a_turn_counts_the_angle_in_thresholds():
+    hand = GoalGeometry(3, 0.01, rotation_threshold=0.1)
+    t = np.linspace(0, 0.5, 5)[:, None]  # 0.5 rad about z in 4 steps of 0.125 (> the 0.1 threshold)
+    ag = np.concatenate([np.tile([1.0, 0.9, 0.2], (5, 1)), np.cos(t / 2), 0 * t, 0 * t, np.sin(t / 2)], axis=1)
+    assert wp.completion_step(ag, hand) == 4
+    assert wp.rho(ag, hand) == pytest.approx(0.5 * (0.01 / 0.1) / 4)
 
 
 def test_bad_arguments():
