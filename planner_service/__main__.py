@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
 
 import tyro
 
 from planner_service.config import PlannerServiceConfig
+from planner_service.planner import parse_task_settings
 from planner_service.service import run
 
 
@@ -27,9 +29,15 @@ def main_config(config: PlannerServiceConfig) -> None:
 
 
 def parse_args(argv: list[str] | None = None) -> PlannerServiceConfig:
-    return tyro.cli(PlannerServiceConfig, args=argv, prog="hp-planner", config=(tyro.conf.EnumChoicesFromValues,),
-                    description="The Hindsight Planner service: trains from episode messages, answers subgoal "
-                                "queries over Zenoh (by default it is also the Zenoh router).")
+    config = tyro.cli(PlannerServiceConfig, args=argv, prog="hp-planner", config=(tyro.conf.EnumChoicesFromValues,),
+                      description="The Hindsight Planner service: trains from episode messages, answers subgoal "
+                                  "queries over Zenoh (by default it is also the Zenoh router).")
+    try:
+        parse_task_settings(config.task_settings)
+    except ValueError as exc:
+        print(f"hp-planner: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return config
 
 
 def main() -> None:

@@ -24,6 +24,11 @@ class PlannerServiceConfig:
     """Key-expression prefix shared by all processes of one system."""
     planner: Annotated[PlannerHyperParams, tyro.conf.OmitArgPrefixes] = field(default_factory=PlannerHyperParams)
     """Every task's planner: model, waypoints, warm-up and training."""
+    task_settings: list[str] = field(default_factory=list)
+    """Per-task settings over the ones above, TASK:field=value[,field=value...], one per task, e.g.
+    HandManipulateBlockRotateZ-v1:k=2,warmup_episodes=100. Fields: k, strategy, warmup_episodes,
+    min_train_steps, updates_per_episode, qualify_factor, distance_threshold, rotation_threshold (the last
+    two win over what the task's workers declare)."""
     checkpoint_dir: str | None = None
     """Directory for per-task checkpoints (restored at start); none = no checkpoints."""
     keep_snapshots: bool = False

@@ -34,12 +34,12 @@ class MarkLost:
 
 
 class Ingest:
-    def __init__(self, book: TaskBook, settings_for: Callable[[int, float | None, float | None], PlannerSettings],
+    def __init__(self, book: TaskBook, settings_for: Callable[[str, int, float | None, float | None], PlannerSettings],
                  max_payload_bytes: int,
                  max_queue: int, on_qualified: Callable[[], None], on_gap: Callable[[str, str], None],
                  max_queue_bytes: int = 256 * 2**20) -> None:
         self.book = book
-        self.settings_for = settings_for  # goal size, declared radius, angle -> the settings of a new task's planner
+        self.settings_for = settings_for  # task, goal size, declared radius, angle -> a new task's planner settings
         self.max_payload_bytes = max_payload_bytes
         self.max_queue = max_queue
         self.max_queue_bytes = max_queue_bytes
@@ -118,7 +118,7 @@ class Ingest:
                 return
             radius, angle = ts.declared_thresholds(msg.info)
             if ts.planner is None:
-                ts.planner = TaskPlanner(self.settings_for(d, radius, angle))
+                ts.planner = TaskPlanner(self.settings_for(msg.task, d, radius, angle))
                 ts.bounds = GoalBounds(d)
                 s = ts.planner.s
                 log.info("new task %s: goal size %d, k %d, distance threshold %g%s%s", msg.task, d, s.k,

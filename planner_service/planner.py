@@ -12,6 +12,7 @@ import dataclasses
 import enum
 import threading
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -85,14 +86,17 @@ class PlannerSettings(PlannerHyperParams):
 
     @classmethod
     def for_task(cls, params: PlannerHyperParams, goal_dim: int, distance_threshold: float | None = None,
-                 rotation_threshold: float | None = None) -> "PlannerSettings":
+                 rotation_threshold: float | None = None, overrides: dict[str, Any] | None = None) -> "PlannerSettings":
         """`distance_threshold`, `rotation_threshold`: the task's own, as its first episode declared them (None:
-        the service-wide ones)."""
+        the service-wide ones). `overrides`: the operator's settings for this task (`--task-settings`), which
+        win over both."""
         s = cls(goal_dim=goal_dim, **dataclasses.asdict(params))
         if distance_threshold is not None:
             s.distance_threshold = float(distance_threshold)
         if rotation_threshold is not None:
             s.rotation_threshold = float(rotation_threshold)
+        for name, value in (overrides or {}).items():
+            setattr(s, name, value)
         return s
 
     @property
@@ -107,6 +111,39 @@ class PlannerSettings(PlannerHyperParams):
         if self.has_quaternion:
             return GoalGeometry(3, self.distance_threshold, self.rotation_threshold)
         return GoalGeometry(self.goal_dim, self.distance_threshold)
+
+
+# What `--task-settings` may set for one task, and how each value is read.
+TASK_SETTINGS = {"k": int, "strategy": Strategy, "warmup_episodes": int, "min_train_steps": int,
+                 "updates_per_episode": int, "qualify_factor": float, "distance_threshold": float,
+                 "rotation_threshold": float}
+
+
+def parse_task_settings(specs: list[str]) -> dict[str, dict[str, Any]]:
+    """`["HandManipulateBlockRotateZ-v1:k=2,warmup_episodes=100", ...]` -> {task: {field: value}}. Raises
+    ValueError naming the bad part (an unknown field, a value of the wrong type, a task given twice)."""
+    out: dict[str, dict[str, Any]] = {}
+    for spec in specs:
+        task, sep, body = spec.partition(":")
+        if not sep or not task or not body:
+            raise ValueError(f"--task-settings {spec!r}: expected TASK:field=value[,field=value...]")
+        if task in out:
+            raise ValueError(f"--task-settings: task {task!r} given twice")
+        fields: dict[str, Any] = {}
+        for item in body.split(","):
+            name, eq, raw = item.partition("=")
+            name = name.strip().replace("-", "_")
+            if not eq or name not in TASK_SETTINGS:
+                raise ValueError(f"--task-settings {spec!r}: {item!r} is not field=value with a field among "
+                                 f"{', '.join(TASK_SETTINGS)}")
+            try:
+                fields[name] = TASK_SETTINGS[name](raw.strip())
+            except ValueError as exc:
+                raise ValueError(f"--task-settings {spec!r}: {name}={raw!r}: {exc}") from None
+        if fields.get("k", 1) < 1:
+            raise ValueError(f"--task-settings {spec!r}: k must be >= 1")
+        out[task] = fields
+    return out
 
 
 class _Snapshot:

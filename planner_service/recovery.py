@@ -34,7 +34,7 @@ MAX_LIVE_WORKERS = 10_000  # presence tokens tracked (and swept for replays); mo
 
 class Checkpoints:
     def __init__(self, root: Path | None, book: TaskBook, ingest_lock: threading.Lock, keep_snapshots: bool,
-                 settings_for: Callable[[int, float | None, float | None], PlannerSettings]) -> None:
+                 settings_for: Callable[[str, int, float | None, float | None], PlannerSettings]) -> None:
         self.root = root
         self.book = book
         self.ingest_lock = ingest_lock
@@ -53,7 +53,7 @@ class Checkpoints:
                     raise RuntimeError(f"more task checkpoints than --max-tasks ({self.book.max_tasks})")
                 saved = state["planner"]
                 # Older checkpoints have no thresholds of their own: they keep the service-wide ones.
-                p = TaskPlanner(self.settings_for(int(saved["settings_goal_dim"]), saved.get("settings_distance_threshold"),
+                p = TaskPlanner(self.settings_for(task, int(saved["settings_goal_dim"]), saved.get("settings_distance_threshold"),
                                                   saved.get("settings_rotation_threshold")))
                 p.load_state_dict(state["planner"])
                 ts.planner = p

@@ -20,7 +20,7 @@ import zenoh
 
 from planner_service.config import PlannerServiceConfig
 from planner_service.ingest import Ingest
-from planner_service.planner import PlannerSettings
+from planner_service.planner import PlannerSettings, parse_task_settings
 from planner_service.queries import Queries
 from planner_service.recovery import Checkpoints, Repair
 from planner_service.tasks import TaskBook, TaskState
@@ -39,6 +39,7 @@ class PlannerService:
         self.stop = threading.Event()
         self.train_wake = threading.Event()
         self.book = TaskBook(config.max_tasks)
+        self.task_settings = parse_task_settings(config.task_settings)  # ValueError names a bad spec
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
                              on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid),
                              max_queue_bytes=config.max_queue_bytes)
@@ -55,9 +56,10 @@ class PlannerService:
     def tasks(self) -> dict[str, TaskState]:
         return self.book.tasks
 
-    def _settings(self, goal_dim: int, distance_threshold: float | None = None,
+    def _settings(self, task: str, goal_dim: int, distance_threshold: float | None = None,
                   rotation_threshold: float | None = None) -> PlannerSettings:
-        return PlannerSettings.for_task(self.cfg.planner, goal_dim, distance_threshold, rotation_threshold)
+        return PlannerSettings.for_task(self.cfg.planner, goal_dim, distance_threshold, rotation_threshold,
+                                        self.task_settings.get(task))
 
     def on_episode(self, sample: zenoh.Sample) -> None:
         try:

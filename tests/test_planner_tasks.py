@@ -90,7 +90,7 @@ def test_ingest_refuses_a_task_beyond_the_cap_with_a_code():
     from protocol import messages as m
 
     book = TaskBook(max_tasks=1)
-    ingest = Ingest(book, lambda d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle), 1 << 20, 100,
+    ingest = Ingest(book, lambda task, d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle), 1 << 20, 100,
                     on_qualified=lambda: None, on_gap=lambda task, wid: None)
     ag = np.linspace(0, 1, 9, dtype=np.float32).reshape(3, 3)
     for task in ("FetchPush-v4", "FetchSlide-v4"):
@@ -130,7 +130,7 @@ def test_a_thousand_absurd_episodes_leave_the_plans_where_they_were():
 
     book = TaskBook()
     settings = PlannerSettings(goal_dim=3, k=2, warmup_episodes=30, min_train_steps=50, batch_size=16, buffer_episodes=100)
-    ingest = Ingest(book, lambda d, radius, angle: settings, 1 << 20, 10_000, on_qualified=lambda: None, on_gap=lambda t, w: None)
+    ingest = Ingest(book, lambda task, d, radius, angle: settings, 1 << 20, 10_000, on_qualified=lambda: None, on_gap=lambda t, w: None)
     rng = np.random.default_rng(0)
 
     def episode(seq, scale=1.0):
@@ -163,7 +163,7 @@ def test_the_ingest_queue_is_bounded_in_bytes():
 
     book = TaskBook()
     ag = np.zeros((1001, 3), np.float32)  # 12,012 bytes of achieved goals
-    ingest = Ingest(book, lambda d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle), 1 << 20, 1000,
+    ingest = Ingest(book, lambda task, d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle), 1 << 20, 1000,
                     on_qualified=lambda: None, on_gap=lambda task, wid: None, max_queue_bytes=30_000)
     for seq in range(3):
         ingest.submit_payload("T", codec.encode(m.EpisodeMsg("T", "w0", seq, ag, ag[-1], True, 1000)))
@@ -172,3 +172,23 @@ def test_the_ingest_queue_is_bounded_in_bytes():
     ingest.stop()
     ingest.run()  # applies the two, then stops
     assert ingest.queued_bytes == 0 and book.find("T").received == 2
+
+
+def test_task_settings_are_parsed_strictly():
+    from planner_service.planner import PlannerHyperParams, PlannerSettings, Strategy, parse_task_settings
+
+    got = parse_task_settings(["HandManipulateBlockRotateZ-v1:k=2,warmup-episodes=100,strategy=route",
+                               "PointMazeU-v3:distance_threshold=0.45"])
+    assert got == {"HandManipulateBlockRotateZ-v1": {"k": 2, "warmup_episodes": 100, "strategy": Strategy.route},
+                   "PointMazeU-v3": {"distance_threshold": 0.45}}
+    s = PlannerSettings.for_task(PlannerHyperParams(), 7, 0.02, 0.2, got["HandManipulateBlockRotateZ-v1"])
+    assert (s.k, s.warmup_episodes, s.strategy, s.distance_threshold, s.rotation_threshold) == (2, 100, Strategy.route,
+                                                                                                0.02, 0.2)
+    over = PlannerSettings.for_task(PlannerHyperParams(), 2, 0.3, None, got["PointMazeU-v3"])
+    assert over.distance_threshold == 0.45  # the operator's setting wins over what the worker declared
+    for bad, why in (("T", "expected TASK:field=value"), ("T:lr=0.1", "is not field=value"), ("T:k=two", "k='two'"),
+                     ("T:k=0", "k must be >= 1"), ("T:strategy=zigzag", "strategy='zigzag'")):
+        with pytest.raises(ValueError, match=why):
+            parse_task_settings([bad])
+    with pytest.raises(ValueError, match="given twice"):
+        parse_task_settings(["T:k=2", "T:k=3"])
