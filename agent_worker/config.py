@@ -10,7 +10,7 @@ import tyro
 
 from agent_worker.ddpg import DDPGHyperParams
 
-from agent_worker.her_buffer import GoalStrategy
+from agent_worker.her_buffer import GoalStrategy, Prioritize
 from protocol.zenoh_config import FabricSecurity
 
 
@@ -87,6 +87,14 @@ class WorkerConfig:
     """HER ratio: replay_k relabelled goals per real one (4 -> 80% relabelled)."""
     goal_strategy: GoalStrategy = GoalStrategy.FUTURE
     """HER relabelling strategy."""
+    prioritize: Prioritize = Prioritize.NONE
+    """Which episodes replay draws: none (uniformly, HER) or energy (by trajectory energy: HER+EBP, the paper's
+    other baseline; agent_worker/energy.py)."""
+    clip_energy: float | None = None
+    """EBP: each step's energy increase is clipped to [0, clip_energy]; default 2.5 for the Hand tasks and 0.5
+    for the others (the authors' values)."""
+    energy_temperature: float = 1.0
+    """EBP: episodes are drawn with probability proportional to energy^(1 / (temperature + 0.01))."""
     ddpg: Annotated[DDPGHyperParams, tyro.conf.OmitArgPrefixes] = field(default_factory=DDPGHyperParams)
     """DDPG: discount, target averaging, learning rates, network size."""
     noise_eps: float = 0.2

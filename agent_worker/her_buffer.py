@@ -13,7 +13,16 @@ from typing import Callable
 
 import numpy as np
 
+from agent_worker.energy import replay_probabilities, trajectory_energy
+
 ComputeReward = Callable[[np.ndarray, np.ndarray, object], np.ndarray]
+
+
+class Prioritize(str, enum.Enum):
+    """Which stored episodes replay draws (HER samples episodes uniformly)."""
+
+    NONE = "none"  # uniformly
+    ENERGY = "energy"  # by trajectory energy (HER+EBP, agent_worker/energy.py)
 
 
 class GoalStrategy(str, enum.Enum):
@@ -48,6 +57,7 @@ def sample_her_indices(
     batch_size: int,
     relabel_p: float,
     strategy: GoalStrategy = GoalStrategy.FUTURE,
+    episode_p: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pick transitions and their relabelled goals.
 
@@ -56,9 +66,10 @@ def sample_her_indices(
     obs[t] to obs[t+1], and goal_index indexes that episode's achieved goals (T+1 of them).
     For `future`, goal_index is uniform in [t+1, T]: an achieved goal at or after the
     transition's outcome, so the relabelled reward of the last step is always a success.
+    Episodes are drawn uniformly, or with the probabilities `episode_p` (one per valid row).
     """
     n = len(lengths)
-    episode = rng.integers(0, n, size=batch_size)
+    episode = rng.integers(0, n, size=batch_size) if episode_p is None else rng.choice(n, size=batch_size, p=episode_p)
     ep_len = lengths[episode]
     t = (rng.random(batch_size) * ep_len).astype(np.int64)
     relabelled = rng.random(batch_size) < relabel_p
@@ -85,7 +96,13 @@ class HerReplayBuffer:
         replay_k: int = 4,
         strategy: GoalStrategy = GoalStrategy.FUTURE,
         seed: int | None = None,
+        prioritize: Prioritize = Prioritize.NONE,
+        clip_energy: float = 0.5,
+        energy_temperature: float = 1.0,
+        position_dims: int = 3,
     ) -> None:
+        """`prioritize`, `clip_energy`, `energy_temperature`: HER+EBP's episode priorities; `position_dims`: the
+        goal's leading numbers that are the object's position (the rest, if any, a quaternion)."""
         self.T = max_episode_steps
         self.capacity = max(1, capacity_transitions // max_episode_steps)
         self.compute_reward = compute_reward
@@ -98,6 +115,11 @@ class HerReplayBuffer:
         self.desired_goals = np.zeros((C, T, goal_dim), np.float32)
         self.actions = np.zeros((C, T, action_dim), np.float32)
         self.lengths = np.zeros(C, np.int64)
+        self.prioritize = Prioritize(prioritize)
+        self.clip_energy = clip_energy
+        self.energy_temperature = energy_temperature
+        self.position_dims = position_dims
+        self.energies = np.zeros(C, np.float64)  # each row's trajectory energy (kept with EBP only)
         self.next_row = 0
         self.n_episodes = 0  # valid rows: 0..n_episodes-1
         self.episodes_stored = 0  # ever stored
@@ -120,6 +142,8 @@ class HerReplayBuffer:
         self.desired_goals[row, :n] = episode.desired_goals
         self.actions[row, :n] = episode.actions
         self.lengths[row] = n
+        if self.prioritize is Prioritize.ENERGY:
+            self.energies[row] = self._energy(episode.achieved_goals)
         self.next_row = (row + 1) % self.capacity
         self.n_episodes = min(self.n_episodes + 1, self.capacity)
         self.episodes_stored += 1
@@ -127,10 +151,16 @@ class HerReplayBuffer:
     def sample(self, batch_size: int) -> dict[str, np.ndarray]:
         if self.n_episodes == 0:
             raise RuntimeError("cannot sample from an empty buffer")
+        episode_p = None
+        if self.prioritize is Prioritize.ENERGY:
+            episode_p = replay_probabilities(self.energies[: self.n_episodes], self.energy_temperature)
         ep, t, gi, relabel = sample_her_indices(
-            self.rng, self.lengths[: self.n_episodes], batch_size, self.relabel_p, self.strategy
+            self.rng, self.lengths[: self.n_episodes], batch_size, self.relabel_p, self.strategy, episode_p
         )
         return self._gather(ep, t, gi, relabel)
+
+    def _energy(self, achieved_goals: np.ndarray) -> float:
+        return trajectory_energy(achieved_goals, self.clip_energy, self.position_dims)
 
     def sample_from(self, episodes: list[Episode], batch_size: int) -> dict[str, np.ndarray]:
         """HER-relabelled transitions from just these episodes (normaliser statistics)."""
@@ -170,6 +200,9 @@ class HerReplayBuffer:
         for name in ("obs", "achieved_goals", "desired_goals", "actions", "lengths"):
             getattr(self, name)[:n] = state[name]
         self.next_row, self.n_episodes, self.episodes_stored = (int(x) for x in state["counters"])
+        if self.prioritize is Prioritize.ENERGY:  # recomputed, so a checkpoint of any run can be resumed with EBP
+            for row in range(n):
+                self.energies[row] = self._energy(self.achieved_goals[row, : self.lengths[row] + 1])
 
 
 def _pad(x: np.ndarray, rows: int) -> np.ndarray:

@@ -97,9 +97,13 @@ class Worker:
         # gamma unset: 1 - 1/T of this env (0.98 for Fetch's 50 steps).
         self.hyper = config.ddpg if config.ddpg.gamma is not None else replace(config.ddpg, gamma=i.default_gamma)
         self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, self.hyper, self.group, i.reward_range)
+        self.clip_energy = config.clip_energy if config.clip_energy is not None else (
+            2.5 if config.env.startswith("HandManipulate") else 0.5)
         self.buffer = HerReplayBuffer(
             config.buffer_size, i.max_episode_steps, i.obs_dim, i.goal_dim, i.action_dim,
             i.compute_reward, config.replay_k, config.goal_strategy, seed=config.seed,
+            prioritize=config.prioritize, clip_energy=self.clip_energy, energy_temperature=config.energy_temperature,
+            position_dims=i.geometry.position_dims,
         )
         self.epoch = 0
         self.episodes = 0
@@ -253,6 +257,7 @@ class Worker:
         c = self.config
         return {"env": c.env, "epochs": c.epochs, "cycles": c.cycles, "updates": c.updates, "rollouts": c.rollouts,
                 "batch_size": c.batch_size, "replay_k": c.replay_k, "goal_strategy": c.goal_strategy.value,
+                "prioritize": c.prioritize.value, "clip_energy": self.clip_energy, "energy_temperature": c.energy_temperature,
                 "ddpg": asdict(self.hyper), "planner": c.planner.value, "stored_goal": c.stored_goal.value,
                 "noise_eps": c.noise_eps, "random_eps": c.random_eps, "group_size": self.group.size}
 
