@@ -56,7 +56,8 @@ class Args:
                                                       "FetchPickAndPlace-v4"])
     """Tasks, run in this order."""
     methods: list[str] = field(default_factory=lambda: ["her", "hp-time", "hp-route"])
-    """Methods: her, hp-time, hp-route (k = --k)."""
+    """Methods: her, her-ebp (HER with energy-based prioritisation, the paper's other baseline), hp-time,
+    hp-route (k = --k)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """The same seeds for every method."""
     epochs: int = 30
@@ -118,6 +119,8 @@ def method_label(method: str, warmup_episodes: int, stored_goal: StoredGoal = St
 def method_flags(method: str, k: int, stored_goal: StoredGoal = StoredGoal.FINAL) -> list[str]:
     if method == "her" or (method.startswith("hp-") and k == 0):
         return ["--planner", "off"]
+    if method == "her-ebp":
+        return ["--planner", "off", "--worker-args=--prioritize energy"]
     strategy = method.split("-", 1)[1]
     # Snapshots of the planner every 2,000 train steps feed bench/visualize_subgoals.py (Fig. 4).
     flags = ["--planner", "on", "--strategy", strategy, "--k", str(k),

@@ -38,6 +38,13 @@ def test_a_warmup_variant_gets_its_own_run_directories():
     assert plan[1].run_dir == Path("results/experiments/FetchPush-v4/hp-route-w20/seed0")
 
 
+def test_her_ebp_is_her_with_energy_prioritised_replay():
+    plan = runs_for(Args(tasks=["FetchPickAndPlace-v4"], methods=["her", "her-ebp"], seeds=[1], warmup_episodes=20))
+    assert [r.label for r in plan] == ["her", "her-ebp"]  # no planner: no warm-up suffix
+    assert plan[1].flags == ("--planner", "off", "--worker-args=--prioritize energy")
+    assert plan[1].run_dir == Path("results/experiments/FetchPickAndPlace-v4/her-ebp/seed1")
+
+
 def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
     for seed in (0, 1):  # the issue-2 benchmark has seed 0 and 1 only
         (tmp_path / "bench" / f"seed{seed}").mkdir(parents=True)
