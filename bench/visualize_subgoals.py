@@ -156,16 +156,32 @@ def render_panels(args: Args, picks: list[Path], out: Path, metrics: list[dict] 
     from matplotlib.colors import to_rgba
 
     env = make_env(args.task, render_mode="rgb_array")
+    maze = getattr(env.unwrapped, "maze", None)
     images, titles = [], []
     for path in picks:
         planner = load_planner(path, args.reverse_decoding)
         obs, _ = env.reset(seed=args.seed)
         subgoals, _ = planner.plan(obs["achieved_goal"], obs["desired_goal"])
-        viewer = env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
-        viewer.cam.lookat[:] = obs["achieved_goal"][:3] + (obs["desired_goal"][:3] - obs["achieved_goal"][:3]) / 2
-        viewer.cam.distance, viewer.cam.elevation, viewer.cam.azimuth = 0.9, -45.0, 150.0
-        for j, sg in enumerate(subgoals):
-            viewer.add_marker(pos=np.asarray(sg[:3], np.float64), size=np.full(3, 0.015), label="",
+        if maze is None:
+            viewer = env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
+            viewer.cam.lookat[:] = obs["achieved_goal"][:3] + (obs["desired_goal"][:3] - obs["achieved_goal"][:3]) / 2
+            viewer.cam.distance, viewer.cam.elevation, viewer.cam.azimuth = 0.9, -45.0, 150.0
+            positions, size = [np.asarray(sg[:3], np.float64) for sg in subgoals], 0.015
+        else:  # the maze from above, its walls at 20 % opacity (paper Fig. 4); subgoals are (x, y)
+            robot = getattr(env.unwrapped, "point_env", None) or env.unwrapped.ant_env
+            model = robot.model
+            for g in range(model.ngeom):
+                if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("block_"):
+                    model.geom_rgba[g, 3] = 0.2
+            viewer = robot.mujoco_renderer._get_viewer("rgb_array")
+            scale = maze.maze_size_scaling
+            viewer.cam.lookat[:] = (0.0, 0.0, 0.0)
+            viewer.cam.distance = 1.6 * scale * max(maze.map_length, maze.map_width)
+            viewer.cam.elevation, viewer.cam.azimuth = -90.0, 90.0
+            positions = [np.array([sg[0], sg[1], 0.25 * scale]) for sg in subgoals]
+            size = 0.12 * scale
+        for j, position in enumerate(positions):
+            viewer.add_marker(pos=position, size=np.full(3, size), label="",
                               rgba=np.array(to_rgba(ORDER_COLORS[j % len(ORDER_COLORS)])),
                               type=mujoco.mjtGeom.mjGEOM_SPHERE)
         images.append(env.render())
