@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -147,10 +148,11 @@ def parse_task_settings(specs: list[str]) -> dict[str, dict[str, Any]]:
 
 
 class _Snapshot:
-    __slots__ = ("net", "mean", "std", "version")
+    __slots__ = ("net", "mean", "std", "version", "made")
 
     def __init__(self, net, mean, std, version):
         self.net, self.mean, self.std, self.version = net, mean, std, version
+        self.made = time.monotonic()
 
 
 class TaskPlanner:
@@ -170,7 +172,9 @@ class TaskPlanner:
         self.train_steps = 0
         self.last_loss = float("nan")
         self.budget = 0
-        self.counters = {"received": 0, "qualified": 0, "unqualified": 0}
+        # updates_dropped: updates the qualified episodes asked for (updates_per_episode each) that the
+        # max_backlog cap threw away because training had not kept up.
+        self.counters = {"received": 0, "qualified": 0, "unqualified": 0, "updates_dropped": 0}
         self._snap: _Snapshot | None = None
 
     # ------------------------------------------------------------ data
@@ -193,12 +197,30 @@ class TaskPlanner:
             self.filled = min(self.filled + 1, s.buffer_episodes)
             self.norm.update(row)
             self.counters["qualified"] += 1
-            self.budget = min(self.budget + s.updates_per_episode, s.max_backlog)
+            kept = min(self.budget + s.updates_per_episode, s.max_backlog)
+            self.counters["updates_dropped"] += self.budget + s.updates_per_episode - kept
+            self.budget = kept
         return True
 
     @property
     def qualified(self) -> int:
         return self.counters["qualified"]
+
+    def training_account(self) -> dict:
+        """What training owes and has done: updates the qualified episodes asked for (owed), done (train
+        steps), dropped by the --max-backlog cap, pending; the updates per qualified episode actually made;
+        and the weights served: how many train steps and seconds they lag the trainer."""
+        with self.lock:
+            owed = self.counters["qualified"] * self.s.updates_per_episode
+            dropped, pending, done = self.counters["updates_dropped"], self.budget, self.train_steps
+        snap = self._snap
+        return {
+            "updates_owed": owed, "updates_done": done, "updates_dropped": dropped, "updates_pending": pending,
+            "updates_per_episode": self.s.updates_per_episode,
+            "updates_per_episode_made": done / self.qualified if self.qualified else None,
+            "weights_behind_steps": done - (snap.version if snap is not None else 0),
+            "weights_age_s": None if snap is None else round(time.monotonic() - snap.made, 3),
+        }
 
     def take_budget(self, n: int) -> int:
         with self.lock:

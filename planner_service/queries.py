@@ -93,9 +93,14 @@ class Queries:
             st = ts.stats()
             loss = st["last_loss"] if st["last_loss"] is None else round(st["last_loss"], 3)
             groups = "".join(f" group {gid} {len(g['members'])}/{g['size']}" for gid, g in st["groups"].items())
+            tr = st["training"]
+            # Training that falls behind says so: the updates per episode it made, and what the cap dropped.
+            behind = "" if not tr or not tr["updates_dropped"] else (
+                f" behind: {tr['updates_per_episode_made']:.1f}/{tr['updates_per_episode']} updates per episode, "
+                f"{tr['updates_dropped']} dropped")
             parts.append(f"{t}: eps {st['episodes_received']} qual {st['qualified']} buf {st['buffer_fill']} "
                          f"steps {st['train_steps']} loss {loss} ready {st['ready']} rej {st['rejected_total']} "
-                         f"dup {st['duplicates']} miss {st['missing']}{groups}")
+                         f"dup {st['duplicates']} miss {st['missing']}{behind}{groups}")
         return f"status: workers {len(self.live_workers())}; " + ("; ".join(parts) if parts else "no tasks yet")
 
     def _error(self, query: zenoh.Query, code: str, message: str) -> None:

@@ -96,6 +96,7 @@ class TaskState:
             "buffer_fill": p.filled if p else 0,
             "train_steps": p.train_steps if p else 0,
             "pending_updates": p.budget if p else 0,
+            "training": p.training_account() if p else None,
             "last_loss": None if not math.isfinite(loss) else loss,
             "model_version": p.model_version if p else 0,
             "ready": bool(p.ready) if p else False,

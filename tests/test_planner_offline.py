@@ -192,3 +192,30 @@ def test_checkpoint_loader_refuses_pickled_objects(tmp_path):
     torch.save({"x": fractions.Fraction(1, 3)}, path)  # an arbitrary (non-allowlisted) Python object
     with pytest.raises(Exception):
         ckpt.load(path)
+
+
+def test_training_accounts_for_owed_done_dropped_and_the_age_of_the_weights():
+    """#26's honest accounting: with a backlog cap of 30 and 10 updates per episode, 5 qualified episodes owe
+    50 updates, 20 of which the cap drops; training 12 of them leaves 18 pending; the served weights lag the
+    trainer until published."""
+    p = TaskPlanner(small_settings(updates_per_episode=10, max_backlog=30, publish_every=1000, warmup_episodes=1))
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        assert p.ingest(corridor_episode(rng))
+    acc = p.training_account()
+    assert (acc["updates_owed"], acc["updates_dropped"], acc["updates_pending"], acc["updates_done"]) == (50, 20, 30, 0)
+    assert acc["weights_age_s"] is None and acc["updates_per_episode_made"] == 0.0
+    for _ in range(12):
+        p.train_step()
+        p.spend_budget(1)
+    acc = p.training_account()
+    assert (acc["updates_done"], acc["updates_pending"]) == (12, 18)
+    assert acc["updates_owed"] == acc["updates_done"] + acc["updates_dropped"] + acc["updates_pending"]
+    assert acc["updates_per_episode_made"] == pytest.approx(12 / 5)
+    assert acc["weights_behind_steps"] == 11  # the first step published (publish_every 1000): 11 steps behind
+    p.publish()
+    acc = p.training_account()
+    assert acc["weights_behind_steps"] == 0 and 0.0 <= acc["weights_age_s"] < 60
+    restored = TaskPlanner(small_settings(updates_per_episode=10, max_backlog=30, publish_every=1000, warmup_episodes=1))
+    restored.load_state_dict(p.state_dict())
+    assert restored.training_account()["updates_dropped"] == 20  # kept in the checkpoint
