@@ -67,6 +67,11 @@ class GoalEnvInfo:
         return 1.0 - 1.0 / self.max_episode_steps
 
 
+def is_hand_task(env_id: str) -> bool:
+    """The Shadow Hand tasks, whose paper defaults differ (k = 2 subgoals, EBP energy clip 2.5)."""
+    return env_id.startswith("HandManipulate")
+
+
 def make_env(env_id: str, seed: int | None = None, **kwargs) -> gym.Env:
     register_envs()
     if env_id.startswith("HandManipulatePen"):

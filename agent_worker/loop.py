@@ -22,7 +22,7 @@ import torch
 from agent_worker import checkpoint
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGAgent
-from agent_worker.envs import env_info, make_env
+from agent_worker.envs import env_info, is_hand_task, make_env
 from agent_worker.group import GroupMismatch, LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
 from agent_worker.her_buffer import HerReplayBuffer
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
@@ -98,7 +98,7 @@ class Worker:
         self.hyper = config.ddpg if config.ddpg.gamma is not None else replace(config.ddpg, gamma=i.default_gamma)
         self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, self.hyper, self.group, i.reward_range)
         self.clip_energy = config.clip_energy if config.clip_energy is not None else (
-            2.5 if config.env.startswith("HandManipulate") else 0.5)
+            2.5 if is_hand_task(config.env) else 0.5)
         self.buffer = HerReplayBuffer(
             config.buffer_size, i.max_episode_steps, i.obs_dim, i.goal_dim, i.action_dim,
             i.compute_reward, config.replay_k, config.goal_strategy, seed=config.seed,

@@ -36,7 +36,7 @@ from typing import IO
 import tyro
 
 from agent_worker.config import PlannerMode
-from agent_worker.envs import EnvSpecError, make_env
+from agent_worker.envs import EnvSpecError, is_hand_task, make_env
 from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
 from agent_worker.plots import plot_learning_curves
@@ -136,7 +136,7 @@ def subgoals_per_plan(c: RunConfig) -> int:
     """k: as set, else the paper's 2 for the Hand tasks and 4 for Fetch and the mazes."""
     if c.k is not None:
         return c.k
-    return 2 if c.env.startswith("HandManipulate") else 4
+    return 2 if is_hand_task(c.env) else 4
 
 
 def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: tuple[str, ...] = ()) -> list[str]:
