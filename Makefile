@@ -9,6 +9,9 @@ ENV      ?= FetchPush-v4
 WORKERS  ?= 2
 EPOCHS   ?= 50
 RUN_ARGS ?=
+# Tests run in this many processes (pytest-xdist). Each test has its own ports and tmp dirs; many spend
+# their time waiting on child processes and fault timeouts, which two runners overlap.
+TEST_JOBS ?= 2
 
 .PHONY: setup run test test-all bench clean
 
@@ -26,10 +29,10 @@ run: $(STAMP)
 	$(BIN)/hp-run --env $(ENV) --workers $(WORKERS) --epochs $(EPOCHS) $(RUN_ARGS)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_JOBS)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -m ''
+	$(BIN)/python -m pytest -n $(TEST_JOBS) -m ''
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

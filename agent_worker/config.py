@@ -37,11 +37,15 @@ class WorkerConfig:
     epochs: int = 50
     """Training epochs; each is `cycles` cycles followed by the test episodes."""
     cycles: int = 50
-    """Cycles per epoch: one batch of rollouts, `updates` DDPG updates, one target update."""
+    """Cycles per epoch: one batch of rollouts, `updates` DDPG updates, the target updates."""
     rollouts: int = 2
     """Episodes per cycle, run as that many vectorised envs inside this worker."""
     updates: int = 40
     """DDPG updates (gradient steps) per cycle."""
+    target_every: int | None = None
+    """Polyak-update the target networks after every this many DDPG updates; 0: once per cycle, after its
+    last update (the reference's schedule). Default: 1 on the mazes, whose values must travel back over
+    hundreds of steps (PointMaze U learnt ~10x faster, docs/results.md section 7), 0 elsewhere."""
     batch_size: int = 256
     """Transitions per DDPG update."""
     test_episodes: int = 10

@@ -26,7 +26,8 @@ class DDPGHyperParams:
     """Discount factor; default 1 - 1/T from the env's episode length T (the reference's rule: 0.98 for
     Fetch, 0.99 for Hand, 0.9986 for the 700-step AntMaze U)."""
     polyak: float = 0.95
-    """Target networks: target <- polyak * target + (1 - polyak) * online, once per cycle."""
+    """Target networks: target <- polyak * target + (1 - polyak) * online, once per cycle (or every
+    `--target-every` updates)."""
     lr_actor: float = 1e-3
     """Actor learning rate (Adam)."""
     lr_critic: float = 1e-3

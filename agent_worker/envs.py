@@ -72,6 +72,11 @@ def is_hand_task(env_id: str) -> bool:
     return env_id.startswith("HandManipulate")
 
 
+def is_maze_task(env_id: str) -> bool:
+    """The ant and point mazes (ours and gymnasium-robotics' own ids): long episodes with 0/1 rewards."""
+    return "Maze" in env_id
+
+
 def make_env(env_id: str, seed: int | None = None, **kwargs) -> gym.Env:
     register_envs()
     if env_id.startswith("HandManipulatePen"):

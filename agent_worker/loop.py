@@ -1,7 +1,7 @@
 """The training loop of the DDPG+HER reference implementations, with the planner optional.
 
 epoch = `cycles` x (collect `rollouts` episodes -> store -> update normalisers ->
-`updates` DDPG updates -> one target update), then `test_episodes` deterministic episodes.
+`updates` DDPG updates -> the target updates), then `test_episodes` deterministic episodes.
 `Worker.train_epoch()` returns that epoch's metrics as a dict; printing, files and
 progress bars are the caller's business (`run`).
 """
@@ -22,7 +22,7 @@ import torch
 from agent_worker import checkpoint
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGAgent
-from agent_worker.envs import env_info, is_hand_task, make_env
+from agent_worker.envs import env_info, is_hand_task, is_maze_task, make_env
 from agent_worker.group import GroupMismatch, LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
 from agent_worker.her_buffer import HerReplayBuffer
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
@@ -97,6 +97,7 @@ class Worker:
         # gamma unset: 1 - 1/T of this env (0.98 for Fetch's 50 steps).
         self.hyper = config.ddpg if config.ddpg.gamma is not None else replace(config.ddpg, gamma=i.default_gamma)
         self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, self.hyper, self.group, i.reward_range)
+        self.target_every = config.target_every if config.target_every is not None else int(is_maze_task(config.env))
         self.clip_energy = config.clip_energy if config.clip_energy is not None else (
             2.5 if is_hand_task(config.env) else 0.5)
         self.buffer = HerReplayBuffer(
@@ -164,12 +165,15 @@ class Worker:
                 p.had_plan += batch.had_plan.astype(bool).tolist()
                 p.subgoals_reached += batch.subgoals_reached[batch.had_plan].astype(int).tolist()
                 p.plan_versions += [int(v) for v in batch.plan_versions]
-                for _ in range(c.updates):
+                for u in range(1, c.updates + 1):
                     m = self.agent.update(self.buffer.sample(c.batch_size))
                     p.critic_loss.append(m["critic_loss"])
                     p.actor_loss.append(m["actor_loss"])
                     p.q_mean.append(m["q_mean"])
-                self.agent.update_targets()
+                    if self.target_every and u % self.target_every == 0:
+                        self.agent.update_targets()
+                if not self.target_every or c.updates % self.target_every:
+                    self.agent.update_targets()  # the cycle's last (the reference's only) target update
                 p.cycle += 1
                 if on_cycle is not None:
                     on_cycle(p.cycle - 1)
@@ -255,7 +259,8 @@ class Worker:
         """What every member of a group must share: anything that changes the order or the shapes of
         the collectives (cycles, updates, networks), or what one policy is trained for."""
         c = self.config
-        return {"env": c.env, "epochs": c.epochs, "cycles": c.cycles, "updates": c.updates, "rollouts": c.rollouts,
+        return {"env": c.env, "epochs": c.epochs, "cycles": c.cycles, "updates": c.updates,
+                "target_every": self.target_every, "rollouts": c.rollouts,
                 "batch_size": c.batch_size, "replay_k": c.replay_k, "goal_strategy": c.goal_strategy.value,
                 "prioritize": c.prioritize.value, "clip_energy": self.clip_energy, "energy_temperature": c.energy_temperature,
                 "ddpg": asdict(self.hyper), "planner": c.planner.value, "stored_goal": c.stored_goal.value,

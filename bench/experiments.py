@@ -71,6 +71,8 @@ class Args:
     """Subgoals for the hp-* methods."""
     warmup_episodes: int = 500
     """Planner warm-up (qualified episodes before it plans)."""
+    test_episodes: int | None = None
+    """Test episodes per epoch and worker (default: the worker's, 10)."""
     ablation_k: bool = False
     """Run the k ablation instead (k = 0..5 with time-sample; k = 0 is HER). Give its report command the runs'
     --stop-at-success too, or the runs that rule stopped have no Fig. 8 figure (with --report-success direct the
@@ -182,6 +184,11 @@ def finished(run_dir: Path, epochs: int, workers: int) -> bool:
 
 
 def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Path) -> list[str]:
+    if args.test_episodes is not None:  # hp-run takes one --worker-args string: add to the method's, if any
+        prefix = "--worker-args="
+        method_args = [f.removeprefix(prefix) for f in flags if f.startswith(prefix)]
+        flags = [f for f in flags if not f.startswith(prefix)]
+        flags.append(prefix + " ".join([*method_args, f"--test-episodes {args.test_episodes}"]))
     # --port 0: every run gets its own free router port, so runs can share the machine.
     return [sys.executable, "-m", "launcher", "--env", task, "--workers", str(args.workers),
             "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),

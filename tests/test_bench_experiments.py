@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from experiments import (STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_lock,  # noqa: E402
-                         runs_for, set_aside_unresumable_epochs)
+from experiments import (STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_command,  # noqa: E402
+                         run_lock, runs_for, set_aside_unresumable_epochs)
 from agent_worker.config import StoredGoal  # noqa: E402
 from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
@@ -43,6 +43,16 @@ def test_her_ebp_is_her_with_energy_prioritised_replay():
     assert [r.label for r in plan] == ["her", "her-ebp"]  # no planner: no warm-up suffix
     assert plan[1].flags == ("--planner", "off", "--worker-args=--prioritize energy")
     assert plan[1].run_dir == Path("results/experiments/FetchPickAndPlace-v4/her-ebp/seed1")
+
+
+def test_test_episodes_join_the_methods_own_worker_flags_in_one_string():
+    """hp-run takes a single --worker-args (a second would replace the first, and EBP's flag with it)."""
+    [ebp, hp] = runs_for(Args(tasks=["PointMazeU-v3"], methods=["her-ebp", "hp-time"], seeds=[0], test_episodes=20))
+    cmd = run_command(Args(test_episodes=20), ebp.task, 0, list(ebp.flags), ebp.run_dir)
+    assert [f for f in cmd if f.startswith("--worker-args")] == ["--worker-args=--prioritize energy --test-episodes 20"]
+    cmd = run_command(Args(test_episodes=20), hp.task, 0, list(hp.flags), hp.run_dir)
+    assert [f for f in cmd if f.startswith("--worker-args")] == ["--worker-args=--test-episodes 20"]
+    assert not [f for f in run_command(Args(), hp.task, 0, list(hp.flags), hp.run_dir) if f.startswith("--worker-args")]
 
 
 def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):

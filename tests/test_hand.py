@@ -18,15 +18,15 @@ TASK = "HandManipulateBlockRotateZ-v1"
 def test_a_hand_run_through_hp_run_qualifies_by_orientation_and_plans_quaternions(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "launcher", "--env", TASK, "--workers", "1", "--planner", "on", "--epochs", "2",
-         "--cycles", "5", "--warmup-episodes", "5", "--port", "0", "--run-dir", str(tmp_path),
-         "--worker-args=--test-episodes 2 --no-tensorboard", "--planner-args=--min-train-steps 20"],
+         "--cycles", "3", "--warmup-episodes", "5", "--port", "0", "--run-dir", str(tmp_path),
+         "--worker-args=--test-episodes 2 --updates 10 --no-tensorboard", "--planner-args=--min-train-steps 20"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=540)
     assert proc.returncode == 0, proc.stdout[-3000:]
     log = (tmp_path / "planner" / "planner.log").read_text()
     assert (f"new task {TASK}: goal size 7, k 2, distance threshold 0.01 (declared by its worker), "
             f"rotation threshold 0.1 rad") in log
     rows = read_metrics(tmp_path / "worker-0" / "metrics.jsonl")
-    assert [r["episodes"] for r in rows] == [10, 20]
+    assert [r["episodes"] for r in rows] == [6, 12]
     assert rows[-1]["plan_share"] > 0  # plans arrived and were followed
 
     state = ckpt.load(tmp_path / "planner" / TASK / ckpt.FILE_NAME)["planner"]

@@ -1,12 +1,15 @@
-"""The real learning tests kept in CI: vanilla DDPG+HER solves FetchReach-v4 within 5 short epochs
-(10 cycles each) with the reference hyperparameters, as a lone worker and as a group of two. Each
-stops at the first epoch that reaches 0.9: the epochs after it could not change the verdict."""
+"""The FetchReach learning tests: vanilla DDPG+HER solves FetchReach-v4 within 5 short epochs (10 cycles
+each) with the reference hyperparameters, as a group of two (hp-run's default; kept in CI) and as a lone
+worker (marked slow: a group of one is the lone worker step for step, tests/test_group.py, so CI's minute
+is better spent on the group). Each stops at the first epoch that reaches 0.9: the epochs after it could
+not change the verdict."""
 import pytest
 
 from agent_worker.config import WorkerConfig
 from agent_worker.loop import Worker
 
 
+@pytest.mark.slow
 @pytest.mark.learning
 @pytest.mark.timeout(900)
 def test_fetchreach_reaches_90_percent_within_5_short_epochs(tmp_path):

@@ -1,6 +1,6 @@
 """The mazes' 0/1 path: reward range, success key, success radius and gamma read from the env; our maze
-ids' episode semantics; a TD target that keeps the maze's positive reward (pure, no Zenoh); and one short
-PointMaze run through hp-run with the planner on."""
+ids' episode semantics; a TD target that keeps the maze's positive reward (pure, no Zenoh); and a short
+PointMaze U learning run through hp-run with the planner on."""
 import numpy as np
 import pytest
 import torch
@@ -32,6 +32,21 @@ def test_maze_geometry_is_read_from_the_env(env_id):
     assert info.goal_dim == 2
     assert info.default_gamma == 1.0 - 1.0 / info.max_episode_steps
     assert td_target_range(info.reward_range, info.default_gamma) == (0.0, 1.0 / (1.0 - info.default_gamma))
+
+
+@pytest.mark.parametrize("env_id, target_every", [("FetchReach-v4", 0), ("HandManipulateBlockRotateZ-v1", 0),
+                                                   ("PointMazeU-v3", 1), ("AntMazeU-v5", 1), ("AntMaze_UMaze-v5", 1)])
+def test_target_networks_follow_every_update_on_the_mazes_only(env_id, target_every):
+    """The reference's once-per-cycle target update stays the default for Fetch and Hand; the mazes update
+    their targets after every update (their 300-1,500-step values learnt ~10x faster so, section 7)."""
+    from agent_worker.config import WorkerConfig
+    from agent_worker.loop import Worker
+
+    w = Worker(WorkerConfig(env=env_id, rollouts=1, buffer_size=1_000, ddpg=DDPGHyperParams(hidden=8), progress=False,
+                            tensorboard=False))
+    assert w.target_every == target_every and w.group_settings()["target_every"] == target_every
+    assert Worker(WorkerConfig(env=env_id, rollouts=1, buffer_size=1_000, target_every=3, progress=False,
+                               tensorboard=False, ddpg=DDPGHyperParams(hidden=8))).target_every == 3
 
 
 def test_td_target_range_covers_every_horizon():
@@ -124,12 +139,15 @@ def test_an_episode_is_one_attempt_at_one_goal_from_a_fixed_cell(env_id):
     env.close()
 
 
-@pytest.mark.timeout(600)
-def test_a_point_maze_run_through_hp_run_gets_plans_on_the_zero_one_path(tmp_path):
-    """PointMazeU-v3 through hp-run with the planner on, a few short epochs: the worker declares the maze's
-    radius, the planner qualifies at 2 x 0.45 and plans, the plans (2-D) are followed, and the critic's values
-    are those of a 0/1 task (>= 0; the old [-1/(1-gamma), 0] clip held them at <= 0). Not a learning test:
-    PointMaze U did not learn within 260 episodes here (docs/results.md, section 7)."""
+@pytest.mark.learning
+@pytest.mark.timeout(900)
+def test_point_maze_u_learns_through_hp_run_with_plans_on_the_zero_one_path(tmp_path):
+    """PointMazeU-v3 through hp-run with the planner on, 100 episodes (5 epochs of 10 cycles, 10 test episodes
+    each): the worker declares the maze's radius, the planner qualifies at 2 x 0.45 and plans, the plans (2-D)
+    are followed, the critic's values are those of a 0/1 task (> 0; the old [-1/(1-gamma), 0] clip held them
+    at <= 0), and the policy learns: an epoch with plans reaches >= 0.3 test success. Measured first with
+    exactly these flags, seeds 0-2 (docs/results.md, section 7): the best epoch with plans reached 0.9, 0.7
+    and 0.8."""
     import subprocess
     import sys
 
@@ -137,17 +155,18 @@ def test_a_point_maze_run_through_hp_run_gets_plans_on_the_zero_one_path(tmp_pat
 
     proc = subprocess.run(
         [sys.executable, "-m", "launcher", "--env", "PointMazeU-v3", "--workers", "1", "--planner", "on",
-         "--epochs", "3", "--cycles", "5", "--warmup-episodes", "5", "--port", "0", "--run-dir", str(tmp_path),
-         "--worker-args=--test-episodes 4 --no-tensorboard", "--planner-args=--min-train-steps 20"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=540)
+         "--epochs", "5", "--cycles", "10", "--warmup-episodes", "20", "--port", "0", "--run-dir", str(tmp_path),
+         "--worker-args=--test-episodes 10 --no-tensorboard"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=840)
     assert proc.returncode == 0, proc.stdout[-3000:]
     planner_log = (tmp_path / "planner" / "planner.log").read_text()
     assert "new task PointMazeU-v3: goal size 2, k 4, distance threshold 0.45 (declared by its worker)" in planner_log
     rows = read_metrics(tmp_path / "worker-0" / "metrics.jsonl")
-    assert [r["episodes"] for r in rows] == [10, 20, 30]
-    assert rows[-1]["plan_share"] > 0 and rows[-1]["planner_version"] >= 20  # plans arrived and were followed
-    # Measured 0.59, 0.71, 0.79; under the old clip every target of this task was <= 0, and so was Q.
-    assert all(r["q_mean"] > 0.3 for r in rows)
+    assert [r["episodes"] for r in rows] == [20, 40, 60, 80, 100]
+    planned = [r for r in rows if r["plan_share"] > 0]
+    assert planned and rows[-1]["planner_version"] > 0  # plans arrived and were followed
+    assert all(r["q_mean"] > 1.0 for r in rows)  # measured 5.2-6.9 after the first epoch, 79-96 after the last
+    assert max(r["test_success"] for r in planned) >= 0.3, [(r["test_success"], r["plan_share"]) for r in rows]
 
 
 def test_a_miss_is_looked_for_among_other_goals_when_far_away_is_no_miss():

@@ -121,3 +121,24 @@ def test_flushing_denormals_changes_no_update():
         assert a == pytest.approx(b, rel=1e-6, abs=1e-9)
     for a, b in zip(weights_off, weights_on):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("target_every, per_cycle", [(0, 1), (1, 6), (2, 3), (4, 2), (6, 1)])
+def test_target_networks_update_on_the_schedule_asked(target_every, per_cycle):
+    """0 is the reference's once per cycle (after the last update); n > 0 is after every n-th update, and
+    after the cycle's last one when n does not divide the updates, so no cycle ends with stale targets."""
+    from agent_worker.config import WorkerConfig
+    from agent_worker.loop import Worker
+
+    w = Worker(WorkerConfig(env="FetchReach-v4", cycles=2, updates=6, target_every=target_every, batch_size=16,
+                            test_episodes=1, ddpg=DDPGHyperParams(hidden=16), buffer_size=2_000, progress=False,
+                            tensorboard=False))
+    calls = []
+    real = w.agent.update_targets
+    w.agent.update = lambda batch, real_update=w.agent.update: (calls.append("u"), real_update(batch))[1]
+    w.agent.update_targets = lambda: (calls.append("t"), real())[1]
+    w.train_epoch()
+    cycle = calls[:len(calls) // 2]
+    assert calls == cycle * 2 and cycle.count("u") == 6 and cycle.count("t") == per_cycle
+    assert cycle.index("t") == (target_every or 6)  # the first one comes after the n-th update
+    assert cycle[-1] == "t"  # and a cycle's last update is always followed by one
