@@ -38,7 +38,7 @@ def test_maze_geometry_is_read_from_the_env(env_id):
                                                    ("PointMazeU-v3", 1), ("AntMazeU-v5", 1), ("AntMaze_UMaze-v5", 1)])
 def test_target_networks_follow_every_update_on_the_mazes_only(env_id, target_every):
     """The reference's once-per-cycle target update stays the default for Fetch and Hand; the mazes update
-    their targets after every update (their 300-1,500-step values learnt ~10x faster so, section 7)."""
+    their targets after every update (their values must travel back over 300-1,500 steps; results section 7)."""
     from agent_worker.config import WorkerConfig
     from agent_worker.loop import Worker
 
