@@ -45,8 +45,8 @@ class WorkerConfig:
     target_every: int | None = None
     """Polyak-update the target networks after every this many DDPG updates; 0: once per cycle, after its
     last update (the reference's schedule). Default: 1 on the mazes, whose values must travel back over
-    hundreds of steps (PointMaze U, HER: 0.6-0.7 mean test success over episodes 100-300, against <= 0.03
-    once per cycle; docs/results.md section 7), 0 elsewhere."""
+    hundreds of steps (PointMaze U, HER, 3 seeds: 0.6-0.8 mean test success over episodes 100-300, against
+    <= 0.03 once per cycle; docs/results.md section 7), 0 elsewhere."""
     batch_size: int = 256
     """Transitions per DDPG update."""
     test_episodes: int = 10
