@@ -10,7 +10,7 @@ WORKERS  ?= 2
 EPOCHS   ?= 50
 RUN_ARGS ?=
 # Tests run in this many processes (pytest-xdist). Each test has its own ports and tmp dirs; many spend
-# their time waiting on child processes and fault timeouts, which two runners overlap.
+# their time waiting on child processes and fault timeouts, which two runners can overlap.
 TEST_JOBS ?= 2
 
 .PHONY: setup run test test-all bench clean
