@@ -87,6 +87,10 @@ services:
       - /data/planner
       - --checkpoint-every
       - "${HP_CHECKPOINT_EVERY:-1000}"
+      # idle: the planner's training only on CPU time nothing else wants (its queries never wait for it); normal
+      # (the default here): it keeps its share beside agents on the same host, which would otherwise starve it.
+      - --trainer-priority
+      - ${HP_TRAINER_PRIORITY:-normal}
     volumes:
       - planner-data:/data
       - pki:/pki:ro

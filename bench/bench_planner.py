@@ -48,7 +48,9 @@ class BenchConfig:
     """Internal: port for --role echo."""
 
 
-from launcher.hp_run import free_port  # noqa: E402
+def free_port() -> int:
+    from launcher.hp_run import free_port as free  # imported when called: it brings torch, which clients do not need
+    return free()
 
 
 def echo_main(port: int) -> None:

@@ -143,7 +143,9 @@ def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: 
     return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", endpoint,
             "--k", str(subgoals_per_plan(c)), "--strategy", c.strategy.value, "--warmup-episodes", str(c.warmup_episodes),
             "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *security_flags,
-            *shlex.split(c.planner_args)]
+            # The workers share this machine: the planner's training keeps its share of the CPU beside them (at
+            # idle priority it would get none while they train); --planner-args can say otherwise.
+            "--trainer-priority", "normal", *shlex.split(c.planner_args)]
 
 
 def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvous_port: int | None = None,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -35,8 +35,16 @@ class PlannerServiceConfig:
     """Also keep every periodic checkpoint as <task>/snapshots/step-<N>.pt (for figures of the planner over training)."""
     checkpoint_every: int = 1000
     """Write a task's checkpoint every this many of its train steps (and always on shutdown)."""
+    trainer: Literal["process", "thread"] = "process"
+    """Where the planners train: a child process of the service (queries and ingest never wait for training,
+    and training gets a core of its own), or a thread of this process (one interpreter for everything)."""
+    trainer_priority: Literal["idle", "normal"] = "idle"
+    """The trainer process's CPU priority. idle (Linux SCHED_IDLE): it trains on CPU time nothing else wants, so
+    queries, ingest and the workers on the same machine never wait for it, and it takes every idle core; on a
+    machine the workers keep busy it trains less (status says how much: training.updates_per_episode_made).
+    normal: it competes like any process."""
     num_threads: int = 1
-    """torch intra-op threads in this process."""
+    """torch intra-op threads in this process (and in the trainer process)."""
     log_level: str = "INFO"
     """Python logging level."""
     status_log_interval_s: float = 10.0
@@ -48,6 +56,12 @@ class PlannerServiceConfig:
     max_queue_bytes: int = 256 * 2**20
     """Bytes of achieved goals waiting for ingestion before new episodes are refused (code overloaded): the
     queue is bounded in memory too, whatever the episodes' size."""
+    max_pending_queries: int = 2048
+    """Subgoal queries waiting for the query thread before new ones are refused at once (code overloaded)."""
+    max_query_wait_ms: float = 25.0
+    """A subgoal query that waited longer than half the deadline its request states (`deadline_ms`), or than this
+    if it states none, in the planner's queue is refused (code overloaded) instead of answered late: 25 ms is
+    half the worker's 50 ms deadline."""
     max_tasks: int = 64
     """Tasks this planner serves at most; episodes of a further task are refused (code too_many_tasks)."""
     repair_interval_s: float = 1.0

@@ -4,6 +4,11 @@ Thread-safety: ``ingest`` (the ingest thread), ``train_step`` (the training thre
 callbacks) may run concurrently. Buffer and normaliser are guarded by ``self.lock``; gradient steps run outside
 it on a sampled copy. Inference uses a frozen numpy snapshot of the weights and of the normaliser, swapped in
 atomically every ``publish_every`` train steps; ``model_version`` is the train step count of that snapshot.
+
+Training in another process (trainer.py): the service's planner keeps the buffer, the counters and the budget,
+and hands every new label row to an outbox (``attach_outbox``); the trainer's copy takes the rows
+(``add_rows``), trains, and sends weights back, which the service installs as its snapshot
+(``install_snapshot``) and reports progress with (``note_trained``).
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ import enum
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -176,6 +181,12 @@ class TaskPlanner:
         # max_backlog cap threw away because training had not kept up.
         self.counters = {"received": 0, "qualified": 0, "unqualified": 0, "updates_dropped": 0}
         self._snap: _Snapshot | None = None
+        # (row, rho, updates added) of each qualified episode since the trainer process took the last ones;
+        # None while training runs in this process.
+        self.outbox: list[tuple[np.ndarray, float, int]] | None = None
+        # The trainer process's full state for checkpoints (model and optimiser live there); None: here.
+        self.remote_state: Callable[[], dict | None] | None = None
+        self.trainer: dict[str, Any] = {"where": "thread"}  # where this task trains (status), set by trainer.py
 
     # ------------------------------------------------------------ data
     def ingest(self, achieved_goals: np.ndarray) -> bool:
@@ -191,16 +202,43 @@ class TaskPlanner:
                 self.counters["unqualified"] += 1
                 return False
             row = canonical(wp.label_row(ag, s.k, s.strategy), s.geometry)  # quaternions (if any): unit, w >= 0
-            self.labels[self.ptr] = row
-            self.rhos[self.ptr] = wp.rho(ag, s.geometry)
-            self.ptr = (self.ptr + 1) % s.buffer_episodes
-            self.filled = min(self.filled + 1, s.buffer_episodes)
-            self.norm.update(row)
+            rho = wp.rho(ag, s.geometry)
+            self._store_row(row, rho)
             self.counters["qualified"] += 1
             kept = min(self.budget + s.updates_per_episode, s.max_backlog)
             self.counters["updates_dropped"] += self.budget + s.updates_per_episode - kept
-            self.budget = kept
+            added, self.budget = kept - self.budget, kept
+            if self.outbox is not None:
+                self.outbox.append((row, rho, added))
         return True
+
+    def _store_row(self, row: np.ndarray, rho: float) -> None:
+        s = self.s
+        self.labels[self.ptr] = row
+        self.rhos[self.ptr] = rho
+        self.ptr = (self.ptr + 1) % s.buffer_episodes
+        self.filled = min(self.filled + 1, s.buffer_episodes)
+        self.norm.update(row)
+
+    def add_rows(self, rows: np.ndarray, rhos: np.ndarray, updates: int) -> None:
+        """The trainer process's side of ``ingest``: label rows the service has qualified, in its order (so both
+        buffers and normalisers hold the same), and the updates they added to the budget (after its cap)."""
+        with self.lock:
+            for row, rho in zip(rows, rhos):
+                self._store_row(row, float(rho))
+            self.budget += int(updates)
+
+    def attach_outbox(self) -> dict:
+        """Start handing new rows to a trainer process: returns the state it starts from (this planner's
+        buffer, weights and budget), taken atomically with the start of the outbox."""
+        with self.lock:
+            self.outbox = []
+            return self._state_unlocked()
+
+    def take_outbox(self) -> list[tuple[np.ndarray, float, int]]:
+        with self.lock:
+            out, self.outbox = self.outbox or [], ([] if self.outbox is not None else None)
+            return out
 
     @property
     def qualified(self) -> int:
@@ -220,6 +258,7 @@ class TaskPlanner:
             "updates_per_episode_made": done / self.qualified if self.qualified else None,
             "weights_behind_steps": done - (snap.version if snap is not None else 0),
             "weights_age_s": None if snap is None else round(time.monotonic() - snap.made, 3),
+            "trainer": dict(self.trainer),
         }
 
     def take_budget(self, n: int) -> int:
@@ -281,6 +320,27 @@ class TaskPlanner:
             mean, std = self.norm.mean.copy(), self.norm.std.copy()
         self._snap = _Snapshot(NumpyPlanner(self.model), mean, std, self.train_steps)
 
+    def weights(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """The model's weights and the normaliser they were trained with (what a trainer process sends)."""
+        with self.lock:
+            mean, std = self.norm.mean.copy(), self.norm.std.copy()
+        return {k: v.detach().numpy().copy() for k, v in self.model.state_dict().items()}, mean, std
+
+    def install_snapshot(self, params: dict[str, np.ndarray], mean: np.ndarray, std: np.ndarray, version: int) -> None:
+        """Serve weights trained elsewhere (the trainer process) at train step ``version``; this planner's
+        model mirrors them, so a restarted trainer starts from them."""
+        with self.lock:  # a checkpoint may be reading the mirror
+            self.model.load_state_dict({k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in params.items()})
+        self._snap = _Snapshot(NumpyPlanner(self.model), np.asarray(mean, np.float32), np.asarray(std, np.float32),
+                               version)
+
+    def note_trained(self, train_steps: int, spent: int, loss: float) -> None:
+        """Progress the trainer process reports: its train step count, the updates it spent, its last loss."""
+        with self.lock:
+            self.train_steps = int(train_steps)
+            self.budget = max(0, self.budget - int(spent))
+            self.last_loss = float(loss)
+
     # ------------------------------------------------------------ inference
     @property
     def ready(self) -> bool:
@@ -294,35 +354,58 @@ class TaskPlanner:
 
     def plan(self, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, int] | None:
         """(k, d) float32 subgoal means and the model version, or None while not ready."""
+        out = self.plan_many(np.asarray(start)[None], np.asarray(goal)[None])
+        return None if out is None else (out[0][0], out[1])
+
+    def plan_many(self, starts: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, int] | None:
+        """(B, k, d) float32 subgoal means for B (start, goal) pairs in one forward pass, and the model version;
+        None while not ready. One pass of B rows costs little more than one of 1 (numpy calls, not flops)."""
         snap = self._snap
         if snap is None or not self.ready:
             return None
         clip = self.s.clip
-        st = np.clip((np.asarray(start, np.float32) - snap.mean) / snap.std, -clip, clip)[None]
-        gl = np.clip((np.asarray(goal, np.float32) - snap.mean) / snap.std, -clip, clip)[None]
-        out = snap.net(st, gl, self.s.k)[0]
+        st = np.clip((np.asarray(starts, np.float32) - snap.mean) / snap.std, -clip, clip)
+        gl = np.clip((np.asarray(goals, np.float32) - snap.mean) / snap.std, -clip, clip)
+        out = snap.net(st, gl, self.s.k)
         if self.s.reverse_decoding:
-            out = out[::-1]
+            out = out[:, ::-1]
         out = out * snap.std + snap.mean
         out = canonical(out, self.s.geometry)  # quaternions (if any): unit, w >= 0, whatever the network's output
         return np.ascontiguousarray(out, dtype=np.float32), snap.version
 
     # ------------------------------------------------------------ state
-    def state_dict(self) -> dict:
+    def fetch_remote_state(self) -> dict | None:
+        """The trainer process's state of this task (its model and optimiser), or None (training runs here, or
+        the trainer did not answer)."""
+        return self.remote_state() if self.remote_state is not None else None
+
+    def state_dict(self, remote: dict | None = None) -> dict:
+        """Everything a checkpoint holds; `remote`: the trainer process's state (fetch_remote_state()), whose
+        model and optimiser win over this side's (the last weights it sent, the optimiser state of the last
+        restore)."""
         with self.lock:
-            return {
-                "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
-                "settings_distance_threshold": float(self.s.distance_threshold),
-                "settings_rotation_threshold": self.s.rotation_threshold,
-                "model": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
-                "optim": self.optim.state_dict(),
-                "norm": {k: torch.as_tensor(v) for k, v in self.norm.state_dict().items()},
-                "labels": torch.from_numpy(self.labels[: self.s.buffer_episodes].copy()),
-                "rhos": torch.from_numpy(self.rhos.copy()),
-                "filled": int(self.filled), "ptr": int(self.ptr),
-                "train_steps": int(self.train_steps), "last_loss": float(self.last_loss),
-                "budget": int(self.budget), "counters": dict(self.counters),
-            }
+            st = self._state_unlocked()
+        if remote is not None:
+            # The trainer may be a few steps past its last report: the checkpoint counts them as done.
+            ahead = max(0, int(remote["train_steps"]) - st["train_steps"])
+            st.update(model=remote["model"], optim=remote["optim"], train_steps=st["train_steps"] + ahead,
+                      budget=max(0, st["budget"] - ahead))
+        return st
+
+    def _state_unlocked(self) -> dict:
+        return {
+            "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
+            "settings_distance_threshold": float(self.s.distance_threshold),
+            "settings_rotation_threshold": self.s.rotation_threshold,
+            "model": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
+            "optim": self.optim.state_dict(),
+            "norm": {k: torch.as_tensor(v) for k, v in self.norm.state_dict().items()},
+            "labels": torch.from_numpy(self.labels[: self.s.buffer_episodes].copy()),
+            "rhos": torch.from_numpy(self.rhos.copy()),
+            "filled": int(self.filled), "ptr": int(self.ptr),
+            "train_steps": int(self.train_steps), "last_loss": float(self.last_loss),
+            "budget": int(self.budget), "counters": dict(self.counters),
+        }
 
     def load_state_dict(self, st: dict) -> None:
         if int(st["settings_goal_dim"]) != self.s.goal_dim or int(st["settings_k"]) != self.s.k:

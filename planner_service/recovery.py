@@ -73,8 +73,9 @@ class Checkpoints:
     def save(self, ts: TaskState) -> None:
         if not self.root or ts.planner is None:
             return
+        remote = ts.planner.fetch_remote_state()  # a trainer process's answer: not under the ingest lock
         with self.ingest_lock:
-            state = {"planner": ts.planner.state_dict(), "tracker": ts.tracker.state(), "received": ts.received,
+            state = {"planner": ts.planner.state_dict(remote), "tracker": ts.tracker.state(), "received": ts.received,
                      "duplicates": ts.duplicates, "rejected": dict(ts.rejected), "task": ts.task,
                      "bounds": ts.bounds.state()}
         path = ckpt.save(self.root, ts.task, state)

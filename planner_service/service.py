@@ -1,13 +1,16 @@
 """The planner service: its Zenoh edge and its threads. ``run(config, stop_event)`` runs until stopped.
 
-    episodes ──> ingest.py (decode, validate; one thread: dedup, planner buffers) ──> training thread
-                     ^                                                                   │
+    episodes ──> ingest.py (decode, validate; one thread: dedup, planner buffers) ──> trainer.py (a child
+                     ^                                                                   │ process; or a thread)
     recovery.py: replay repair from live workers; checkpoints ◄──────────────────────────┘
-    queries.py:  subgoals from each task's inference snapshot; status
+    queries.py:  subgoals from each task's inference snapshot, in batches; status
 
-Threads: Zenoh callbacks only decode, validate and enqueue episodes (or answer one query from the
-planner's inference snapshot); one ingest thread owns dedup + buffers; one training thread spends the
-update budget; one repair thread asks live workers to replay episodes the service has not seen.
+Threads: Zenoh callbacks only decode, validate and enqueue episodes, and queue subgoal queries; one query
+thread answers the queries waiting, a task's in one forward pass; one ingest thread owns dedup + buffers;
+the trainer process spends the update budget (two threads feed it rows and install its weights; one
+checkpoint thread saves each task every `checkpoint_every` train steps); with `--trainer thread`, one
+training thread trains and checkpoints here; one repair thread asks live workers to replay episodes the
+service has not seen.
 """
 from __future__ import annotations
 
@@ -24,12 +27,11 @@ from planner_service.planner import PlannerSettings, parse_task_settings
 from planner_service.queries import Queries
 from planner_service.recovery import Checkpoints, Repair
 from planner_service.tasks import TaskBook, TaskState
+from planner_service.trainer import TRAIN_CHUNK, TrainerProcess
 from protocol import keys
 from protocol.zenoh_config import listened_endpoints, make_zenoh_config
 
 log = logging.getLogger("hp.planner")
-
-TRAIN_CHUNK = 10  # training steps per task before the training thread looks at the next task
 
 
 class PlannerService:
@@ -47,7 +49,10 @@ class PlannerService:
                              self.stop)
         self.checkpoints = Checkpoints(config.checkpoint_dir, self.book, self.ingest.lock, config.keep_snapshots,
                                        self._settings)
-        self.queries = Queries(self.prefix, self.book, config.max_payload_bytes, self.repair.live_workers)
+        self.queries = Queries(self.prefix, self.book, config.max_payload_bytes, self.repair.live_workers, self.stop,
+                               config.max_pending_queries, config.max_query_wait_ms)
+        self.trainer = (TrainerProcess(self.book, config.num_threads, config.log_level, config.trainer_priority)
+                        if config.trainer == "process" else None)
         self.session: zenoh.Session | None = None
         self._decl: list = []
         self._threads: list[threading.Thread] = []
@@ -86,19 +91,32 @@ class PlannerService:
                 worked = worked or n > 0
                 if n == 0 and p.filled and p.model_version != p.train_steps:
                     p.publish()  # idle: let the inference copy catch up with the latest weights
-                if n and p.train_steps - ts.last_ckpt_step >= self.cfg.checkpoint_every:
-                    try:
-                        self.checkpoints.save(ts)
-                    except Exception as e:
-                        log.error("checkpoint of %s failed: %s", ts.task, e)
+                if n:
+                    self._checkpoint_if_due(ts)  # here, between steps: the weights are not half updated
             if not worked:
                 self.train_wake.wait(0.5)
                 self.train_wake.clear()
+
+    def _checkpoint_loop(self) -> None:
+        """With a trainer process: its state comes from between two of its steps (TrainerProcess.fetch_state)."""
+        while not self.stop.wait(0.5):
+            for ts in list(self.book.tasks.values()):
+                self._checkpoint_if_due(ts)
+
+    def _checkpoint_if_due(self, ts: TaskState) -> None:
+        p = ts.planner
+        if p is not None and p.train_steps - ts.last_ckpt_step >= self.cfg.checkpoint_every:
+            try:
+                self.checkpoints.save(ts)
+            except Exception as e:
+                log.error("checkpoint of %s failed: %s", ts.task, e)
 
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
         torch.set_num_threads(max(1, self.cfg.num_threads))
         self.checkpoints.restore()
+        if self.trainer is not None:
+            self.trainer.start()  # before the Zenoh session and the threads: see TrainerProcess.start
         self.session = self.repair.session = zenoh.open(make_zenoh_config(self.cfg.zenoh, self.cfg.prefix))
         s, p = self.session, self.prefix
         self._decl.append(s.declare_subscriber(keys.all_episodes_key(p), self.on_episode))
@@ -106,13 +124,17 @@ class PlannerService:
         self._decl.append(s.declare_queryable(keys.status_key(p), self.queries.on_status_query))
         self._decl.append(s.liveliness().declare_subscriber(keys.worker_presence_pattern(p), self.repair.on_presence,
                                                             history=True))
-        for name, fn in (("ingest", self.ingest.run), ("train", self._train_loop), ("repair", self.repair.run)):
+        loops = [("ingest", self.ingest.run), ("queries", self.queries.run), ("repair", self.repair.run),
+                 ("checkpoint", self._checkpoint_loop) if self.trainer is not None else ("train", self._train_loop)]
+        for name, fn in loops:
             t = threading.Thread(target=fn, name=f"hp-{name}", daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %d, strategy %s, warm-up %d",
-                 self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none", self.cfg.zenoh.connect, p,
-                 self.cfg.planner.k, self.cfg.planner.strategy.value, self.cfg.planner.warmup_episodes)
+        log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %d, strategy %s, warm-up %d, "
+                 "training in %s", self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none",
+                 self.cfg.zenoh.connect, p, self.cfg.planner.k, self.cfg.planner.strategy.value,
+                 self.cfg.planner.warmup_episodes,
+                 f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread")
 
     def status_line(self) -> str:
         return self.queries.status_line()
@@ -120,6 +142,7 @@ class PlannerService:
     def shutdown(self) -> None:
         self.stop.set()
         self.train_wake.set()
+        self.queries.wake()
         self.repair.wake.set()
         for d in self._decl:
             try:
@@ -137,6 +160,8 @@ class PlannerService:
                 self.checkpoints.save(ts)
             except Exception as e:
                 log.error("final checkpoint of %s failed: %s", ts.task, e)
+        if self.trainer is not None:
+            self.trainer.stop()
         if self.session is not None:
             self.session.close()
             self.session = self.repair.session = None

@@ -102,7 +102,7 @@ class PlannerClient:
         t0 = time.monotonic()
         handlers = []
         for s, g in zip(starts, goals):
-            payload = codec.encode(m.SubgoalRequest(task=self.task, start=s, goal=g, k=k))
+            payload = codec.encode(m.SubgoalRequest(task=self.task, start=s, goal=g, k=k, deadline_ms=timeout * 1e3))
             try:
                 handlers.append(self.session.get(self._subgoals_key, payload=payload, timeout=max(timeout, 1e-3)))
             except Exception as e:

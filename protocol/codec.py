@@ -143,6 +143,8 @@ def encode(msg) -> bytes:
              "goal": encode_array(msg.goal)}
         if msg.k is not None:
             d["k"] = int(msg.k)
+        if msg.deadline_ms is not None:
+            d["deadline_ms"] = float(msg.deadline_ms)
         return _pack(d)
     if isinstance(msg, m.SubgoalReply):
         return _pack({"v": msg.v, "type": m.T_SUBGOAL_REPLY, "ready": bool(msg.ready),
@@ -217,7 +219,11 @@ def decode_subgoal_request(payload: bytes, *, max_payload_bytes: int = DEFAULT_M
     k = _get(obj, "k", int, required=False, default=None)
     if k is not None and not 1 <= k <= MAX_K:
         raise ProtocolError(m.BAD_K, f"k must be in 1..{MAX_K}, got {k}")
-    return m.SubgoalRequest(task=task, start=start, goal=goal, k=k)
+    deadline = _get(obj, "deadline_ms", (int, float), required=False, default=None)
+    if deadline is not None and (isinstance(deadline, bool) or not (math.isfinite(deadline) and deadline > 0)):
+        raise ProtocolError(m.BAD_FIELD, f"deadline_ms must be a positive number of ms, got {deadline!r}")
+    return m.SubgoalRequest(task=task, start=start, goal=goal, k=k,
+                            deadline_ms=None if deadline is None else float(deadline))
 
 
 def decode_reply(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES):

@@ -72,6 +72,9 @@ class SubgoalRequest:
     start: np.ndarray  # (goal_dim,)
     goal: np.ndarray  # (goal_dim,)
     k: int | None = None
+    # The caller's deadline in ms (it waits this long for an answer); the planner refuses (`overloaded`) a
+    # query that waited in its queue so long that an answer would come too late.
+    deadline_ms: float | None = None
     v: int = PROTOCOL_VERSION
 
 

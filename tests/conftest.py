@@ -51,7 +51,9 @@ def client_session_factory():
     opened = []
 
     def _open(port: int):
-        end = time.monotonic() + 10
+        # A planner process started by the test listens once it has imported torch and warmed it up for its
+        # trainer: seconds on a loaded 2-core machine.
+        end = time.monotonic() + 30
         while True:
             try:
                 s = zenoh.open(make_zenoh_config(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"])))

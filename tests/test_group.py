@@ -173,9 +173,11 @@ def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
     try:
         assert wait_for(lambda: len(read_metrics(run / "worker-0" / "metrics.jsonl")) >= 2, timeout_s=200)
         summary = lambda: out_path.read_text()  # noqa: E731
-        # Kill the planner: hp-run restarts it from its checkpoint.
+        # Kill the planner: hp-run restarts it from its checkpoint. Its trainer, forked from it, has the same
+        # command line: the planner is the oldest of the two, and the trainer exits with it.
         pids = subprocess.run(["pgrep", "-f", f"planner_service.*{run}"], capture_output=True, text=True).stdout.split()
-        assert len(pids) == 1, pids
+        assert len(pids) == 2, pids
+        pids = subprocess.run(["pgrep", "-o", "-f", f"planner_service.*{run}"], capture_output=True, text=True).stdout.split()
         subprocess.run(["kill", "-9", pids[0]], check=True)
         assert wait_for(lambda: "planner restarted" in summary(), timeout_s=60), summary()
         # Kill a member: the other stops, hp-run restarts the group, the run finishes.

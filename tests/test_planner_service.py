@@ -30,12 +30,15 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def service_config(port, **kw) -> PlannerServiceConfig:
-    """A small, fast service on loopback; keyword arguments may be service or planner fields."""
+    """A small, fast service on loopback; keyword arguments may be service or planner fields. Training runs in a
+    thread here (these tests are about ingest, queries and recovery; a trainer process costs each service a
+    fork and a torch warm-up): tests/test_trainer_process.py runs the default, a trainer process."""
     planner_fields = {f.name for f in dataclasses.fields(PlannerHyperParams)}
     planner = dict(warmup_episodes=10, updates_per_episode=2, batch_size=32, min_train_steps=1)
     planner.update({k: v for k, v in kw.items() if k in planner_fields})
     base = dict(zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]), repair_interval_s=0.3,
-                status_log_interval_s=1.0, checkpoint_every=10_000, planner=PlannerHyperParams(**planner))
+                status_log_interval_s=1.0, checkpoint_every=10_000, planner=PlannerHyperParams(**planner),
+                trainer="thread")
     base.update({k: v for k, v in kw.items() if k not in planner_fields})
     return PlannerServiceConfig(**base)
 
@@ -186,7 +189,10 @@ def test_wildcards_and_hostile_names_get_one_error_and_make_no_task(port, client
             replies = raw_query(s, key, good_req)
             assert [kind for kind, _ in replies] == ["err"], (key, replies)
             assert [(kind, codec.decode_error(body).code) for kind, body in replies] == [("err", "bad_key")], key
-        assert worker.counters["replayed"] == 0
+        # No wildcard made the worker resend its cache: what it resent, the service asked for (its presence can
+        # race its first put) and counted as duplicates.
+        assert worker.counters["replay_wildcard_ignored"] >= 1
+        assert wait_for(lambda: task_stats(svc)["duplicates"] == worker.counters["replayed"])
         # A valid episode put on a wildcard key, or on a task named `..` (whose checkpoint would land in the
         # parent directory), is refused, and so is one naming a task with a NUL.
         ep = lambda task, seq: codec.encode(m.EpisodeMsg(task, "w9", seq, traj(rng), np.ones(3), True, 20))  # noqa: E731
@@ -305,7 +311,8 @@ def test_run_in_thread_and_hp_query(port, client_session_factory, capsys):
 
 def test_hp_planner_sigterm_writes_checkpoint_and_exits_0(port, client_session_factory, tmp_path):
     cmd = [sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}", "--warmup-episodes", "1",
-           "--min-train-steps", "1", "--checkpoint-dir", str(tmp_path), "--updates-per-episode", "2", "--batch-size", "16"]
+           "--min-train-steps", "1", "--checkpoint-dir", str(tmp_path), "--updates-per-episode", "2", "--batch-size", "16",
+           "--trainer-priority", "normal"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     try:

@@ -62,6 +62,17 @@ def test_request_reply_error_status_round_trips():
     assert (rr.from_seq, rr.max_count, rr.stream) == (5, 10, "s")
 
 
+def test_a_request_may_state_its_deadline_and_a_bad_one_is_refused():
+    r = m.SubgoalRequest(task="FetchPush-v4", start=np.zeros(3), goal=np.ones(3), deadline_ms=50)
+    assert codec.decode_subgoal_request(codec.encode(r)).deadline_ms == 50.0
+    d = msgpack.unpackb(codec.encode(r), raw=False)
+    for bad in (0, -5.0, float("nan"), float("inf"), True, "50"):
+        d["deadline_ms"] = bad
+        with pytest.raises(ProtocolError) as e:
+            codec.decode_subgoal_request(msgpack.packb(d, use_bin_type=True))
+        assert e.value.code == m.BAD_FIELD, bad
+
+
 def test_float64_and_int_arrays_are_accepted_as_float32():
     d = msgpack.unpackb(codec.encode(m.SubgoalRequest("T", np.zeros(3), np.ones(3))), raw=False)
     d["start"] = codec.encode_array(np.array([1.0, 2.0, 3.0]), "<f8")
