@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import signal
+import shlex
 import subprocess
 import sys
 import time
@@ -57,7 +58,8 @@ class Args:
     aggregate_only: bool = False
     """Only re-aggregate the runs already in --out."""
     run_args: list[str] = field(default_factory=list)
-    """Extra hp-run flags for every run."""
+    """Extra hp-run flags for every run; each item is split as a shell line would be, e.g.
+    --run-args="--warmup-episodes=100 --planner-args='--trainer thread'"."""
     lone_runs: Path | None = Path("results/worker-FetchPush-v4")
     """bench_worker.py's output for the same env: its seeds' curves (one lone worker each) are drawn beside."""
 
@@ -78,7 +80,8 @@ def run_one(args: Args, group: int, seed: int, run_dir: Path) -> None:
     per_member = max(1, round(args.test_episodes / group))
     cmd = [sys.executable, "-m", "launcher", "--env", args.env, "--workers", str(group), "--planner", args.planner,
            "--epochs", str(epochs), "--seed", str(seed), "--port", "0", "--run-dir", str(run_dir),
-           f"--worker-args=--test-episodes {per_member} --no-tensorboard", *args.run_args]
+           f"--worker-args=--test-episodes {per_member} --no-tensorboard",
+           *[a for x in args.run_args for a in shlex.split(x)]]
     print("running:", " ".join(cmd), flush=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "hp-run.out", "a") as log:
