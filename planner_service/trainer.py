@@ -283,7 +283,7 @@ def _warm_up_torch() -> None:
     """torch imports and initialises lazily on the first optimiser and the first backward pass (measured: 3-4 s
     on a loaded 2-core machine); done once before the fork, the trainer inherits it instead of paying again."""
     model = Seq2SeqPlanner(3, 8)
-    optim = torch.optim.Adam(model.parameters())
+    optim = torch.optim.Adam(model.parameters(), fused=True)
     x = torch.zeros(2, 3)
     target = torch.zeros(2, 1, 3)
     model.nll(model(x, x, 1, teacher=target), target).backward()
