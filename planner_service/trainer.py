@@ -118,8 +118,9 @@ class TrainerProcess:
 
     def start(self) -> None:
         """Call before the service opens its Zenoh session and starts its threads: the first child is forked from
-        this process while it has only the one thread, so it starts at once with torch already imported (its
-        pages shared with the service's). A child started after a crash is a fresh interpreter instead."""
+        this process while it runs one Python thread (and, in hp-planner, no Zenoh session yet), so it starts at
+        once with torch already imported (its pages shared with the service's). A child started after a crash,
+        with the service's threads running, is a fresh interpreter instead."""
         fork = threading.active_count() == 1
         if fork:
             _warm_up_torch()
@@ -220,7 +221,13 @@ class TrainerProcess:
                 waiter[0].set()
 
     def _restart(self) -> None:
-        code = self._proc.poll() if self._proc is not None else None
+        code = None
+        if self._proc is not None:
+            try:  # reaped, so no zombie is left behind; a child that closed its end but lives on is killed
+                code = self._proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                code = self._proc.wait()
         self.restarts += 1
         log.error("trainer process %s died (exit code %s); starting another from the service's state (restart %d)",
                   self.pid, code, self.restarts)
