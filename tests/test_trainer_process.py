@@ -66,6 +66,27 @@ def test_the_trainer_process_trains_serves_and_accounts_for_every_update(port, c
         w.close()
 
 
+def test_one_trainer_process_trains_every_task_by_its_own_settings(port, client_session_factory):
+    maze = "PointMazeU-v3"
+    with PlannerService(process_config(port, task_settings=[f"{maze}:k=2,updates_per_episode=3"])) as svc:
+        session = client_session_factory(port)
+        fetch_w = PlannerClient(session, TASK, worker_id="fetch", timeout_s=1.0)
+        maze_w = PlannerClient(session, maze, worker_id="maze", timeout_s=1.0)
+        rng = np.random.default_rng(2)
+        for _ in range(12):
+            fetch_w.publish_episode(traj(rng), np.ones(3), True)
+            maze_w.publish_episode(traj(rng, d=2), np.ones(2), True)
+        wait_trained(svc)
+        wait_trained(svc, maze)
+        fetch, mz = task_stats(svc), task_stats(svc, maze)
+        assert (fetch["train_steps"], mz["train_steps"]) == (24, 36)  # 12 episodes x 2 and x 3 updates
+        assert fetch["training"]["trainer"]["pid"] == mz["training"]["trainer"]["pid"] == svc.trainer.pid
+        assert fetch_w.plan(np.zeros(3), np.ones(3)).subgoals.shape == (4, 3)
+        assert maze_w.plan(np.zeros(2), np.ones(2)).subgoals.shape == (2, 2)
+        fetch_w.close()
+        maze_w.close()
+
+
 def _untrained_checkpoint(root, episodes: int = 30) -> None:
     """A task checkpoint with `episodes` qualified rows and their updates owed, none made yet."""
     p = TaskPlanner(PlannerSettings(goal_dim=3, k=4, warmup_episodes=10, updates_per_episode=2, batch_size=32,
