@@ -3,9 +3,12 @@
 The update reads top to bottom: TD target (clipped to the reachable return range),
 critic step, actor step with the action L2 penalty. Target networks move once per cycle
 through `update_targets()` (polyak averaging), as in the reference implementations.
+`update_many` runs the updates of a cycle with the same results and half the all-reduces of a
+training group.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,11 +120,52 @@ class DDPGAgent:
 
     # ---- learning -----------------------------------------------------------------------
     def update(self, batch: dict[str, np.ndarray]) -> dict[str, float]:
+        """One update: critic step, then the actor step on the updated critic."""
+        x, critic_loss, q = self._critic_backward(batch)
+        self.group.average_gradients(self.critic.parameters())
+        self.critic_opt.step()
+        actor_loss = self._actor_backward(x)
+        self.group.average_gradients(self.actor.parameters())
+        self.actor_opt.step()
+        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q_mean": q.mean().item()}
+
+    def update_many(self, batches: Iterable[dict[str, np.ndarray]]) -> list[dict[str, float]]:
+        """The same updates as `update` on each batch in turn, bit for bit, in about half the group
+        all-reduces: one per update instead of two, plus one.
+
+        Update i+1's critic loss reads the online critic and the target networks, never the online
+        actor, so its gradients can be computed before update i's actor step is applied; both then
+        travel in one all-reduce. A training group waits for every all-reduce (a round trip between
+        its members and the slowest member's lag), so halving them is what pays. The target networks
+        must stay fixed over `batches`: update them between calls."""
+        results = []
+        batches = iter(batches)
+        batch = next(batches, None)
+        if batch is None:
+            return results
+        x, critic_loss, q = self._critic_backward(batch)
+        self.group.average_gradients(self.critic.parameters())
+        self.critic_opt.step()
+        while True:
+            actor_loss = self._actor_backward(x)
+            results.append({"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
+                            "q_mean": q.mean().item()})
+            batch = next(batches, None)
+            if batch is None:
+                self.group.average_gradients(self.actor.parameters())
+                self.actor_opt.step()
+                return results
+            x, critic_loss, q = self._critic_backward(batch)  # on the critic the actor step above used
+            self.group.average_gradients([*self.actor.parameters(), *self.critic.parameters()])
+            self.actor_opt.step()
+            self.critic_opt.step()
+
+    def _critic_backward(self, batch: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The critic's TD loss on `batch`, its gradients left in the critic's .grad (not applied)."""
         x = self.preprocess(batch["obs"], batch["goals"])
         x_next = self.preprocess(batch["next_obs"], batch["goals"])
         actions = torch.as_tensor(batch["actions"])
         rewards = torch.as_tensor(batch["rewards"]).unsqueeze(-1)
-
         with torch.no_grad():
             q_next = self.critic_target(x_next, self.actor_target(x_next))
             target = (rewards + self.hp.gamma * q_next).clamp(self.target_lo, self.target_hi)
@@ -129,20 +173,18 @@ class DDPGAgent:
         critic_loss = (q - target).pow(2).mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self.group.average_gradients(self.critic.parameters())
-        self.critic_opt.step()
+        return x, critic_loss, q
 
+    def _actor_backward(self, x: torch.Tensor) -> torch.Tensor:
+        """The actor's loss on the current critic, its gradients left in the actor's .grad."""
         # Critic weights are not trained by the actor loss; freezing them skips their gradients.
         self.critic.requires_grad_(False)
         pi = self.actor(x)
         actor_loss = -self.critic(x, pi).mean() + self.hp.action_l2 * (pi / self.max_u).pow(2).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
-        self.group.average_gradients(self.actor.parameters())
-        self.actor_opt.step()
         self.critic.requires_grad_(True)
-
-        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q_mean": q.mean().item()}
+        return actor_loss
 
     def update_targets(self) -> None:
         polyak_update(self.actor_target, self.actor, self.hp.polyak)

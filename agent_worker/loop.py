@@ -165,12 +165,17 @@ class Worker:
                 p.had_plan += batch.had_plan.astype(bool).tolist()
                 p.subgoals_reached += batch.subgoals_reached[batch.had_plan].astype(int).tolist()
                 p.plan_versions += [int(v) for v in batch.plan_versions]
-                for u in range(1, c.updates + 1):
-                    m = self.agent.update(self.buffer.sample(c.batch_size))
-                    p.critic_loss.append(m["critic_loss"])
-                    p.actor_loss.append(m["actor_loss"])
-                    p.q_mean.append(m["q_mean"])
-                    if self.target_every and u % self.target_every == 0:
+                # The updates between two target-network updates run as one pipelined run (update_many):
+                # the same updates, in half the group's gradient all-reduces.
+                done = 0
+                while done < c.updates:
+                    n = min(self.target_every or c.updates, c.updates - done)
+                    for m in self.agent.update_many(self.buffer.sample(c.batch_size) for _ in range(n)):
+                        p.critic_loss.append(m["critic_loss"])
+                        p.actor_loss.append(m["actor_loss"])
+                        p.q_mean.append(m["q_mean"])
+                    done += n
+                    if self.target_every and done % self.target_every == 0:
                         self.agent.update_targets()
                 if not self.target_every or c.updates % self.target_every:
                     self.agent.update_targets()  # the cycle's last (the reference's only) target update

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from agent_worker.ddpg import DDPGAgent, DDPGHyperParams, polyak_update
+from agent_worker.group import LoneGroup
 from hp_common.normalizer import RunningNormalizer
 
 
@@ -135,10 +136,58 @@ def test_target_networks_update_on_the_schedule_asked(target_every, per_cycle):
                             tensorboard=False))
     calls = []
     real = w.agent.update_targets
-    w.agent.update = lambda batch, real_update=w.agent.update: (calls.append("u"), real_update(batch))[1]
+    real_many = w.agent.update_many
+    w.agent.update_many = lambda batches: [calls.append("u") or m for m in real_many(batches)]
     w.agent.update_targets = lambda: (calls.append("t"), real())[1]
     w.train_epoch()
     cycle = calls[:len(calls) // 2]
     assert calls == cycle * 2 and cycle.count("u") == 6 and cycle.count("t") == per_cycle
     assert cycle.index("t") == (target_every or 6)  # the first one comes after the n-th update
     assert cycle[-1] == "t"  # and a cycle's last update is always followed by one
+
+
+class CountingGroup(LoneGroup):
+    """A group of one that counts the gradient all-reduces and the tensors in each."""
+
+    def __init__(self) -> None:
+        self.reduces: list[int] = []
+
+    def average_gradients(self, params) -> None:
+        self.reduces.append(sum(1 for p in params if p.grad is not None))
+
+
+def test_pipelined_updates_are_the_sequential_updates_bit_for_bit_in_half_the_all_reduces():
+    hp = DDPGHyperParams(hidden=32, layers=2, gamma=0.98)
+    rng = np.random.default_rng(5)
+    batches = [make_batch(rng, reward=-float(i % 3 == 0)) for i in range(7)]
+    torch.manual_seed(1)
+    sequential = DDPGAgent(5, 3, 2, max_u=1.0, hp=hp, group=CountingGroup())
+    pipelined = DDPGAgent(5, 3, 2, max_u=1.0, hp=hp, group=CountingGroup())
+    pipelined.load_state(copy.deepcopy(sequential.training_state()))
+    for agent in (sequential, pipelined):  # the same normalisers, so that the batches mean the same inputs
+        agent.update_normalizers(np.concatenate([b["obs"] for b in batches]), np.concatenate([b["goals"] for b in batches]))
+    one_by_one = [sequential.update(b) for b in batches]
+    many = pipelined.update_many(iter(batches[:4])) + pipelined.update_many(batches[4:])
+    assert many == one_by_one and len(many) == 7
+    for name, a in sequential.training_state().items():
+        for key, value in tensors(a):
+            other = dict(tensors(pipelined.training_state()[name]))[key]
+            assert torch.equal(value, other), (name, key)
+    # Sequential: critic, actor, critic, actor, ...; pipelined: critic, then (actor + next critic), ..., actor.
+    n_actor, n_critic = len(list(sequential.actor.parameters())), len(list(sequential.critic.parameters()))
+    assert sequential.group.reduces == [n_critic, n_actor] * 7
+    both = n_actor + n_critic
+    assert pipelined.group.reduces == [n_critic, both, both, both, n_actor] + [n_critic, both, both, n_actor]
+    assert pipelined.update_many([]) == []
+
+
+def tensors(state, prefix=""):
+    """(name, tensor) pairs of a nested state dict (optimiser states included)."""
+    if isinstance(state, torch.Tensor):
+        yield prefix, state
+    elif isinstance(state, dict):
+        for k, v in state.items():
+            yield from tensors(v, f"{prefix}.{k}")
+    elif isinstance(state, (list, tuple)):
+        for i, v in enumerate(state):
+            yield from tensors(v, f"{prefix}.{i}")
