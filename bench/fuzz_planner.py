@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import collections
 import itertools
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -56,6 +57,12 @@ class Args:
     rounds: int = 1
     """Send the whole campaign this many times (fresh junk each time), RSS sampled after each: memory that
     grows round after round is a leak, memory that levels off is the allocator's high-water mark."""
+    planner_args: str = ""
+    """Extra hp-planner flags, one string, e.g. --planner-args="--heap-trim-interval-s 0"."""
+    heap_probe: bool = False
+    """Also read glibc's heap figures (malloc_stats: bytes the heap holds, bytes in use) after each round,
+    and RSS after a final malloc_trim, by attaching gdb to the planner (needs gdb and ptrace): bytes in
+    use that stay flat while RSS grows are memory freed but kept by the allocator, not a leak."""
 
 
 def rss_mib(pid: int) -> float:
@@ -63,6 +70,24 @@ def rss_mib(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def heap_figures(pid: int, log_path: Path, trim: bool = False) -> dict[str, float]:
+    """glibc's heap totals of a live process, in MiB, via gdb: malloc_stats() prints them on the process's
+    stderr (the planner's log here); with `trim`, malloc_trim(0) first and RSS after it."""
+    offset = log_path.stat().st_size
+    commands = (["-ex", "call (int) malloc_trim(0)"] if trim else []) + ["-ex", "call (void) malloc_stats()"]
+    subprocess.run(["gdb", "-p", str(pid), "-batch", *commands], capture_output=True, timeout=120)
+    time.sleep(0.5)
+    with open(log_path, "rb") as log:
+        log.seek(offset)
+        text = log.read().decode("utf-8", "replace")
+    total = text.rpartition("Total (incl. mmap):")[2].splitlines()
+    numbers = [int(line.split("=")[1]) for line in total if line.strip().startswith(("system bytes", "in use bytes"))]
+    figures = {"rss": rss_mib(pid)}
+    if len(numbers) >= 2:
+        figures.update(heap=numbers[0] / 2**20, in_use=numbers[1] / 2**20)
+    return figures
 
 
 def good_episode(rng: np.random.Generator, seq: int, worker: str = "w0") -> m.EpisodeMsg:
@@ -179,9 +204,10 @@ def main(args: Args) -> None:
     log_path = work / "planner.log"
     planner = subprocess.Popen(
         [sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}", "--warmup-episodes", "20",
-         "--min-train-steps", "200", "--checkpoint-dir", str(work / "ckpt")],
+         "--min-train-steps", "200", "--checkpoint-dir", str(work / "ckpt"), *shlex.split(args.planner_args)],
         stdout=open(log_path, "wb"), stderr=subprocess.STDOUT)
     settings = ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+    heap: list[dict[str, float]] = []
     try:
         for _ in range(200):
             try:
@@ -231,10 +257,14 @@ def main(args: Args) -> None:
             sent = collections.Counter()
             query_outcomes: dict[tuple[str, str], collections.Counter] = collections.defaultdict(collections.Counter)
             rss_rounds = []
+            if args.heap_probe:
+                heap.append(heap_figures(planner.pid, log_path))
             for _ in range(args.rounds):
                 campaign(session, rng, args.per_kind, sent, query_outcomes, args.only)
                 time.sleep(2)
                 rss_rounds.append(rss_mib(planner.pid))
+                if args.heap_probe:
+                    heap.append(heap_figures(planner.pid, log_path))
             elapsed = time.monotonic() - started
             time.sleep(12)  # the planner's repair loop asks the fake worker for its holes meanwhile
             status_after = client.status(timeout_s=5.0)
@@ -242,6 +272,8 @@ def main(args: Args) -> None:
             sampling.set()
             rss["after"] = rss_mib(planner.pid)
             rss["after each round"] = rss_rounds
+            if args.heap_probe:
+                heap.append(heap_figures(planner.pid, log_path, trim=True))
             replay_q.undeclare()
             token.undeclare()
     finally:
@@ -250,6 +282,13 @@ def main(args: Args) -> None:
     log_bytes = log_path.stat().st_size - log_before
     report(args, sent, query_outcomes, status_before, status_after, rss, rss_max, log_bytes, elapsed,
            plan_before, plan_after, replay_answers, planner.returncode)
+    if heap:
+        print("\n### The planner's heap (glibc malloc_stats, MiB)\n\n| when | RSS | heap held | heap in use |\n"
+              "| --- | --- | --- | --- |")
+        labels = ["before"] + [f"after round {i + 1}" for i in range(args.rounds)] + ["after malloc_trim(0)"]
+        for label, fig in zip(labels, heap):
+            print(f"| {label} | {fig['rss']:.0f} | {fig.get('heap', float('nan')):.0f} | "
+                  f"{fig.get('in_use', float('nan')):.0f} |")
 
 
 def campaign(session: zenoh.Session, rng: np.random.Generator, per_kind: int, sent: collections.Counter,
@@ -307,7 +346,8 @@ def report(args, sent, query_outcomes, before, after, rss, rss_max, log_bytes, e
                       - collections.Counter(t0.get("replay_invalid", {})))
     puts = sum(v for (key, _), v in sent.items() if key == "episodes")
     print(f"## Fuzz campaign: `python bench/fuzz_planner.py --per-kind {args.per_kind} --seed {args.seed} "
-          f"--rounds {args.rounds}`\n")
+          f"--rounds {args.rounds}" + (f" --planner-args='{args.planner_args}'" if args.planner_args else "")
+          + (" --heap-probe" if args.heap_probe else "") + "`\n")
     print(f"{puts:,} junk puts on the episodes key in {elapsed:.0f} s (with the queries); "
           f"{sum(sum(c.values()) for c in query_outcomes.values()):,} query replies tallied.\n")
     print("### Puts on `hp/<task>/episodes`: payloads sent per kind\n\n| kind | sent |\n| --- | --- |")

@@ -49,6 +49,9 @@ class PlannerServiceConfig:
     """Python logging level."""
     status_log_interval_s: float = 10.0
     """Seconds between status lines in the log."""
+    heap_trim_interval_s: float = 30.0
+    """Seconds between handing the heap's freed memory back to the OS (glibc malloc_trim; 0: never). Payloads of
+    very different sizes leave the allocator holding freed memory, which otherwise shows as RSS growth."""
     max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
     """Largest accepted message in bytes (checked before decoding; Zenoh itself drops oversized messages silently)."""
     max_queue: int = 200_000

@@ -20,6 +20,7 @@ from typing import Callable
 import numpy as np
 import zenoh
 
+from hp_common.memory import rss_mib
 from planner_service.tasks import TaskBook
 from protocol import codec, keys
 from protocol import messages as m
@@ -45,6 +46,7 @@ class Queries:
         self._wake = threading.Event()
         # batches: passes of the query thread; batched: the queries in them (batched / batches = mean size)
         self.counters = {"batches": 0, "batched": 0}
+        self.memory = {"heap_trims": 0}  # malloc_trims done (run() does them)
 
     # ---- subgoals -------------------------------------------------------------------------------
     def on_subgoal_query(self, query: zenoh.Query) -> None:
@@ -168,8 +170,10 @@ class Queries:
     def status(self) -> m.StatusReply:
         workers = sorted(f"{t}/{w}" for t, w in self.live_workers())
         tasks = {t: ts.stats() for t, ts in list(self.book.tasks.items())}
+        rss = rss_mib()
         return m.StatusReply(tasks=tasks, workers=workers, uptime_s=round(time.monotonic() - self.started, 3),
-                             invalid=dict(self.book.invalid))
+                             invalid=dict(self.book.invalid),
+                             memory={"rss_mib": None if rss is None else round(rss, 1), **self.memory})
 
     def on_status_query(self, query: zenoh.Query) -> None:
         try:

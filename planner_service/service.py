@@ -21,6 +21,7 @@ import time
 import torch
 import zenoh
 
+from hp_common.memory import trim_heap
 from planner_service.config import PlannerServiceConfig
 from planner_service.ingest import Ingest
 from planner_service.planner import PlannerSettings, parse_task_settings
@@ -179,11 +180,16 @@ def run(config: PlannerServiceConfig, stop_event: threading.Event | None = None)
     """Run the service until ``stop_event`` is set (or forever)."""
     stop_event = stop_event or threading.Event()
     with PlannerService(config) as svc:
-        last = time.monotonic()
+        last = last_trim = time.monotonic()
         while not stop_event.wait(0.2):
             svc.book.log_summary()
             if time.monotonic() - last >= config.status_log_interval_s:
                 last = time.monotonic()
                 log.info(svc.status_line())
+            if config.heap_trim_interval_s > 0 and time.monotonic() - last_trim >= config.heap_trim_interval_s:
+                last_trim = time.monotonic()
+                trim_heap()
+                svc.queries.memory["heap_trims"] += 1
+                svc.queries.memory["last_trim_ms"] = round(1e3 * (time.monotonic() - last_trim), 3)
         svc.book.log_summary(force=True)
         log.info(svc.status_line())

@@ -261,7 +261,8 @@ def decode_status(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLOA
         raise ProtocolError(obj.get("code", m.INTERNAL), obj.get("message", ""))
     _expect_type(obj, m.T_STATUS)
     return m.StatusReply(tasks=_get(obj, "tasks", dict), workers=_get(obj, "workers", list),
-                         uptime_s=float(_get(obj, "uptime_s", (int, float))), invalid=_get(obj, "invalid", dict, required=False, default={}))
+                         uptime_s=float(_get(obj, "uptime_s", (int, float))), invalid=_get(obj, "invalid", dict, required=False, default={}),
+                         memory=_get(obj, "memory", dict, required=False, default={}))
 
 
 def decode_replay_request(payload: bytes) -> m.ReplayRequest:

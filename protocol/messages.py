@@ -101,11 +101,12 @@ class StatusReply:
     workers: list[str]  # live workers as "task/worker_id"
     uptime_s: float
     invalid: dict[str, int] = field(default_factory=dict)  # rejected episodes whose task could not be read
+    memory: dict[str, Any] = field(default_factory=dict)  # the planner process's: rss_mib, heap_trims, last_trim_ms
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
         return {"v": self.v, "tasks": self.tasks, "workers": self.workers, "uptime_s": self.uptime_s,
-                "invalid": self.invalid}
+                "invalid": self.invalid, "memory": self.memory}
 
 
 @dataclass

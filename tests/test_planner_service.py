@@ -98,6 +98,7 @@ def test_publish_query_status_and_presence(port, client_session_factory):
         assert t["ready_after"] == {"qualified": 10, "train_steps": 1}  # this test's thresholds, as configured
         assert t["groups"] == {} and t["bad_group_info"] == 0  # a lone worker names no training group
         assert st["workers"] == [f"{TASK}/w0"]
+        assert st["memory"]["rss_mib"] > 50 and st["memory"]["heap_trims"] == 0  # run() trims, not the service
         worker.close()
         assert wait_for(lambda: ctl.status()["workers"] == [])
 
@@ -287,7 +288,7 @@ def test_run_in_thread_and_hp_query(port, client_session_factory, capsys):
     from protocol.query_cli import QueryConfig, main_config
 
     stop = threading.Event()
-    th = threading.Thread(target=run, args=(service_config(port, warmup_episodes=1), stop))
+    th = threading.Thread(target=run, args=(service_config(port, warmup_episodes=1, heap_trim_interval_s=0.2), stop))
     th.start()
     try:
         s = client_session_factory(port)
@@ -295,6 +296,7 @@ def test_run_in_thread_and_hp_query(port, client_session_factory, capsys):
         rng = np.random.default_rng(0)
         w.publish_episode(traj(rng), np.ones(3), True)
         assert wait_for(lambda: (w.status() or {}).get("tasks", {}).get(TASK, {}).get("ready"), 30)
+        assert wait_for(lambda: (w.status() or {}).get("memory", {}).get("heap_trims", 0) >= 2, 10)  # run() trims
         qc = QueryConfig(task=TASK, start=[0, 0, 0], goal=[1, 1, 1], connect=[f"tcp/127.0.0.1:{port}"])
         assert main_config(qc) == 0
         out = capsys.readouterr().out
