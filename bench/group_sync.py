@@ -3,7 +3,8 @@
 Runs `hp-run --workers G --planner off --epochs 1 --cycles C` (FetchPush-v4 by default) from each
 checkout named by --root, alternating them for --rounds rounds so that both meet the same machine
 load, and reads every member's `sync_share` (time in collectives, waiting included, over the
-epoch's training time), its env steps/s and the gradient all-reduces it made. `--root` of another
+epoch's training time), its env steps/s and its critic loss (the same losses from two checkouts: the
+same updates; a run without the planner is deterministic). `--root` of another
 checkout (e.g. a `git worktree` of the commit before a change) gives a before/after in one command:
 
     python bench/group_sync.py --root . /tmp/hp-before --rounds 3
@@ -43,13 +44,15 @@ class Args:
 
 
 def one_run(root: Path, args: Args) -> dict:
-    run_dir = Path(tempfile.mkdtemp(prefix="hp-sync-"))
     started = time.monotonic()
-    subprocess.run([sys.executable, "-m", "launcher", "--env", args.env, "--workers", str(args.workers), "--planner",
-                    "off", "--epochs", "1", "--cycles", str(args.cycles), "--seed", str(args.seed), "--port", "0",
-                    "--run-dir", str(run_dir), "--worker-args=--test-episodes 2 --no-tensorboard"],
-                   cwd=root, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    rows = [json.loads((d / "metrics.jsonl").read_text().splitlines()[-1]) for d in sorted(run_dir.glob("worker-*"))]
+    with tempfile.TemporaryDirectory(prefix="hp-sync-") as tmp:
+        run_dir = Path(tmp)
+        subprocess.run([sys.executable, "-m", "launcher", "--env", args.env, "--workers", str(args.workers),
+                        "--planner", "off", "--epochs", "1", "--cycles", str(args.cycles), "--seed", str(args.seed),
+                        "--port", "0", "--run-dir", str(run_dir), "--worker-args=--test-episodes 2 --no-tensorboard"],
+                       cwd=root, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        rows = [json.loads((d / "metrics.jsonl").read_text().splitlines()[-1])
+                for d in sorted(run_dir.glob("worker-*"))]
     return {"root": str(root), "wall_s": time.monotonic() - started,
             "sync_share": [r["sync_share"] for r in rows],
             "env_steps_per_s": [r["env_steps_per_s"] for r in rows],
