@@ -2,9 +2,10 @@
 
 A long-lived service that receives payloads of very different sizes (episodes of a few kB next to
 refused ones of over 1 MiB) leaves glibc's allocator holding memory that was freed: measured in the
-planner under a fuzz campaign, the bytes in use stayed at ~120 MiB while the heap the allocator
-held grew from 126 to 196 MiB and RSS by ~90 MiB; malloc_trim(0) gave ~54 MiB of it back at once
-(docs/results.md, section 6). Calling it now and then is what Dask's workers do for the same reason.
+planner under 180,000 junk puts, the bytes in use stayed at ~120 MiB while the heap the allocator
+held went from 126 to 187-344 MiB and RSS from 330 to 411-569 MiB; one malloc_trim(0) took RSS
+from 498 to 364 MiB (docs/results.md, section 6). Calling it now and then is what Dask's workers do
+for the same reason.
 """
 from __future__ import annotations
 
