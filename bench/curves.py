@@ -5,11 +5,14 @@ Shared by every bench script. Input: {method: [run_dir/metrics.jsonl, ...]}.
 episode count), per seed; a seed that never reaches it counts as not reached and the
 cell says how many seeds did. "Final" is the mean test success of each seed's last 3
 epochs. Runs may differ in length; the table's episodes column then gives the shortest
-and the longest.
+and the longest. Methods run on the same seeds are compared pair by pair: the ratio of
+their episodes to a level, with a bootstrap confidence interval over the seeds
+(`paired_ratio`).
 """
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +99,72 @@ def share_of_seeds_reached(method_summary: dict, level: float) -> np.ndarray:
     return np.array([sum(r <= e for r in reached) for e in episodes], float) / len(method_summary["runs"])
 
 
+def seed_of(run: str) -> str | None:
+    """The seed a run's path names (`.../seed2/...` or `.../g2-s2/...`), the key that pairs runs of two methods."""
+    found = re.findall(r"(?:^|/)(?:seed|g\d+-s)(\d+)(?=/|$)", str(run))
+    return found[-1] if found else None
+
+
+def paired_ratio(summary: dict, method: str, control: str, level: float, n_boot: int = 20_000,
+                 rng_seed: int = 0) -> dict | None:
+    """``method``'s episodes to ``level`` over ``control``'s, on the seeds both ran, with a 95 % percentile
+    bootstrap interval over those seeds (pairs resampled together).
+
+    The ratio is of the totals over the pairs (sum of method's episodes / sum of control's), so a seed that
+    needed many episodes weighs as much as it cost. A run that did not reach the level counts with the
+    episodes it ran, a lower bound of what it would have needed (``method_reached`` / ``control_reached`` say
+    which: the ratio is then a bound in that run's favour or against it); a pair where neither reached says nothing about the ratio and
+    is left out (counted in ``neither``). With n pairs a bootstrap has few distinct resamples (3 for 2 pairs, 10
+    for 3, 126 for 5): its interval is only as good as the seeds are many."""
+    t, c = summary.get(method), summary.get(control)
+    if t is None or c is None:
+        return None
+
+    def by_seed(s: dict) -> dict[str, tuple[float | None, float]]:
+        return {seed_of(r): (reach, ran) for r, reach, ran in zip(s["runs"], s[f"reach_{level}"], s["episodes_per_run"])
+                if seed_of(r) is not None}
+
+    tb, cb = by_seed(t), by_seed(c)
+    common = sorted(set(tb) & set(cb), key=int)
+    pairs = [s for s in common if tb[s][0] is not None or cb[s][0] is not None]
+    if not pairs:
+        return {"seeds": [], "neither": len(common), "ratio": None, "ci95": None}
+    x = np.array([tb[s][0] if tb[s][0] is not None else tb[s][1] for s in pairs])
+    y = np.array([cb[s][0] if cb[s][0] is not None else cb[s][1] for s in pairs])
+    idx = np.random.default_rng(rng_seed).integers(0, len(pairs), size=(n_boot, len(pairs)))
+    boot = x[idx].sum(axis=1) / y[idx].sum(axis=1)
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return {"seeds": pairs, "method": x.tolist(), "control": y.tolist(),
+            "method_reached": [tb[s][0] is not None for s in pairs], "control_reached": [cb[s][0] is not None for s in pairs],
+            "neither": len(common) - len(pairs), "ratio": float(x.sum() / y.sum()), "ci95": [float(lo), float(hi)]}
+
+
+def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] = (0.5, 0.9)) -> str:
+    """Markdown: every other method against ``control`` on their common seeds (empty if there is no control)."""
+    if control not in summary:
+        return ""
+    lines = [f"| method / {control} | level | paired seeds | episodes per seed (method / {control}; > : did not "
+             "reach it in the episodes shown) | ratio of totals | 95 % bootstrap interval |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for method in summary:
+        if method == control:
+            continue
+        for level in levels:
+            r = paired_ratio(summary, method, control, level)
+            if r is None:
+                continue
+            if not r["seeds"]:
+                lines.append(f"| {method} | {level} | 0 (neither reached it on {r['neither']}) | | | |")
+                continue
+            cells = [f"seed {s}: {'' if ra else '>'}{a:.0f} / {'' if rb else '>'}{b:.0f}"
+                     for s, a, b, ra, rb in zip(r["seeds"], r["method"], r["control"], r["method_reached"],
+                                                r["control_reached"])]
+            neither = f" (+{r['neither']} where neither reached it)" if r["neither"] else ""
+            lines.append(f"| {method} | {level} | {len(r['seeds'])}{neither} | {'; '.join(cells)} | {r['ratio']:.2f} | "
+                         f"{r['ci95'][0]:.2f}-{r['ci95'][1]:.2f} |")
+    return "\n".join(lines)
+
+
 def _reach_cell(values: list[float | None]) -> str:
     hit = [v for v in values if v is not None]
     if not hit:
@@ -158,4 +227,6 @@ def write_report(summary: dict, out: Path, title: str, ylabel: str = "test succe
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot(summary, out / "curve.png", title, ylabel)
-    (out / "report.md").write_text(f"## {title}\n\n{markdown_table(summary)}\n\n![curve](curve.png)\n")
+    paired = paired_table(summary)
+    paired = f"\n\nPaired by seed against HER:\n\n{paired}" if paired else ""
+    (out / "report.md").write_text(f"## {title}\n\n{markdown_table(summary)}{paired}\n\n![curve](curve.png)\n")

@@ -6,7 +6,8 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from curves import aggregate_runs, markdown_table, mean_success_over_budget, share_of_seeds_reached  # noqa: E402
+from curves import (aggregate_runs, markdown_table, mean_success_over_budget, paired_ratio, paired_table,  # noqa: E402
+                    seed_of, share_of_seeds_reached)
 
 
 def write_run(path: Path, successes: list[float], per_epoch: int = 100) -> Path:
@@ -71,3 +72,30 @@ def test_mean_over_the_budget_holds_a_run_stopped_at_its_success_and_waits_for_t
     assert mean_success_over_budget([0.0, 0.2, 0.9, 0.9], 10, 0.9, 3) is None  # short, and not stopped by the rule
     assert mean_success_over_budget([1.0, 1.0, 1.0], 10, None, 3) is None  # no rule given: short runs wait
     assert mean_success_over_budget([1.0, 1.0], 10, 0.9, 3) is None
+
+
+def test_methods_are_compared_pair_by_pair_on_the_seeds_both_ran(tmp_path):
+    her = [write_run(tmp_path / "her" / f"seed{i}" / "metrics.jsonl", c) for i, c in enumerate(
+        [[0.0, 0.2, 0.4, 0.6, 0.9, 0.9],      # seed 0: 0.9 at 500
+         [0.0, 0.1, 0.2, 0.3, 0.4, 0.5],      # seed 1: never in 600
+         [0.1, 0.2, 0.3, 0.5, 0.7, 0.9],      # seed 2: 0.9 at 600
+         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])]    # seed 3: never, and HP neither
+    hp = [write_run(tmp_path / "hp" / f"g2-s{i}" / "worker-0" / "metrics.jsonl", c) for i, c in enumerate(
+        [[0.1, 0.5, 0.9, 0.9],                # seed 0: 0.9 at 300 (stopped there)
+         [0.2, 0.5, 0.7, 0.9, 0.9, 0.9],      # seed 1: 0.9 at 400
+         [0.0, 0.1, 0.2, 0.3, 0.4, 0.6],      # seed 2: never in 600
+         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],      # seed 3
+         [0.9, 0.9, 0.9]])]                   # seed 4: no HER run to pair it with
+    summary = aggregate_runs({"her": her, "hp": hp})
+    assert [seed_of(r) for r in summary["hp"]["runs"]] == ["0", "1", "2", "3", "4"]
+    r = paired_ratio(summary, "hp", "her", 0.9)
+    assert r["seeds"] == ["0", "1", "2"] and r["neither"] == 1  # seed 3: neither reached; seed 4: unpaired
+    assert r["method"] == [300.0, 400.0, 600.0] and r["control"] == [500.0, 600.0, 600.0]
+    assert r["method_reached"] == [True, True, False] and r["control_reached"] == [True, False, True]
+    assert r["ratio"] == pytest.approx(1300 / 1700)
+    lo, hi = r["ci95"]
+    # The resamples of 3 pairs: the extremes are seed 0 alone (0.6) and seed 2 alone (1.0).
+    assert 0.6 <= lo < r["ratio"] < hi <= 1.0
+    row = [line for line in paired_table(summary).splitlines() if line.startswith("| hp | 0.9 |")][0]
+    assert "seed 1: 400 / >600" in row and "seed 2: >600 / 600" in row and "(+1 where neither reached it)" in row
+    assert paired_table({"hp": summary["hp"]}) == ""  # nothing to pair against
