@@ -28,7 +28,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from curves import held_at_least  # noqa: E402
+from curves import held_at_least, paired_table  # noqa: E402
 
 from agent_worker.metrics import read_metrics  # noqa: E402
 
@@ -62,6 +62,9 @@ class Args:
     --run-args="--warmup-episodes=100 --planner-args='--trainer thread'"."""
     lone_runs: Path | None = Path("results/worker-FetchPush-v4")
     """bench_worker.py's output for the same env: its seeds' curves (one lone worker each) are drawn beside."""
+    compare_with: Path | None = None
+    """Another --out of this script (e.g. results/group-FetchPush-v4-off for HER): the report adds, per group size,
+    this folder's episodes to 0.5 / 0.9 over that one's on the same seeds, with a bootstrap interval."""
 
 
 def run_dir_for(out: Path, group: int, seed: int) -> Path:
@@ -142,7 +145,9 @@ def report(args: Args, out: Path) -> str:
             if s is None:
                 continue
             summaries.setdefault(group, []).append(s)
-            lines.append(f"| {group} | {seed} | {s['episodes']:,}{' (stopped: held 0.9)' if s['stopped_by_rule'] else ''} | "
+            state = (" (stopped: held 0.9)" if s["stopped_by_rule"] else
+                     " (unfinished: running, or stopped short)" if s["episodes"] < args.total_episodes else "")
+            lines.append(f"| {group} | {seed} | {s['episodes']:,}{state} | "
                          f"{_cell(s['episodes_to_0.5'])} | {_cell(s['episodes_to_0.9'])} | "
                          f"{_cell(s['minutes_to_0.9'], '{:.0f}')} | {s['final_success']:.2f} | {100 * s['sync_share']:.1f} % | "
                          f"{s['group_env_steps_per_s']:.0f} |")
@@ -154,9 +159,29 @@ def report(args: Args, out: Path) -> str:
             if rows:
                 lone[seed] = [(r["episodes"], r["test_success"]) for r in rows]
     _plot(summaries, lone, out / "curve.png", f"{args.env}, planner {args.planner}: training groups")
+    if args.compare_with is not None:
+        lines += ["", paired_against(args, out, args.compare_with)]
     text = "\n".join(lines) + "\n"
     (out / "report.md").write_text(text)
     return text
+
+
+def paired_against(args: Args, out: Path, control: Path) -> str:
+    """This folder's runs against `control`'s, seed by seed, per group size (curves.paired_table)."""
+    parts = []
+    for group in args.groups:
+        summary = {}
+        for label, folder in ((out.name, out), (control.name, control)):
+            runs = [(run_dir_for(folder, group, seed), summarise(run_dir_for(folder, group, seed))) for seed in args.seeds]
+            runs = [(d, s) for d, s in runs if s is not None]
+            summary[label] = {"runs": [d.name for d, _ in runs],
+                              "reach_0.5": [s["episodes_to_0.5"] for _, s in runs],
+                              "reach_0.9": [s["episodes_to_0.9"] for _, s in runs],
+                              "episodes_per_run": [s["episodes"] for _, s in runs]}
+        table = paired_table(summary, control=control.name, budget=args.total_episodes)
+        if table and any(summary[out.name]["runs"]):
+            parts.append(f"Group of {group}, paired by seed with {control}:\n\n{table}")
+    return "\n\n".join(parts)
 
 
 def _plot(summaries: dict[int, list[dict]], lone: dict[int, list[tuple[int, float]]], path: Path, title: str) -> None:

@@ -105,8 +105,8 @@ def seed_of(run: str) -> str | None:
     return found[-1] if found else None
 
 
-def paired_ratio(summary: dict, method: str, control: str, level: float, n_boot: int = 20_000,
-                 rng_seed: int = 0) -> dict | None:
+def paired_ratio(summary: dict, method: str, control: str, level: float, budget: float | None = None,
+                 n_boot: int = 20_000, rng_seed: int = 0) -> dict | None:
     """``method``'s episodes to ``level`` over ``control``'s, on the seeds both ran, with a 95 % percentile
     bootstrap interval over those seeds (pairs resampled together).
 
@@ -114,7 +114,9 @@ def paired_ratio(summary: dict, method: str, control: str, level: float, n_boot:
     needed many episodes weighs as much as it cost. A run that did not reach the level counts with the
     episodes it ran, a lower bound of what it would have needed (``method_reached`` / ``control_reached`` say
     which: the ratio is then a bound in that run's favour or against it); a pair where neither reached says nothing about the ratio and
-    is left out (counted in ``neither``). With n pairs a bootstrap has few distinct resamples (3 for 2 pairs, 10
+    is left out (counted in ``neither``). Given the ``budget`` (episodes a run may take), a run that has not
+    reached the level and ran fewer episodes is unfinished, still running or stopped by hand, and its pair is
+    left out too (counted in ``unfinished``). With n pairs a bootstrap has few distinct resamples (3 for 2 pairs, 10
     for 3, 126 for 5): its interval is only as good as the seeds are many."""
     t, c = summary.get(method), summary.get(control)
     if t is None or c is None:
@@ -124,11 +126,15 @@ def paired_ratio(summary: dict, method: str, control: str, level: float, n_boot:
         return {seed_of(r): (reach, ran) for r, reach, ran in zip(s["runs"], s[f"reach_{level}"], s["episodes_per_run"])
                 if seed_of(r) is not None}
 
+    def finished(reach: float | None, ran: float) -> bool:
+        return reach is not None or budget is None or ran >= budget
+
     tb, cb = by_seed(t), by_seed(c)
-    common = sorted(set(tb) & set(cb), key=int)
+    both = sorted(set(tb) & set(cb), key=int)
+    common = [s for s in both if finished(*tb[s]) and finished(*cb[s])]
     pairs = [s for s in common if tb[s][0] is not None or cb[s][0] is not None]
     if not pairs:
-        return {"seeds": [], "neither": len(common), "ratio": None, "ci95": None}
+        return {"seeds": [], "neither": len(common), "unfinished": len(both) - len(common), "ratio": None, "ci95": None}
     x = np.array([tb[s][0] if tb[s][0] is not None else tb[s][1] for s in pairs])
     y = np.array([cb[s][0] if cb[s][0] is not None else cb[s][1] for s in pairs])
     idx = np.random.default_rng(rng_seed).integers(0, len(pairs), size=(n_boot, len(pairs)))
@@ -136,13 +142,18 @@ def paired_ratio(summary: dict, method: str, control: str, level: float, n_boot:
     lo, hi = np.percentile(boot, [2.5, 97.5])
     return {"seeds": pairs, "method": x.tolist(), "control": y.tolist(),
             "method_reached": [tb[s][0] is not None for s in pairs], "control_reached": [cb[s][0] is not None for s in pairs],
-            "neither": len(common) - len(pairs), "ratio": float(x.sum() / y.sum()), "ci95": [float(lo), float(hi)]}
+            "neither": len(common) - len(pairs), "unfinished": len(both) - len(common),
+            "ratio": float(x.sum() / y.sum()), "ci95": [float(lo), float(hi)]}
 
 
-def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] = (0.5, 0.9)) -> str:
-    """Markdown: every other method against ``control`` on their common seeds (empty if there is no control)."""
+def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] = (0.5, 0.9),
+                 budget: float | None = None) -> str:
+    """Markdown: every other method against ``control`` on their common seeds (empty if there is no control).
+    ``budget``: as in paired_ratio; by default the most episodes any run of the summary ran."""
     if control not in summary:
         return ""
+    if budget is None:
+        budget = max(max(s["episodes_per_run"], default=0) for s in summary.values())
     lines = [f"| method / {control} | level | paired seeds | episodes per seed (method / {control}; > : did not "
              "reach it in the episodes shown) | ratio of totals | 95 % bootstrap interval |",
              "| --- | --- | --- | --- | --- | --- |"]
@@ -150,17 +161,19 @@ def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] 
         if method == control:
             continue
         for level in levels:
-            r = paired_ratio(summary, method, control, level)
+            r = paired_ratio(summary, method, control, level, budget)
             if r is None:
                 continue
+            unfinished = f" (+{r['unfinished']} unfinished)" if r["unfinished"] else ""
             if not r["seeds"]:
-                lines.append(f"| {method} | {level} | 0 (neither reached it on {r['neither']}) | | | |")
+                neither = f" (neither reached it on {r['neither']})" if r["neither"] else ""
+                lines.append(f"| {method} | {level} | 0{neither}{unfinished} | | | |")
                 continue
             cells = [f"seed {s}: {'' if ra else '>'}{a:.0f} / {'' if rb else '>'}{b:.0f}"
                      for s, a, b, ra, rb in zip(r["seeds"], r["method"], r["control"], r["method_reached"],
                                                 r["control_reached"])]
             neither = f" (+{r['neither']} where neither reached it)" if r["neither"] else ""
-            lines.append(f"| {method} | {level} | {len(r['seeds'])}{neither} | {'; '.join(cells)} | {r['ratio']:.2f} | "
+            lines.append(f"| {method} | {level} | {len(r['seeds'])}{neither}{unfinished} | {'; '.join(cells)} | {r['ratio']:.2f} | "
                          f"{r['ci95'][0]:.2f}-{r['ci95'][1]:.2f} |")
     return "\n".join(lines)
 

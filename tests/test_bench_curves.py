@@ -79,17 +79,21 @@ def test_methods_are_compared_pair_by_pair_on_the_seeds_both_ran(tmp_path):
         [[0.0, 0.2, 0.4, 0.6, 0.9, 0.9],      # seed 0: 0.9 at 500
          [0.0, 0.1, 0.2, 0.3, 0.4, 0.5],      # seed 1: never in 600
          [0.1, 0.2, 0.3, 0.5, 0.7, 0.9],      # seed 2: 0.9 at 600
-         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])]    # seed 3: never, and HP neither
+         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],      # seed 3: never, and HP neither
+         [0.2, 0.5, 0.9, 0.9, 0.9, 0.9]])]    # seed 4: 0.9 at 300
     hp = [write_run(tmp_path / "hp" / f"g2-s{i}" / "worker-0" / "metrics.jsonl", c) for i, c in enumerate(
         [[0.1, 0.5, 0.9, 0.9],                # seed 0: 0.9 at 300 (stopped there)
          [0.2, 0.5, 0.7, 0.9, 0.9, 0.9],      # seed 1: 0.9 at 400
          [0.0, 0.1, 0.2, 0.3, 0.4, 0.6],      # seed 2: never in 600
          [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],      # seed 3
-         [0.9, 0.9, 0.9]])]                   # seed 4: no HER run to pair it with
+         [0.1, 0.2],                          # seed 4: still running (200 of the 600 episodes, not there yet)
+         [0.9, 0.9, 0.9]])]                   # seed 5: no HER run to pair it with
     summary = aggregate_runs({"her": her, "hp": hp})
-    assert [seed_of(r) for r in summary["hp"]["runs"]] == ["0", "1", "2", "3", "4"]
-    r = paired_ratio(summary, "hp", "her", 0.9)
-    assert r["seeds"] == ["0", "1", "2"] and r["neither"] == 1  # seed 3: neither reached; seed 4: unpaired
+    assert [seed_of(r) for r in summary["hp"]["runs"]] == ["0", "1", "2", "3", "4", "5"]
+    r = paired_ratio(summary, "hp", "her", 0.9, budget=600)
+    # seed 3: neither reached; seed 4: HP's run unfinished, says nothing yet; seed 5: unpaired
+    assert r["seeds"] == ["0", "1", "2"] and r["neither"] == 1 and r["unfinished"] == 1
+    assert paired_ratio(summary, "hp", "her", 0.9)["seeds"] == ["0", "1", "2", "4"]  # no budget: 200 is a bound
     assert r["method"] == [300.0, 400.0, 600.0] and r["control"] == [500.0, 600.0, 600.0]
     assert r["method_reached"] == [True, True, False] and r["control_reached"] == [True, False, True]
     assert r["ratio"] == pytest.approx(1300 / 1700)
@@ -97,5 +101,6 @@ def test_methods_are_compared_pair_by_pair_on_the_seeds_both_ran(tmp_path):
     # The resamples of 3 pairs: the extremes are seed 0 alone (0.6) and seed 2 alone (1.0).
     assert 0.6 <= lo < r["ratio"] < hi <= 1.0
     row = [line for line in paired_table(summary).splitlines() if line.startswith("| hp | 0.9 |")][0]
-    assert "seed 1: 400 / >600" in row and "seed 2: >600 / 600" in row and "(+1 where neither reached it)" in row
+    assert "seed 1: 400 / >600" in row and "seed 2: >600 / 600" in row
+    assert "(+1 where neither reached it) (+1 unfinished)" in row  # the budget: the longest run, 600
     assert paired_table({"hp": summary["hp"]}) == ""  # nothing to pair against
