@@ -144,19 +144,22 @@ class DDPGAgent:
         if batch is None:
             return results
         x, critic_loss, q = self._critic_backward(batch)
-        self.group.average_gradients(self.critic.parameters())
+        average = self.group.start_average(self.critic.parameters())
+        batch = next(batches, None)  # the next batch is drawn while the all-reduce is in flight
+        average.wait()
         self.critic_opt.step()
         while True:
             actor_loss = self._actor_backward(x)
             results.append({"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
                             "q_mean": q.mean().item()})
-            batch = next(batches, None)
             if batch is None:
                 self.group.average_gradients(self.actor.parameters())
                 self.actor_opt.step()
                 return results
             x, critic_loss, q = self._critic_backward(batch)  # on the critic the actor step above used
-            self.group.average_gradients([*self.actor.parameters(), *self.critic.parameters()])
+            average = self.group.start_average([*self.actor.parameters(), *self.critic.parameters()])
+            batch = next(batches, None)
+            average.wait()
             self.actor_opt.step()
             self.critic_opt.step()
 

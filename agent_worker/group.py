@@ -4,8 +4,8 @@ Each member keeps its own envs, replay buffer, HER sampling and planner link. Wh
 goes through `torch.distributed` (gloo, CPU), as the MPI workers of the DDPG+HER reference did:
 
 - every update, each member's gradients of its own batch are averaged over the group before
-  the optimiser step (one bucketed all-reduce per network), so every member holds the same
-  weights at every moment;
+  the optimiser step (one bucketed all-reduce per update: DDPGAgent.update_many), so every
+  member holds the same weights at every moment;
 - every cycle, the normaliser statistics of the new episodes (sums, sums of squares, counts)
   are summed over the group, and the members agree whether to stop after this cycle;
 - when the group forms, the member whose checkpoint is furthest along (rank 0 on a fresh
@@ -50,6 +50,14 @@ class GroupMismatch(ValueError):
     """The members were started with settings that cannot train one policy together."""
 
 
+class GradientAverage:
+    """A gradient average in flight (TorchGroup.start_average): `wait()` leaves the averages in the .grad
+    tensors. The group of one has nothing in flight."""
+
+    def wait(self) -> None:
+        pass
+
+
 class LoneGroup:
     """The group of one: today's lone worker, with no process group and no collectives."""
 
@@ -58,7 +66,10 @@ class LoneGroup:
     sync_time_s = 0.0  # never grows: nothing is synchronised
 
     def average_gradients(self, params: Iterable[torch.nn.Parameter]) -> None:
-        pass
+        self.start_average(params).wait()
+
+    def start_average(self, params: Iterable[torch.nn.Parameter]) -> GradientAverage:
+        return GradientAverage()
 
     def sum(self, values: np.ndarray) -> np.ndarray:
         return values
@@ -109,18 +120,14 @@ class TorchGroup(LoneGroup):
         finally:
             self.sync_time_s += time.perf_counter() - t0
 
-    def average_gradients(self, params: Iterable[torch.nn.Parameter]) -> None:
-        # One bucket per network: a single all-reduce of every gradient, flattened, instead of
-        # one per tensor (8 per network), which costs a round trip each.
+    def start_average(self, params: Iterable[torch.nn.Parameter]) -> GradientAverage:
+        # One bucket: a single all-reduce of every gradient, flattened, instead of one per tensor, which
+        # costs a round trip each. It runs on gloo's thread; the caller can work until it waits.
         grads = [p.grad for p in params if p.grad is not None]
         flat = torch.cat([g.reshape(-1) for g in grads])
-        self._collective("gradient all-reduce", self._dist.all_reduce, flat)
-        flat.div_(self.size)
-        offset = 0
-        for g in grads:
-            n = g.numel()
-            g.copy_(flat[offset:offset + n].view_as(g))
-            offset += n
+        work = []
+        self._collective("gradient all-reduce", lambda: work.append(self._dist.all_reduce(flat, async_op=True)))
+        return _TorchAverage(self, work[0], flat, grads)
 
     def _reduce(self, values: np.ndarray, op) -> np.ndarray:
         t = torch.from_numpy(np.ascontiguousarray(values, np.float64).copy())
@@ -147,6 +154,20 @@ class TorchGroup(LoneGroup):
     def close(self) -> None:
         if self._dist.is_initialized():
             self._dist.destroy_process_group()
+
+
+class _TorchAverage(GradientAverage):
+    def __init__(self, group: TorchGroup, work, flat: torch.Tensor, grads: list[torch.Tensor]) -> None:
+        self.group, self.work, self.flat, self.grads = group, work, flat, grads
+
+    def wait(self) -> None:
+        self.group._collective("gradient all-reduce", self.work.wait)
+        self.flat.div_(self.group.size)
+        offset = 0
+        for g in self.grads:
+            n = g.numel()
+            g.copy_(self.flat[offset:offset + n].view_as(g))
+            offset += n
 
 
 def open_group(rendezvous: str | None, rank: int, size: int, timeout_s: float) -> LoneGroup:

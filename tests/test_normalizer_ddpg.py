@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from agent_worker.ddpg import DDPGAgent, DDPGHyperParams, polyak_update
-from agent_worker.group import LoneGroup
+from agent_worker.group import GradientAverage, LoneGroup
 from hp_common.normalizer import RunningNormalizer
 
 
@@ -152,8 +152,9 @@ class CountingGroup(LoneGroup):
     def __init__(self) -> None:
         self.reduces: list[int] = []
 
-    def average_gradients(self, params) -> None:
+    def start_average(self, params) -> GradientAverage:
         self.reduces.append(sum(1 for p in params if p.grad is not None))
+        return GradientAverage()
 
 
 def test_pipelined_updates_are_the_sequential_updates_bit_for_bit_in_half_the_all_reduces():
