@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import contextlib
 import io
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import gymnasium as gym
@@ -95,10 +97,23 @@ def make_env(env_id: str, seed: int | None = None, **kwargs) -> gym.Env:
             f"our mazes: {', '.join(MAZES)}; Hand ids work too"
         ) from exc
     check_goal_env(env, env_id)
+    remove_maze_model_file(env)
     if seed is not None:
         env.reset(seed=seed)
         env.action_space.seed(seed)
     return env
+
+
+def remove_maze_model_file(env: gym.Env) -> None:
+    """gymnasium-robotics' mazes write their MuJoCo model to <tmp>/ant_maze<time>.xml at every make and never
+    remove it: every worker, test env and eval left one behind (455 in /tmp after a day here). MuJoCo has
+    loaded the model by now and nothing reads the file again, so it goes."""
+    path = getattr(env.unwrapped, "tmp_xml_file_path", None)
+    if not path:
+        return
+    path = Path(path)
+    if path.parent == Path(tempfile.gettempdir()) and path.name.startswith("ant_maze") and path.suffix == ".xml":
+        path.unlink(missing_ok=True)
 
 
 def check_goal_env(env: gym.Env, env_id: str) -> None:

@@ -1,6 +1,8 @@
 """The mazes' 0/1 path: reward range, success key, success radius and gamma read from the env; our maze
 ids' episode semantics; a TD target that keeps the maze's positive reward (pure, no Zenoh); and a short
 PointMaze U learning run through hp-run with the planner on."""
+import tempfile
+
 import numpy as np
 import pytest
 import torch
@@ -137,6 +139,19 @@ def test_an_episode_is_one_attempt_at_one_goal_from_a_fixed_cell(env_id):
             break
     assert not terminated and steps == env.spec.max_episode_steps  # never ends early: judged at the last step
     env.close()
+
+
+@pytest.mark.parametrize("env_id", ["PointMazeU-v3", "AntMazeG-v5"])
+def test_making_a_maze_leaves_no_model_file_behind(env_id, tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where gymnasium-robotics writes its model file
+    (tmp_path / "ant_maze-not-a-model.txt").write_text("someone else's")
+    envs = [make_env(env_id, seed=s) for s in range(3)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ant_maze-not-a-model.txt"]
+    for env in envs:  # the model was loaded before its file went: the envs still run
+        env.reset()
+        _, reward, *_ = env.step(env.action_space.sample())
+        assert reward in (0.0, 1.0)
+        env.close()
 
 
 @pytest.mark.learning
