@@ -116,6 +116,30 @@ def remove_maze_model_file(env: gym.Env) -> None:
         path.unlink(missing_ok=True)
 
 
+def _env_parts(env: gym.Env) -> list[gym.Env]:
+    """The env and the envs it holds (a maze drives its point or ant env, which has its own generator)."""
+    outer = env.unwrapped
+    return [outer, *(v for v in vars(outer).values() if isinstance(v, gym.Env))]
+
+
+def env_state(env: gym.Env) -> dict:
+    """What an env carries from one episode into the next, as JSON: the random generators of the env and of
+    the envs inside it, which draw the next start and goal. Taken between episodes, it makes a resumed run the
+    run that was never stopped. The physics needs nothing: Fetch's and the mazes' resets clear MuJoCo's data,
+    and the Hand's keeps only the solver's warm start, which changed no bit of the next episodes when we
+    restored it too (FetchPush, the mazes and BlockRotateZ replay bit for bit from the generators alone:
+    tests/test_envs.py)."""
+    return {"rngs": [part.np_random.bit_generator.state for part in _env_parts(env)]}
+
+
+def restore_env_state(env: gym.Env, state: dict) -> None:
+    parts = _env_parts(env)
+    if len(state["rngs"]) != len(parts):
+        raise ValueError(f"an env state of {len(state['rngs'])} generators does not fit this env ({len(parts)})")
+    for part, rng in zip(parts, state["rngs"]):
+        part.np_random.bit_generator.state = rng
+
+
 def check_goal_env(env: gym.Env, env_id: str) -> None:
     space = env.observation_space
     needed = ("observation", "achieved_goal", "desired_goal")

@@ -22,7 +22,7 @@ import torch
 from agent_worker import checkpoint
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGAgent
-from agent_worker.envs import env_info, is_hand_task, is_maze_task, make_env
+from agent_worker.envs import env_info, env_state, is_hand_task, is_maze_task, make_env, restore_env_state
 from agent_worker.group import GroupMismatch, LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
 from agent_worker.her_buffer import HerReplayBuffer
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
@@ -322,6 +322,8 @@ class Worker:
             "buffer_rng": self.buffer.rng.bit_generator.state,
             "epoch_progress": asdict(self.progress),
             "group_size": self.group.size, "group_rank": self.group.rank,
+            # Written between episodes: the next reset of every env is the one the run would have made.
+            "env_states": {"train": [env_state(e) for e in self.envs], "test": [env_state(e) for e in self.test_envs]},
         }
 
     def save(self, directory: Path) -> None:
@@ -352,6 +354,12 @@ class Worker:
         self.buffer.rng.bit_generator.state = meta["buffer_rng"]
         # Checkpoints from before mid-epoch resumption have no progress: they resume at a fresh epoch.
         self.progress = EpochProgress(**meta.get("epoch_progress", {}))
-        # Envs cannot be snapshotted; reseed them so a resumed run is still deterministic.
-        for i, env in enumerate(self.envs):
-            env.reset(seed=self.config.seed + 1000 * self.epoch + i)
+        states = meta.get("env_states")
+        if states is not None and len(states["train"]) == len(self.envs) and len(states["test"]) == len(self.test_envs):
+            for env, state in zip([*self.envs, *self.test_envs], [*states["train"], *states["test"]]):
+                restore_env_state(env, state)
+        else:  # a checkpoint from before env states were kept, or of another --rollouts: deterministic, not the same run
+            log.warning("the checkpoint in %s has no env states for %d rollouts: the envs are reseeded, so the resumed "
+                        "run is not the one that was stopped", directory, len(self.envs))
+            for i, env in enumerate(self.envs):
+                env.reset(seed=self.config.seed + 1000 * self.epoch + i)

@@ -8,9 +8,13 @@ HER run's replay tells, without running HP at all, at which episode an HP run of
 seed would get its first plan for any warm-up: the episode of its W-th qualified episode.
 
 Reads <run>/checkpoint/replay.npz (bench_worker.py keeps the replay in its checkpoints), which
-holds every episode in order as long as the run fitted in the buffer.
+holds every episode in order as long as the run fitted in the buffer. A training group's run
+directory (bench_group.py: <run>/worker-<rank>/checkpoint) is read as one stream: the members play
+their episodes in lockstep (one update needs all of them), so the planner gets episode j of every
+member before episode j + 1 of any, and "episodes" counts them over all members.
 
     python bench/planner_start.py results/worker-FetchPush-v4/seed* --warmups 20 50 100 200 500
+    python bench/planner_start.py results/group-FetchPush-v4-off/g2-s*
 """
 from __future__ import annotations
 
@@ -28,7 +32,7 @@ from hp_common.goal_geometry import GoalGeometry, moved
 @dataclass
 class Args:
     runs: tyro.conf.Positional[list[Path]]
-    """bench_worker.py run directories (each with checkpoint/replay.npz)."""
+    """Run directories: a lone worker's (with checkpoint/replay.npz) or a group's (worker-<rank>/checkpoint)."""
     warmups: list[int] = field(default_factory=lambda: [20, 50, 100, 200, 500])
     """Warm-ups (qualified episodes) to report the planner's start for."""
     distance_threshold: float = 0.05
@@ -63,14 +67,35 @@ def planner_start_episode(qualified: np.ndarray, warmup: int) -> int | None:
     return int(hits[warmup - 1]) + 1 if len(hits) >= warmup else None
 
 
+def interleave_members(per_member: list[np.ndarray]) -> np.ndarray:
+    """One group's qualified flags in the order the planner gets them: episode j of every member (in rank
+    order), then episode j + 1. Members that stopped at different episode counts keep their own tails."""
+    n = max(len(f) for f in per_member)
+    slots = np.full((n, len(per_member)), -1, dtype=np.int8)
+    for rank, flags in enumerate(per_member):
+        slots[: len(flags), rank] = flags
+    flat = slots.reshape(-1)
+    return flat[flat >= 0].astype(bool)
+
+
+def run_qualified(run: Path, distance_threshold: float, factor: float) -> np.ndarray:
+    members = sorted(run.glob("worker-*/checkpoint"), key=lambda p: int(p.parent.name.rsplit("-", 1)[1]))
+    per_member = []
+    for checkpoint in [run / "checkpoint"] if (run / "checkpoint").is_dir() else members:
+        replay = load_replay(checkpoint)
+        if replay is None:
+            raise SystemExit(f"{checkpoint}: no replay.npz")
+        ag, lengths = episodes_in_order(replay)
+        per_member.append(qualified_flags(ag, lengths, distance_threshold, factor))
+    if not per_member:
+        raise SystemExit(f"{run}: neither checkpoint/ nor worker-<rank>/checkpoint/")
+    return per_member[0] if len(per_member) == 1 else interleave_members(per_member)
+
+
 def main(args: Args) -> dict:
     report = {}
     for run in args.runs:
-        replay = load_replay(run / "checkpoint")
-        if replay is None:
-            raise SystemExit(f"{run}: no checkpoint/replay.npz")
-        ag, lengths = episodes_in_order(replay)
-        qualified = qualified_flags(ag, lengths, args.distance_threshold, args.qualify_factor)
+        qualified = run_qualified(run, args.distance_threshold, args.qualify_factor)
         report[str(run)] = {
             "episodes": len(qualified),
             "qualified": int(qualified.sum()),

@@ -12,7 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from experiments import (STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_command,  # noqa: E402
                          run_lock, runs_for, set_aside_unresumable_epochs)
 from agent_worker.config import StoredGoal  # noqa: E402
-from planner_start import episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
+from planner_start import episodes_in_order, interleave_members, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
 from subgoal_stats import subgoal_reach  # noqa: E402
 
@@ -110,6 +110,13 @@ def test_planner_start_is_the_episode_of_the_warmup_th_qualified_one():
     assert planner_start_episode(qualified, 1) == 2
     assert planner_start_episode(qualified, 2) == 4
     assert planner_start_episode(qualified, 3) is None
+
+
+def test_a_groups_episodes_reach_the_planner_member_by_member_in_lockstep():
+    rank0 = np.array([True, False, False])
+    rank1 = np.array([False, False, True, True])  # one episode more: a member stopped later
+    assert interleave_members([rank0, rank1]).tolist() == [True, False, False, False, False, True, True]
+    assert planner_start_episode(interleave_members([rank0, rank1]), 2) == 6
 
 
 def test_a_wrapped_replay_is_refused():

@@ -1,11 +1,13 @@
-"""Env ids: the Fetch tasks out of the box, our restricted push, clear errors otherwise."""
+"""Env ids: the Fetch tasks out of the box, our restricted push, clear errors otherwise; env state that a
+checkpoint carries."""
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from agent_worker.envs import EnvSpecError, env_info, make_env
+from agent_worker.envs import EnvSpecError, env_info, env_state, make_env, restore_env_state
 from hp_common.goal_geometry import GoalGeometry
 
 
@@ -77,3 +79,37 @@ def test_hand_tasks_read_their_geometry_from_the_env():
     full = env_info(make_env("HandManipulateBlockFull-v1", seed=0)).geometry
     assert full == GoalGeometry(3, 0.01, rotation_threshold=0.1, ignore_position=False)
     assert env_info(make_env("FetchPush-v4", seed=0)).geometry == GoalGeometry(3, 0.05)
+
+
+def _episodes(env, n: int, seed: int) -> list[np.ndarray]:
+    """n whole episodes under seeded random actions: every observation and goal, stacked."""
+    rng, out = np.random.default_rng(seed), []
+    for _ in range(n):
+        obs, _ = env.reset()
+        rows = [np.concatenate([obs["observation"], obs["desired_goal"]])]
+        while True:
+            obs, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape))
+            rows.append(np.concatenate([obs["observation"], obs["desired_goal"]]))
+            if terminated or truncated:
+                break
+        out.append(np.stack(rows))
+    return out
+
+
+@pytest.mark.parametrize("env_id", ["FetchPush-v4", "PointMazeG-v3", "AntMazeU-v5", "HandManipulateBlockRotateZ-v1"])
+def test_an_env_state_taken_between_episodes_makes_another_env_play_the_same_next_episodes(env_id):
+    played = make_env(env_id, seed=0)
+    _episodes(played, 1, seed=1)  # a whole episode behind it: the physics is not at its initial state
+    state = json.loads(json.dumps(env_state(played)))  # as a checkpoint's meta.json holds it
+    expected = _episodes(played, 2, seed=2)
+
+    other = make_env(env_id, seed=123)
+    assert not np.array_equal(_episodes(other, 1, seed=2)[0][0], expected[0][0])  # another seed: another start
+    restore_env_state(other, state)
+    for a, b in zip(_episodes(other, 2, seed=2), expected):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_an_env_state_of_another_env_is_refused():
+    with pytest.raises(ValueError, match="does not fit this env"):
+        restore_env_state(make_env("FetchPush-v4", seed=0), env_state(make_env("PointMazeU-v3", seed=0)))

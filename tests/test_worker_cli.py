@@ -4,7 +4,9 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+import torch
 
 from agent_worker.__main__ import EvalConfig, evaluate, run
 from agent_worker.config import WorkerConfig
@@ -94,6 +96,42 @@ def test_hp_run_without_planner_is_the_lone_worker(tmp_path):
     a, b = run(parse_args(argv[3:])), run(lone)
     keys = ("critic_loss", "actor_loss", "q_mean", "train_success", "test_success", "episodes")
     assert [a[0][k] for k in keys] == [b[0][k] for k in keys]
+
+
+def test_a_run_stopped_and_resumed_is_the_run_that_never_stopped(tmp_path):
+    """Long runs here are stopped and resumed all the time, and a paired comparison (HER and HP on one seed,
+    the same training until the first plan) holds only if a resumed run is the run that never stopped: the
+    envs' generators and MuJoCo state are checkpointed with the rest."""
+    from agent_worker.loop import Worker
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_second_cycle(cycle: int) -> None:
+        if cycle == 1:
+            raise Stop
+
+    config = WorkerConfig(epochs=2, seed=5, run_dir=tmp_path, **{**TINY, "env": "FetchPush-v4", "cycles": 3})
+    straight = Worker(config)
+    expected = [straight.train_epoch() for _ in range(2)]
+
+    stopped = Worker(config)
+    with pytest.raises(Stop):  # stopped inside epoch 0 ...
+        stopped.train_epoch(stop_after_second_cycle)
+    stopped.save(tmp_path / "mid")
+    resumed = Worker(config)
+    resumed.restore(tmp_path / "mid")
+    got = [resumed.train_epoch()]
+    resumed.save(tmp_path / "end")  # ... and again at its end
+    again = Worker(config)
+    again.restore(tmp_path / "end")
+    got.append(again.train_epoch())
+
+    keys = ("test_success", "train_success", "critic_loss", "actor_loss", "q_mean", "episodes", "env_steps")
+    assert [[m[k] for k in keys] for m in got] == [[m[k] for k in keys] for m in expected]
+    for a, b in zip(again.agent.actor.parameters(), straight.agent.actor.parameters()):
+        assert torch.equal(a, b)
+    np.testing.assert_array_equal(again.buffer.achieved_goals, straight.buffer.achieved_goals)
 
 
 def test_a_run_stopped_mid_epoch_resumes_inside_that_epoch(tmp_path):
