@@ -126,9 +126,9 @@ def env_state(env: gym.Env) -> dict:
     """What an env carries from one episode into the next, as JSON: the random generators of the env and of
     the envs inside it, which draw the next start and goal. Taken between episodes, it makes a resumed run the
     run that was never stopped. The physics needs nothing: Fetch's and the mazes' resets clear MuJoCo's data,
-    and the Hand's keeps only the solver's warm start, which changed no bit of the next episodes when we
-    restored it too (FetchPush, the mazes and BlockRotateZ replay bit for bit from the generators alone:
-    tests/test_envs.py)."""
+    and the Hand's keeps only the solver's warm start, which does not change a bit of its next episodes
+    (FetchPush, both mazes and BlockRotateZ replay bit for bit from the generators alone: tests/test_envs.py;
+    restoring MuJoCo's whole integration state as well changed nothing there)."""
     return {"rngs": [part.np_random.bit_generator.state for part in _env_parts(env)]}
 
 
