@@ -8,6 +8,9 @@ STAMP  := $(VENV)/.installed
 ENV      ?= FetchPush-v4
 WORKERS  ?= 2
 EPOCHS   ?= 50
+# Plans from the 50th qualified episode (hp-run's default is the reference's 500, which starts them when HER alone
+# is at 0.3-0.6): the warm-up that reached 0.9 fastest, measured (docs/results.md, section 5).
+WARMUP   ?= 50
 RUN_ARGS ?=
 # Tests run in this many processes (pytest-xdist). Each test has its own ports and tmp dirs; many spend
 # their time waiting on child processes and fault timeouts, which two runners can overlap.
@@ -26,7 +29,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/hp-run --env $(ENV) --workers $(WORKERS) --epochs $(EPOCHS) $(RUN_ARGS)
+	$(BIN)/hp-run --env $(ENV) --workers $(WORKERS) --epochs $(EPOCHS) --warmup-episodes $(WARMUP) $(RUN_ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n $(TEST_JOBS)
