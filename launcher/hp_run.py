@@ -281,6 +281,10 @@ class Supervisor:
         self.group_restarts = 0
         self.failed: str | None = None  # why the run gave up
         self.printed: dict[int, int] = {}  # worker -> last epoch printed
+        # Rows written before this hp-run started are not this run's: a resumed run keeps the epochs of its
+        # checkpoint, and a run whose checkpoint is gone finds the old rows until its workers set them aside.
+        # Printed with this planner's status, they would read as the run's progress.
+        self.started_at = time.time()
         self.watch: PlannerWatch | None = None
 
     # ---- planner ----------------------------------------------------------------------
@@ -389,7 +393,7 @@ class Supervisor:
         shown = range(1) if in_group(c) else range(c.workers)  # in a group every row carries the group's figures
         for i in shown:
             for row in read_metrics(self.run_dir / f"worker-{i}" / "metrics.jsonl"):
-                if row["epoch"] <= self.printed.get(i, -1):
+                if row["epoch"] <= self.printed.get(i, -1) or row.get("time", 0.0) < self.started_at:
                     continue
                 self.printed[i] = row["epoch"]
                 prefix = f"group of {c.workers}" if in_group(c) else f"worker-{i}"
@@ -461,6 +465,9 @@ def main(c: RunConfig) -> int:
         signal.signal(s, on_signal)
 
     sup = Supervisor(c, run_dir, fabric)
+    resume_at = min(_checkpoint_epoch(run_dir / f"worker-{i}") for i in range(c.workers))
+    if resume_at > 0:
+        say(f"resuming from the workers' checkpoints: epoch {resume_at} on")
     try:
         if c.planner is PlannerMode.ON:
             sup.start_planner()

@@ -51,3 +51,31 @@ def test_a_torn_last_line_is_set_aside_so_the_next_row_starts_a_line_of_its_own(
     aside = set_aside_rows_from(f, 2)
     assert aside is not None and aside.read_text().endswith('{"epoch": 2, "te')
     assert f.read_text() == rows_text([0, 1])
+
+
+def test_hp_run_prints_only_the_epochs_its_own_workers_wrote(tmp_path, capsys):
+    """A run dir holding an earlier run's rows (its checkpoint gone, or older than them): hp-run showed them
+    as this run's progress, next to this planner's status, and then skipped this run's epochs up to the
+    last old one."""
+    import time
+
+    from launcher.hp_run import Fabric, RunConfig, Supervisor
+
+    sup = Supervisor(RunConfig(workers=1, independent=True, run_dir=tmp_path), tmp_path, Fabric("tcp/127.0.0.1:1"))
+    worker_dir = tmp_path / "worker-0"
+    worker_dir.mkdir()
+    old = sup.started_at - 3600.0
+
+    def row(epoch: int, when: float, success: float) -> str:
+        return json.dumps({"epoch": epoch, "test_success": success, "train_success": 0.0, "episodes": 100 * (epoch + 1),
+                           "env_steps_per_s": 90.0, "time": when}) + "\n"
+
+    (worker_dir / "metrics.jsonl").write_text(row(0, old, 0.11) + row(1, old, 0.22) + row(2, old, 0.33))
+    sup.print_new_epochs()
+    assert capsys.readouterr().out == ""
+    # This run's workers set the old rows aside and write epoch 0 again, then 1.
+    (worker_dir / "metrics.jsonl").write_text(row(0, time.time(), 0.44) + row(1, time.time(), 0.55))
+    sup.print_new_epochs()
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split("|")[0].strip() for line in out] == ["worker-0 epoch   0", "worker-0 epoch   1"]
+    assert "test 0.44" in out[0] and "test 0.55" in out[1]
