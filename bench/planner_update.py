@@ -23,8 +23,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from planner_service import checkpoint as ckpt  # noqa: E402
 from planner_service.planner import PlannerSettings, TaskPlanner  # noqa: E402
-
-TINY = torch.finfo(torch.float32).tiny
+from bench.update_denormals import denormals  # noqa: E402  (one count of denormals for both benches)
 
 
 @dataclass
@@ -35,11 +34,6 @@ class Args:
     """Rounds of (flush off, flush on); each times --steps train steps per planner."""
     steps: int = 300
     """Train steps per timing."""
-
-
-def denormals(tensors: list[torch.Tensor]) -> tuple[int, int]:
-    n = sum(int(((t.abs() > 0) & (t.abs() < TINY)).sum()) for t in tensors)
-    return n, sum(t.numel() for t in tensors)
 
 
 def planner_tensors(p: TaskPlanner) -> dict[str, list[torch.Tensor]]:
