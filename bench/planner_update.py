@@ -16,14 +16,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from planner_service import checkpoint as ckpt  # noqa: E402
 from planner_service.planner import PlannerSettings, TaskPlanner  # noqa: E402
-from bench.update_denormals import denormals  # noqa: E402  (one count of denormals for both benches)
+from bench.update_denormals import denormals, print_times, time_flush_off_and_on  # noqa: E402  (shared with it)
 
 
 @dataclass
@@ -61,21 +60,14 @@ def main(args: Args) -> None:
         n, total = denormals(tensors)
         print(f"| {name} | {n:,} ({n / total:.0%}) | {total:,} |")
 
-    times: dict[tuple[str, bool], list[float]] = {}
-    for _ in range(args.rounds):
-        for flush in (False, True):
-            torch.set_flush_denormal(flush)
-            for name, fresh in (("fresh planner", True), ("the checkpoint's state", False)):
-                p = make(fresh)  # every timing starts from the same state
-                p.train_step()  # the optimiser's first-step setup is not an update's cost
-                t = time.process_time()
-                for _ in range(args.steps):
-                    p.train_step()
-                times.setdefault((name, flush), []).append(1000 * (time.process_time() - t) / args.steps)
-    print("\n| state | flush denormals | CPU ms per train step (median of rounds) | all rounds |\n| --- | --- | --- | --- |")
-    for (name, flush), ms in times.items():
-        print(f"| {name} | {'on' if flush else 'off'} | {np.median(ms):.2f} | {', '.join(f'{m:.2f}' for m in ms)} |")
+    def steps_of(fresh: bool):
+        p = make(fresh)  # every timing starts from the same state
+        p.train_step()  # the optimiser's first-step setup is not an update's cost
+        return lambda: [p.train_step() for _ in range(args.steps)]
 
+    times = time_flush_off_and_on({"fresh planner": lambda: steps_of(True), "the checkpoint's state": lambda: steps_of(False)},
+                                  args.steps, args.rounds, clock=time.process_time)
+    print_times(times, "CPU ms per train step (median of rounds)", digits=2)
 
 if __name__ == "__main__":
     main(tyro.cli(Args))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +38,29 @@ class Args:
 def denormals(tensors: list[torch.Tensor]) -> tuple[int, int]:
     n = sum(int(((t.abs() > 0) & (t.abs() < TINY)).sum()) for t in tensors)
     return n, sum(t.numel() for t in tensors)
+
+
+def time_flush_off_and_on(runs: dict[str, Callable[[], Callable[[], None]]], units: int, rounds: int,
+                          clock: Callable[[], float] = time.perf_counter) -> dict[tuple[str, bool], list[float]]:
+    """ms per unit of work of each run, with `torch.set_flush_denormal` off and on, alternating, `rounds` times.
+    runs: name -> a function that sets up a fresh state and returns the work to time (`units` units of it)."""
+    times: dict[tuple[str, bool], list[float]] = {}
+    for _ in range(rounds):
+        for flush in (False, True):
+            torch.set_flush_denormal(flush)
+            for name, setup in runs.items():
+                work = setup()
+                t = clock()
+                work()
+                times.setdefault((name, flush), []).append(1000 * (clock() - t) / units)
+    torch.set_flush_denormal(False)
+    return times
+
+
+def print_times(times: dict[tuple[str, bool], list[float]], what: str, digits: int) -> None:
+    print(f"\n| state | flush denormals | {what} | all rounds |\n| --- | --- | --- | --- |")
+    for (name, flush), ms in times.items():
+        print(f"| {name} | {'on' if flush else 'off'} | {np.median(ms):.{digits}f} | {', '.join(f'{m:.{digits}f}' for m in ms)} |")
 
 
 def agent_tensors(agent: DDPGAgent) -> dict[str, list[torch.Tensor]]:
@@ -73,20 +97,13 @@ def main(args: Args) -> None:
         n, total = denormals(tensors)
         print(f"| {name} | {n:,} ({n / total:.0%}) | {total:,} |")
 
-    times: dict[tuple[str, bool], list[float]] = {}
-    for _ in range(args.rounds):
-        for flush in (False, True):
-            torch.set_flush_denormal(flush)
-            for name, agent in (("fresh agent", fresh), ("the checkpoint's state", late)):
-                a = copy.deepcopy(agent)  # every timing starts from the same state
-                t = time.perf_counter()
-                for b in batches:
-                    a.update(b)
-                times.setdefault((name, flush), []).append(1000 * (time.perf_counter() - t) / args.updates)
-    print("\n| state | flush denormals | ms per update (median of rounds) | all rounds |\n| --- | --- | --- | --- |")
-    for (name, flush), ms in times.items():
-        print(f"| {name} | {'on' if flush else 'off'} | {np.median(ms):.1f} | {', '.join(f'{m:.1f}' for m in ms)} |")
+    def updates_of(agent: DDPGAgent) -> Callable[[], None]:
+        a = copy.deepcopy(agent)  # every timing starts from the same state
+        return lambda: [a.update(b) for b in batches]
 
+    times = time_flush_off_and_on({"fresh agent": lambda: updates_of(fresh),
+                                   "the checkpoint's state": lambda: updates_of(late)}, args.updates, args.rounds)
+    print_times(times, "ms per update (median of rounds)", digits=1)
 
 if __name__ == "__main__":
     main(tyro.cli(Args))
