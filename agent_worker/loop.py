@@ -190,6 +190,7 @@ class Worker:
             p.sync_time_s += self.group.sync_time_s - sync_before
             self.wall_time += spent
         test_started = time.perf_counter()
+        test_envs_before = [env_state(e) for e in self.test_envs]
         test = self.evaluate(c.test_episodes, use_planner=True)
 
         def mean(values: list[float]) -> float:
@@ -208,7 +209,15 @@ class Worker:
             "buffer_episodes": self.buffer.n_episodes,
         }
         if self.planner is not None:
+            # Without plans on the same starts and goals; then the test envs go on as if only the planned episodes
+            # had been played. So the two measures are paired, and an HP run tests on the goals a HER run of its
+            # seed tests on, every epoch (the direct episodes used to draw goals of their own).
+            test_envs_after = [env_state(e) for e in self.test_envs]
+            for env, state in zip(self.test_envs, test_envs_before):
+                restore_env_state(env, state)
             direct = self.evaluate(c.test_episodes, use_planner=False)
+            for env, state in zip(self.test_envs, test_envs_after):
+                restore_env_state(env, state)
             metrics.update(
                 test_success_direct=direct["success_rate"],
                 test_plan_share=test["plan_share"],

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from agent_worker.config import StoredGoal, WorkerConfig
+from agent_worker.envs import env_state
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.loop import Worker
 from agent_worker.rollout import run_episodes
@@ -98,3 +99,18 @@ def test_vanilla_and_hp_share_the_code_path(ready):
     on = Worker(cfg, planner=StartIsFirstSubgoal(ready=ready), sink=RecordingSink()).train_epoch()
     same = on["critic_loss"] == off["critic_loss"]
     assert same == (not ready)
+
+
+@pytest.mark.parametrize("ready", [True, False])
+def test_hp_tests_on_the_goals_a_her_run_of_its_seed_tests_on(ready):
+    """The test episodes without plans replay the planned ones' starts and goals and leave the test envs where
+    the planned ones did: an HP worker's test envs stay those of a HER worker of its seed, epoch after epoch
+    (before, its direct episodes drew goals of their own, so the two runs tested on other goals from epoch 1)."""
+    cfg = WorkerConfig(**{**TINY, "seed": 5, "test_episodes": 3})
+    off = Worker(cfg)
+    on = Worker(cfg, planner=StartIsFirstSubgoal(ready=ready), sink=RecordingSink())
+    for _ in range(3):
+        m_off, m_on = off.train_epoch(), on.train_epoch()
+        assert [env_state(e) for e in on.test_envs] == [env_state(e) for e in off.test_envs]
+        if not ready:  # no plans: the same policy on the same goals, twice
+            assert m_on["test_success_direct"] == m_on["test_success"] == m_off["test_success"]
