@@ -157,12 +157,14 @@ def test_making_a_maze_leaves_no_model_file_behind(env_id, tmp_path, monkeypatch
 @pytest.mark.learning
 @pytest.mark.timeout(900)
 def test_point_maze_u_learns_through_hp_run_with_plans_on_the_zero_one_path(tmp_path):
-    """PointMazeU-v3 through hp-run with the planner on, 100 episodes (5 epochs of 10 cycles, 10 test episodes
+    """PointMazeU-v3 through hp-run with the planner on, 140 episodes (7 epochs of 10 cycles, 10 test episodes
     each): the worker declares the maze's radius, the planner qualifies at 2 x 0.45 and plans, the plans (2-D)
     are followed, the critic's values are those of a 0/1 task (> 0; the old [-1/(1-gamma), 0] clip held them
-    at <= 0), and the policy learns: an epoch with plans reaches >= 0.3 test success. Measured first with
-    exactly these flags, seeds 0-2 (docs/results.md, section 7): the best epoch with plans reached 0.9, 0.7
-    and 0.8."""
+    at <= 0), and the policy learns: an epoch with plans reaches >= 0.3 test success. Plans come when the
+    planner has trained 1,000 steps, so in the worker's epoch 3 or 4 depending on the machine: on the 2-core
+    AMD VM of 2026-12-17, epoch 4, and with 5 epochs the test rested on that one epoch's 10 episodes (0.1-0.5
+    in the 5 runs whose figures were kept, 2 of them under 0.3). With 7, seed 0 there: best planned epoch 0.7 and 0.9 (two runs); seeds
+    1 and 2 with 6 epochs: 0.9 and 0.7 (docs/results.md, section 7)."""
     import subprocess
     import sys
 
@@ -170,14 +172,14 @@ def test_point_maze_u_learns_through_hp_run_with_plans_on_the_zero_one_path(tmp_
 
     proc = subprocess.run(
         [sys.executable, "-m", "launcher", "--env", "PointMazeU-v3", "--workers", "1", "--planner", "on",
-         "--epochs", "5", "--cycles", "10", "--warmup-episodes", "20", "--port", "0", "--run-dir", str(tmp_path),
+         "--epochs", "7", "--cycles", "10", "--warmup-episodes", "20", "--port", "0", "--run-dir", str(tmp_path),
          "--worker-args=--test-episodes 10 --no-tensorboard"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=840)
     assert proc.returncode == 0, proc.stdout[-3000:]
     planner_log = (tmp_path / "planner" / "planner.log").read_text()
     assert "new task PointMazeU-v3: goal size 2, k 4, distance threshold 0.45 (declared by its worker)" in planner_log
     rows = read_metrics(tmp_path / "worker-0" / "metrics.jsonl")
-    assert [r["episodes"] for r in rows] == [20, 40, 60, 80, 100]
+    assert [r["episodes"] for r in rows] == [20, 40, 60, 80, 100, 120, 140]
     planned = [r for r in rows if r["plan_share"] > 0]
     assert planned and rows[-1]["planner_version"] > 0  # plans arrived and were followed
     assert all(r["q_mean"] > 1.0 for r in rows)  # measured 5.2-6.9 after the first epoch, 79-96 after the last
