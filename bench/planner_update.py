@@ -44,6 +44,7 @@ def main(args: Args) -> None:
     torch.set_num_threads(1)
     state = ckpt.load(args.checkpoint)["planner"]
     settings = PlannerSettings(goal_dim=int(state["settings_goal_dim"]), k=int(state["settings_k"]))
+
     def make(fresh: bool) -> TaskPlanner:
         """A planner of the checkpoint's labels and normaliser; with its model and optimiser, or new ones."""
         p = TaskPlanner(settings)
@@ -68,6 +69,7 @@ def main(args: Args) -> None:
     times = time_flush_off_and_on({"fresh planner": lambda: steps_of(True), "the checkpoint's state": lambda: steps_of(False)},
                                   args.steps, args.rounds, clock=time.process_time)
     print_times(times, "CPU ms per train step (median of rounds)", digits=2)
+
 
 if __name__ == "__main__":
     main(tyro.cli(Args))

@@ -105,5 +105,6 @@ def main(args: Args) -> None:
                                    "the checkpoint's state": lambda: updates_of(late)}, args.updates, args.rounds)
     print_times(times, "ms per update (median of rounds)", digits=1)
 
+
 if __name__ == "__main__":
     main(tyro.cli(Args))

@@ -163,8 +163,8 @@ def test_point_maze_u_learns_through_hp_run_with_plans_on_the_zero_one_path(tmp_
     at <= 0), and the policy learns: an epoch with plans reaches >= 0.3 test success. Plans come when the
     planner has trained 1,000 steps, so in the worker's epoch 3 or 4 depending on the machine: on the 2-core
     AMD VM of 2026-12-17, epoch 4, and with 5 epochs the test rested on that one epoch's 10 episodes (0.1-0.5
-    in the 5 runs whose figures were kept, 2 of them under 0.3). With 7, seed 0 there: best planned epoch 0.7 and 0.9 (two runs); seeds
-    1 and 2 with 6 epochs: 0.9 and 0.7 (docs/results.md, section 7)."""
+    in the 5 runs whose figures were kept, 2 of them under 0.3). With 7, seed 0 there: best planned epoch 0.7
+    and 0.9 (two runs); seeds 1 and 2 with 6 epochs: 0.9 and 0.7 (docs/results.md, section 7)."""
     import subprocess
     import sys
 
