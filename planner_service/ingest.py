@@ -33,6 +33,12 @@ class MarkLost:
     seq: int
 
 
+@dataclass(frozen=True)
+class Replayed:
+    """An episode that came back by replay repair, not on the live path (counted apart: `replayed`)."""
+    msg: m.EpisodeMsg
+
+
 class Ingest:
     def __init__(self, book: TaskBook, settings_for: Callable[[str, int, float | None, float | None], PlannerSettings],
                  max_payload_bytes: int,
@@ -85,12 +91,14 @@ class Ingest:
             keep = sorted(self.last_heard.items(), key=lambda kv: kv[1])[len(self.last_heard) // 2:]
             self.last_heard = dict(keep)
 
-    def enqueue(self, item: m.EpisodeMsg | MarkLost) -> None:
+    def enqueue(self, item: m.EpisodeMsg | MarkLost, replayed: bool = False) -> None:
         """A decoded episode (a replayed one: at most one replay's worth) or a MarkLost, applied in order
         with the rest."""
         if isinstance(item, m.EpisodeMsg):
             with self._bytes_lock:
                 self._queued_bytes += item.achieved_goals.nbytes
+            if replayed:
+                item = Replayed(item)
         self.queue.put(item)
 
     @property
@@ -98,7 +106,7 @@ class Ingest:
         return self._queued_bytes
 
     # ---- the ingest thread ---------------------------------------------------------------------
-    def apply(self, msg: m.EpisodeMsg) -> None:
+    def apply(self, msg: m.EpisodeMsg, replayed: bool = False) -> None:
         ts = self.book.create(msg.task)
         if ts is None:
             self._refuse_task(msg.task)
@@ -134,6 +142,7 @@ class Ingest:
                 return
             ts.bounds.observe(msg.achieved_goals)
             ts.received += 1
+            ts.replayed += replayed
             ts.note_group(msg.worker_id, msg.info)
             qualified = ts.planner.ingest(msg.achieved_goals)
         if qualified:
@@ -164,12 +173,13 @@ class Ingest:
                 if isinstance(item, MarkLost):
                     self.mark_lost(item)
                 else:
+                    msg = item.msg if isinstance(item, Replayed) else item
                     with self._bytes_lock:
-                        self._queued_bytes -= item.achieved_goals.nbytes
-                    self.apply(item)
+                        self._queued_bytes -= msg.achieved_goals.nbytes
+                    self.apply(msg, replayed=isinstance(item, Replayed))
             except Exception as e:
                 log.exception("ingest failed: %s", e)
-                self.book.reject(getattr(item, "task", None), m.INTERNAL, str(e))
+                self.book.reject(getattr(getattr(item, "msg", item), "task", None), m.INTERNAL, str(e))
 
     def drain(self, timeout_s: float = 5.0) -> None:
         """Waits until the queue is empty (at shutdown, and in tests)."""

@@ -202,7 +202,7 @@ class Queries:
                 f"{tr['updates_dropped']} dropped")
             parts.append(f"{t}: eps {st['episodes_received']} qual {st['qualified']} buf {st['buffer_fill']} "
                          f"steps {st['train_steps']} loss {loss} ready {st['ready']} rej {st['rejected_total']} "
-                         f"dup {st['duplicates']} miss {st['missing']}{behind}{groups}")
+                         f"dup {st['duplicates']} miss {st['missing']} replayed {st['replayed']}{behind}{groups}")
         return f"status: workers {len(self.live_workers())}; " + ("; ".join(parts) if parts else "no tasks yet")
 
     def _error(self, query: zenoh.Query, code: str, message: str) -> None:

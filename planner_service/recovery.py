@@ -63,6 +63,7 @@ class Checkpoints:
                 ts.tracker.load(state["tracker"])
                 ts.received = int(state["received"])
                 ts.duplicates = int(state["duplicates"])
+                ts.replayed = int(state.get("replayed", 0))  # older checkpoints did not count them
                 ts.rejected = Counter({k: int(v) for k, v in state["rejected"].items()})
                 ts.last_ckpt_step = p.train_steps
                 log.info("restored %s: buffer %d, train steps %d, qualified %d", task, p.filled, p.train_steps,
@@ -76,7 +77,7 @@ class Checkpoints:
         remote = ts.planner.fetch_remote_state()  # a trainer process's answer: not under the ingest lock
         with self.ingest_lock:
             state = {"planner": ts.planner.state_dict(remote), "tracker": ts.tracker.state(), "received": ts.received,
-                     "duplicates": ts.duplicates, "rejected": dict(ts.rejected), "task": ts.task,
+                     "duplicates": ts.duplicates, "replayed": ts.replayed, "rejected": dict(ts.rejected), "task": ts.task,
                      "bounds": ts.bounds.state()}
         path = ckpt.save(self.root, ts.task, state)
         ts.last_ckpt_step = state["planner"]["train_steps"]
@@ -197,7 +198,7 @@ class Repair:
             if msg.task != task:
                 self.book.reject(task, m.BAD_FIELD, "replayed episode of another task")
                 continue
-            self.ingest.enqueue(msg)
+            self.ingest.enqueue(msg, replayed=True)
             got += 1
         if stream and first_stream == stream and first_seq is not None and first_seq > from_seq:
             # The worker's cache starts after our gap: those episodes are gone.

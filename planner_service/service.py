@@ -156,6 +156,7 @@ class PlannerService:
         for t in self._threads:
             t.join(timeout=10)
         self._threads.clear()
+        log.info("final " + self.status_line())  # after the ingest queue's last episode
         for ts in list(self.book.tasks.values()):
             try:
                 self.checkpoints.save(ts)

@@ -36,6 +36,7 @@ class TaskState:
         self.duplicates = 0
         self.replay_invalid: Counter = Counter()  # code -> replies to replay requests that failed validation
         self.received = 0
+        self.replayed = 0  # of `received`: came by replay repair, lost on the live path (0 on a sound fabric)
         self.queries = Counter()
         self.last_ckpt_step = 0
         # group id -> {"size": n, "members": {worker_id: rank}}, from each member's latest episode
@@ -89,6 +90,7 @@ class TaskState:
             "rejected": dict(self.rejected),
             "rejected_total": sum(self.rejected.values()),
             "duplicates": self.duplicates,
+            "replayed": self.replayed,
             "replay_invalid": dict(self.replay_invalid),
             "missing": self.tracker.missing(),
             "seq_jumps": self.tracker.jumps(),

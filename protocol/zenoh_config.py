@@ -152,6 +152,11 @@ def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, worker: str = WORKER_ID
     worker_rules = [
         {"id": "worker-episodes", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
          "key_exprs": [f"{p}/*/episodes"]},
+        # A worker's publisher sends only where it knows a subscriber (Zenoh's write-side filtering): denied
+        # the planner's subscription, it put its first episodes and then nothing, and replay repair had to
+        # fetch every later one. Egress only: the worker learns of the subscriber, it cannot subscribe.
+        {"id": "worker-episodes-subscriber", "messages": ["declare_subscriber"], "flows": ["egress"],
+         "permission": "allow", "key_exprs": [f"{p}/*/episodes"]},
         {"id": "worker-presence", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
          "key_exprs": [f"{p}/*/workers/*"]},
         {"id": "worker-replay", "messages": ["declare_queryable", "query", "reply"], "flows": both,

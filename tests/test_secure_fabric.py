@@ -124,7 +124,8 @@ def test_hp_run_secure_trains_with_plans_over_mutual_tls(tmp_path):
     # the workers' episodes reached the planner and its plans came back, over TLS, through the access control
     assert any(r["plan_share"] > 0 for i in range(2) for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl"))
     last = [x for x in (run / "planner" / "planner.log").read_text().splitlines() if "status: workers" in x][-1]
-    assert " eps 36 " in last and " miss 0" in last, last
+    # all of them on the live path: none had to be fetched by replay repair
+    assert " eps 36 " in last and " miss 0 replayed 0" in last, last
 
 
 def test_the_planner_as_a_client_of_a_separate_secure_router(tmp_path):
@@ -160,6 +161,12 @@ def test_the_planner_as_a_client_of_a_separate_secure_router(tmp_path):
                    if r.ok is not None]
         assert len(replies) == 1 and isinstance(codec.decode_reply(replies[0]), m.SubgoalReply)
         assert wait_for(lambda: worker.status() is not None and worker.status()["workers"] == [f"{TASK}/w0"], 10)
+        # Episodes put once the worker's publisher has settled go on the live path, not by replay repair
+        # (the router told the worker of the planner's subscription: Zenoh sends puts only where it knows one).
+        for _ in range(5):
+            worker.publish_episode(traj(rng), np.ones(3), True)
+        assert wait_for(lambda: svc.tasks[TASK].stats()["episodes_received"] == 10, 10)
+        assert svc.tasks[TASK].stats()["replayed"] == 0
         assert stolen == []  # a worker cannot subscribe to the others' episodes
         rival.undeclare()
         worker.close()
