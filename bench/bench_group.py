@@ -75,8 +75,18 @@ def group_rows(run_dir: Path) -> list[dict]:
     return read_metrics(run_dir / "worker-0" / "metrics.jsonl")
 
 
+def epochs_for(args: Args, group: int) -> int:
+    return args.total_episodes // (group * 100)
+
+
+def budget_for(args: Args, group: int) -> int:
+    """The episodes a run of this group size gets in all: the budget rounded down to whole epochs
+    (9,900 of 10,000 for a group of 3)."""
+    return epochs_for(args, group) * group * 100
+
+
 def run_one(args: Args, group: int, seed: int, run_dir: Path) -> None:
-    epochs = args.total_episodes // (group * 100)
+    epochs = epochs_for(args, group)
     if (run_dir / STOPPED).is_file() or len(group_rows(run_dir)) >= epochs:
         print(f"{run_dir}: finished, skipped", flush=True)
         return
@@ -146,7 +156,7 @@ def report(args: Args, out: Path) -> str:
                 continue
             summaries.setdefault(group, []).append(s)
             state = (" (stopped: held 0.9)" if s["stopped_by_rule"] else
-                     " (unfinished: running, or stopped short)" if s["episodes"] < args.total_episodes else "")
+                     " (unfinished: running, or stopped short)" if s["episodes"] < budget_for(args, group) else "")
             lines.append(f"| {group} | {seed} | {s['episodes']:,}{state} | "
                          f"{_cell(s['episodes_to_0.5'])} | {_cell(s['episodes_to_0.9'])} | "
                          f"{_cell(s['minutes_to_0.9'], '{:.0f}')} | {s['final_success']:.2f} | {100 * s['sync_share']:.1f} % | "
@@ -178,7 +188,7 @@ def paired_against(args: Args, out: Path, control: Path) -> str:
                               "reach_0.5": [s["episodes_to_0.5"] for _, s in runs],
                               "reach_0.9": [s["episodes_to_0.9"] for _, s in runs],
                               "episodes_per_run": [s["episodes"] for _, s in runs]}
-        table = paired_table(summary, control=control.name, budget=args.total_episodes)
+        table = paired_table(summary, control=control.name, budget=budget_for(args, group))
         if table and any(summary[out.name]["runs"]):
             parts.append(f"Group of {group}, paired by seed with {control}:\n\n{table}")
     return "\n\n".join(parts)
