@@ -142,7 +142,7 @@ class Ingest:
                 return
             ts.bounds.observe(msg.achieved_goals)
             ts.received += 1
-            ts.replayed += replayed
+            ts.replayed += int(replayed)
             ts.note_group(msg.worker_id, msg.info)
             qualified = ts.planner.ingest(msg.achieved_goals)
         if qualified:

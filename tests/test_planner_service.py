@@ -278,6 +278,7 @@ def test_episodes_published_while_planner_is_down_are_recovered(port, client_ses
         assert wait_for(lambda: task_stats(svc).get("episodes_received") == total, 30), task_stats(svc)
         st = task_stats(svc)
         assert st["missing"] == 0 and st["rejected_total"] == 0
+        assert st["replayed"] >= 100  # the ones put while it was down: no live path could bring them
         assert svc.tasks[TASK].tracker.streams[("w0", w.stream)].hi == total  # every seq 0..total-1 seen once
     finally:
         w.close()
