@@ -10,6 +10,9 @@ steps/s; then a curve (mean +- std over seeds, each seed a thin line) per group 
 
     python bench/bench_group.py --groups 2 3 --seeds 0 1 2
     python bench/bench_group.py --groups 2 3 --seeds 0 1 2 --aggregate-only
+    python bench/bench_group.py --groups 2 --seeds 0 1 2 3 4 --planner on --out results/group-FetchPush-v4-on-w50 \
+        --aggregate-only --compare-with results/group-FetchPush-v4-off results/group-FetchPush-v4-off-epyc \
+        --label "HP time-sample, warm-up 50" --control-label HER
 
 The same command again resumes unfinished runs from their checkpoints and skips finished ones.
 """
@@ -28,7 +31,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from curves import held_at_least, paired_table  # noqa: E402
+from curves import held_at_least, mean_success_over_budget, paired_difference, paired_table  # noqa: E402
 
 from agent_worker.metrics import read_metrics  # noqa: E402
 
@@ -62,9 +65,16 @@ class Args:
     --run-args="--warmup-episodes=100 --planner-args='--trainer thread'"."""
     lone_runs: Path | None = Path("results/worker-FetchPush-v4")
     """bench_worker.py's output for the same env: its seeds' curves (one lone worker each) are drawn beside."""
-    compare_with: Path | None = None
-    """Another --out of this script (e.g. results/group-FetchPush-v4-off for HER): the report adds, per group size,
-    this folder's episodes to 0.5 / 0.9 over that one's on the same seeds, with a bootstrap interval."""
+    compare_with: list[Path] = field(default_factory=list)
+    """Other --out folders of this script holding the control (e.g. results/group-FetchPush-v4-off for HER): the
+    report adds, per group size, this folder's episodes to 0.5 / 0.9 over the control's on the same seeds, and the
+    paired difference of their mean success over the budget, with bootstrap intervals. Several folders: each seed's
+    control run is the one of the last folder that holds it (a re-run of a seed on the machine this folder's run
+    of it had)."""
+    label: str = ""
+    """This folder's method in the paired report and plot (default: the folder's name)."""
+    control_label: str = ""
+    """The control's (default: its folders' names)."""
 
 
 def run_dir_for(out: Path, group: int, seed: int) -> Path:
@@ -169,63 +179,132 @@ def report(args: Args, out: Path) -> str:
             if rows:
                 lone[seed] = [(r["episodes"], r["test_success"]) for r in rows]
     _plot(summaries, lone, out / "curve.png", f"{args.env}, planner {args.planner}: training groups")
-    if args.compare_with is not None:
+    if args.compare_with:
         lines += ["", paired_against(args, out, args.compare_with)]
     text = "\n".join(lines) + "\n"
     (out / "report.md").write_text(text)
     return text
 
 
-def paired_against(args: Args, out: Path, control: Path) -> str:
-    """This folder's runs against `control`'s, seed by seed, per group size (curves.paired_table)."""
+def control_runs(folders: list[Path], group: int, seeds: list[int]) -> dict[int, Path]:
+    """Per seed, the control's run: that of the last folder in ``folders`` that holds one."""
+    runs = {}
+    for folder in folders:
+        for seed in seeds:
+            if summarise(run_dir_for(folder, group, seed)) is not None:
+                runs[seed] = run_dir_for(folder, group, seed)
+    return runs
+
+
+def paired_against(args: Args, out: Path, controls: list[Path]) -> str:
+    """This folder's runs against the control's, seed by seed, per group size: episodes to 0.5 / 0.9
+    (curves.paired_table) and the mean test success over the budget (curves.paired_difference)."""
+    control = args.control_label or "+".join(c.name for c in controls)
+    method = args.label or out.name
     parts = []
     for group in args.groups:
-        summary = {}
-        for label, folder in ((out.name, out), (control.name, control)):
-            runs = [(run_dir_for(folder, group, seed), summarise(run_dir_for(folder, group, seed))) for seed in args.seeds]
-            runs = [(d, s) for d, s in runs if s is not None]
-            summary[label] = {"runs": [d.name for d, _ in runs],
-                              "reach_0.5": [s["episodes_to_0.5"] for _, s in runs],
-                              "reach_0.9": [s["episodes_to_0.9"] for _, s in runs],
-                              "episodes_per_run": [s["episodes"] for _, s in runs]}
-        table = paired_table(summary, control=control.name, budget=budget_for(args, group))
-        if table and any(summary[out.name]["runs"]):
-            parts.append(f"Group of {group}, paired by seed with {control}:\n\n{table}")
+        runs = {method: {seed: run_dir_for(out, group, seed) for seed in args.seeds
+                           if summarise(run_dir_for(out, group, seed)) is not None},
+                control: control_runs(controls, group, args.seeds)}
+        summaries = {label: {seed: summarise(d) for seed, d in by_seed.items()} for label, by_seed in runs.items()}
+        summary = {label: {"runs": [d.name for d in by_seed.values()],
+                           "reach_0.5": [s["episodes_to_0.5"] for s in summaries[label].values()],
+                           "reach_0.9": [s["episodes_to_0.9"] for s in summaries[label].values()],
+                           "episodes_per_run": [s["episodes"] for s in summaries[label].values()]}
+                   for label, by_seed in runs.items()}
+        table = paired_table(summary, control=control, budget=budget_for(args, group))
+        if not (table and runs[method]):
+            continue
+        sources = "; ".join(f"seed {seed}: {d.parent}" for seed, d in sorted(runs[control].items()))
+        picture = f"paired-g{group}.png"
+        _plot_pair(group, method, control, summaries, out / picture, f"{args.env}, groups of {group}, paired seeds")
+        parts.append(f"Group of {group}, paired by seed with {control} ({sources}):\n\n{table}\n\n"
+                     + budget_mean_table(args, group, method, control, summaries) + f"\n\n![paired]({picture})")
     return "\n\n".join(parts)
 
 
-def _plot(summaries: dict[int, list[dict]], lone: dict[int, list[tuple[int, float]]], path: Path, title: str) -> None:
+def budget_mean_table(args: Args, group: int, method: str, control: str, summaries: dict[str, dict[int, dict]]) -> str:
+    """Fig. 8's measure, paired: each seed's mean test success over the budget's epochs (a run the stop rule ended
+    held at the level it kept, curves.mean_success_over_budget), and the mean difference over the seeds."""
+    epochs = epochs_for(args, group)
+
+    def budget_mean(s: dict) -> float | None:
+        return mean_success_over_budget([y for _, y in s["curve"]], epochs, args.stop_at, args.stop_patience)
+
+    means = {label: {seed: budget_mean(s) for seed, s in by_seed.items()} for label, by_seed in summaries.items()}
+    seeds = sorted(seed for seed in means[method] if means[method][seed] is not None
+                   and means[control].get(seed) is not None)
+    unfinished = sorted((set(means[method]) & set(means[control])) - set(seeds))
+    lines = [f"Mean test success over the budget ({budget_for(args, group):,} episodes; a run stopped by the rule "
+             f"held at its last {args.stop_patience} epochs' level):", "",
+             f"| seed | {method} | {control} | difference |", "| --- | --- | --- | --- |"]
+    lines += [f"| {seed} | {means[method][seed]:.3f} | {means[control][seed]:.3f} | "
+              f"{means[method][seed] - means[control][seed]:+.3f} |" for seed in seeds]
+    if seeds:
+        d = paired_difference([means[method][s] for s in seeds], [means[control][s] for s in seeds])
+        lines.append(f"| mean over {len(seeds)} | {np.mean([means[method][s] for s in seeds]):.3f} | "
+                     f"{np.mean([means[control][s] for s in seeds]):.3f} | {d['mean']:+.3f} (95 % bootstrap interval "
+                     f"{d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f}; ahead on {d['ahead']}, behind on {d['behind']}) |")
+    if unfinished:
+        lines += ["", f"Left out, unfinished: seed{'s' if len(unfinished) > 1 else ''} {', '.join(map(str, unfinished))}."]
+    return "\n".join(lines)
+
+
+def _draw_runs(ax, runs: list[dict], step: int, color: str, label: str) -> None:
+    """Each run a thin line, and the mean +- std over the runs that got that far (a run stopped by the rule is
+    held at its last level)."""
+    for r in runs:
+        x, y = zip(*r["curve"])
+        ax.plot(x, y, color=color, lw=0.7, alpha=0.5)
+    grid = np.arange(step, max(x for r in runs for x, _ in r["curve"]) + 1, step)
+    ys = np.array([np.interp(grid, *zip(*r["curve"]), right=r["final_success"] if r["stopped_by_rule"] else np.nan)
+                   for r in runs])
+    mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
+    ax.plot(grid, mean, color=color, lw=2, label=f"{label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+    ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.15)
+
+
+def _figure(title: str):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if not summaries:
-        return
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
-    for seed, curve in sorted(lone.items()):
-        x, y = zip(*curve)
-        ax.plot(x, y, color="0.55", lw=0.9, ls="--", label="lone worker, same seeds (10 test episodes)" if seed == min(lone) else None)
-    for (group, runs), color in zip(sorted(summaries.items()), ("C0", "C1", "C2", "C3")):
-        for r in runs:
-            x, y = zip(*r["curve"])
-            ax.plot(x, y, color=color, lw=0.7, alpha=0.5)
-        grid = np.arange(100 * group, max(x for r in runs for x, _ in r["curve"]) + 1, 100 * group)
-        # Mean +- std over the seeds that got that far (a run stopped by the rule is held at its last level).
-        ys = np.array([np.interp(grid, *zip(*r["curve"]), right=r["final_success"] if r["stopped_by_rule"] else np.nan)
-                       for r in runs])
-        mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
-        ax.plot(grid, mean, color=color, lw=2, label=f"group of {group} ({len(runs)} seed{'s' if len(runs) > 1 else ''}, 50 test episodes)")
-        ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.15)
     ax.set_xlabel("training episodes, all members together")
     ax.set_ylabel("group test success")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)
     ax.grid(alpha=0.3)
+    return plt, fig, ax
+
+
+def _save(plt, fig, ax, path: Path) -> None:
     ax.legend(loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _plot(summaries: dict[int, list[dict]], lone: dict[int, list[tuple[int, float]]], path: Path, title: str) -> None:
+    if not summaries:
+        return
+    plt, fig, ax = _figure(title)
+    for seed, curve in sorted(lone.items()):
+        x, y = zip(*curve)
+        ax.plot(x, y, color="0.55", lw=0.9, ls="--", label="lone worker, same seeds (10 test episodes)" if seed == min(lone) else None)
+    for (group, runs), color in zip(sorted(summaries.items()), ("C0", "C1", "C2", "C3")):
+        _draw_runs(ax, runs, 100 * group, color, f"group of {group}, 50 test episodes")
+    _save(plt, fig, ax, path)
+
+
+def _plot_pair(group: int, method: str, control: str, summaries: dict[str, dict[int, dict]], path: Path,
+               title: str) -> None:
+    """The method's and the control's runs of one group size on the same axes."""
+    plt, fig, ax = _figure(title)
+    for label, color in ((control, "C7"), (method, "C3")):
+        _draw_runs(ax, list(summaries[label].values()), 100 * group, color, label)
+    _save(plt, fig, ax, path)
 
 
 def main(args: Args) -> None:

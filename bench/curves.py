@@ -7,7 +7,8 @@ cell says how many seeds did. "Final" is the mean test success of each seed's la
 epochs. Runs may differ in length; the table's episodes column then gives the shortest
 and the longest. Methods run on the same seeds are compared pair by pair: the ratio of
 their episodes to a level, with a bootstrap confidence interval over the seeds
-(`paired_ratio`).
+(`paired_ratio`), and their mean success over a budget by the paired difference
+(`paired_difference`).
 """
 from __future__ import annotations
 
@@ -144,6 +145,19 @@ def paired_ratio(summary: dict, method: str, control: str, level: float, budget:
             "method_reached": [tb[s][0] is not None for s in pairs], "control_reached": [cb[s][0] is not None for s in pairs],
             "neither": len(common) - len(pairs), "unfinished": len(both) - len(common),
             "ratio": float(x.sum() / y.sum()), "ci95": [float(lo), float(hi)]}
+
+
+def paired_difference(method: list[float], control: list[float], n_boot: int = 20_000, rng_seed: int = 0) -> dict:
+    """The mean of ``method`` - ``control`` over paired seeds, with a 95 % percentile bootstrap interval (pairs
+    resampled together): for a measure where more is better and no run is left out, such as the mean success
+    over the budget."""
+    diff = np.asarray(method, float) - np.asarray(control, float)
+    if diff.size == 0:
+        raise ValueError("no pairs")
+    idx = np.random.default_rng(rng_seed).integers(0, diff.size, size=(n_boot, diff.size))
+    lo, hi = np.percentile(diff[idx].mean(axis=1), [2.5, 97.5])
+    return {"mean": float(diff.mean()), "ci95": [float(lo), float(hi)], "ahead": int((diff > 0).sum()),
+            "behind": int((diff < 0).sum())}
 
 
 def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] = (0.5, 0.9),

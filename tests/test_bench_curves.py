@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from curves import (aggregate_runs, markdown_table, mean_success_over_budget, paired_ratio, paired_table,  # noqa: E402
-                    seed_of, share_of_seeds_reached)
+from curves import (aggregate_runs, markdown_table, mean_success_over_budget, paired_difference,  # noqa: E402
+                    paired_ratio, paired_table, seed_of, share_of_seeds_reached)
 
 
 def write_run(path: Path, successes: list[float], per_epoch: int = 100) -> Path:
@@ -104,3 +104,43 @@ def test_methods_are_compared_pair_by_pair_on_the_seeds_both_ran(tmp_path):
     assert "seed 1: 400 / >600" in row and "seed 2: >600 / 600" in row
     assert "(+1 where neither reached it) (+1 unfinished)" in row  # the budget: the longest run, 600
     assert paired_table({"hp": summary["hp"]}) == ""  # nothing to pair against
+
+
+def test_the_paired_difference_resamples_seeds_together():
+    d = paired_difference([0.6, 0.3, 0.6], [0.5, 0.2, 0.7])  # differences +0.1, +0.1, -0.1
+    assert d["mean"] == pytest.approx(0.1 / 3) and (d["ahead"], d["behind"]) == (2, 1)
+    # A resample of the one seed behind, 3 times over, has probability 1/27 > 2.5 %: the interval reaches it.
+    assert d["ci95"] == pytest.approx([-0.1, 0.1])
+    # Unpaired, the same means would be far less certain; paired, a constant lead has no spread at all.
+    assert paired_difference([0.9, 0.2, 0.5], [0.8, 0.1, 0.4])["ci95"] == pytest.approx([0.1, 0.1])
+    with pytest.raises(ValueError):
+        paired_difference([], [])
+
+
+def write_group_run(run_dir: Path, successes: list[float], group: int = 2) -> None:
+    path = run_dir / "worker-0" / "metrics.jsonl"
+    path.parent.mkdir(parents=True)
+    rows = [{"epoch": i, "group_episodes": (i + 1) * 100 * group, "group_test_success": s, "wall_time_s": 60.0 * (i + 1),
+             "sync_share": 0.2, "group_env_steps_per_s": 200.0} for i, s in enumerate(successes)]
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_a_group_benchmark_pairs_each_seed_with_the_control_run_of_the_last_folder_holding_it(tmp_path):
+    import bench_group
+
+    hp, her_old, her_rerun = tmp_path / "hp", tmp_path / "her", tmp_path / "her-rerun"
+    write_group_run(hp / "g2-s0", [0.5, 0.9, 0.9, 0.9])             # stopped by the rule at 800 episodes
+    (hp / "g2-s0" / bench_group.STOPPED).write_text("{}")
+    write_group_run(hp / "g2-s1", [0.1, 0.5, 0.6, 0.9, 0.9])
+    write_group_run(her_old / "g2-s0", [0.1, 0.2, 0.5, 0.5, 0.9])
+    write_group_run(her_old / "g2-s1", [0.0, 0.0, 0.0, 0.0, 0.0])   # superseded by the re-run below
+    write_group_run(her_rerun / "g2-s1", [0.1, 0.2, 0.3, 0.5, 0.5])
+    args = bench_group.Args(seeds=[0, 1], groups=[2], total_episodes=1000, lone_runs=None, planner="on", out=hp,
+                            compare_with=[her_old, her_rerun])
+    assert bench_group.control_runs(args.compare_with, 2, [0, 1]) == {0: her_old / "g2-s0", 1: her_rerun / "g2-s1"}
+    text = bench_group.report(args, hp)
+    assert "seed 0: 400 / 1000" in text and "seed 1: 800 / >1000" in text  # to 0.9: HP / HER, s1 from the re-run
+    # Over the budget's 5 epochs: seed 0's HP run held at 0.9 for the epoch it skipped.
+    assert "| 0 | 0.820 | 0.440 | +0.380 |" in text
+    assert "| 1 | 0.600 | 0.320 | +0.280 |" in text
+    assert "| mean over 2 | 0.710 | 0.380 | +0.330 (95 % bootstrap interval +0.280 to +0.380; ahead on 2, behind on 0) |" in text
