@@ -213,7 +213,7 @@ def paired_against(args: Args, out: Path, controls: list[Path]) -> str:
                            "episodes_per_run": [s["episodes"] for s in summaries[label].values()]}
                    for label, by_seed in runs.items()}
         table = paired_table(summary, control=control, budget=budget_for(args, group))
-        if not (table and runs[method]):
+        if not (table and runs[method] and runs[control]):  # nothing to pair on this group size
             continue
         sources = "; ".join(f"seed {seed}: {d.parent}" for seed, d in sorted(runs[control].items()))
         picture = f"paired-g{group}.png"

@@ -144,3 +144,7 @@ def test_a_group_benchmark_pairs_each_seed_with_the_control_run_of_the_last_fold
     assert "| 0 | 0.820 | 0.440 | +0.380 |" in text
     assert "| 1 | 0.600 | 0.320 | +0.280 |" in text
     assert "| mean over 2 | 0.710 | 0.380 | +0.330 (95 % bootstrap interval +0.280 to +0.380; ahead on 2, behind on 0) |" in text
+    # A group size the control never ran has nothing to pair: the report says so by leaving the pairing out.
+    write_group_run(hp / "g3-s0", [0.5, 0.9], group=3)
+    args.groups = [2, 3]
+    assert "Group of 3" not in bench_group.report(args, hp)
