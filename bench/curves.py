@@ -106,6 +106,11 @@ def seed_of(run: str) -> str | None:
     return found[-1] if found else None
 
 
+def _resampled_pairs(n: int, n_boot: int, rng_seed: int) -> np.ndarray:
+    """``n_boot`` bootstrap resamples of ``n`` pairs, as indices (n_boot x n): each pair drawn whole."""
+    return np.random.default_rng(rng_seed).integers(0, n, size=(n_boot, n))
+
+
 def paired_ratio(summary: dict, method: str, control: str, level: float, budget: float | None = None,
                  n_boot: int = 20_000, rng_seed: int = 0) -> dict | None:
     """``method``'s episodes to ``level`` over ``control``'s, on the seeds both ran, with a 95 % percentile
@@ -138,7 +143,7 @@ def paired_ratio(summary: dict, method: str, control: str, level: float, budget:
         return {"seeds": [], "neither": len(common), "unfinished": len(both) - len(common), "ratio": None, "ci95": None}
     x = np.array([tb[s][0] if tb[s][0] is not None else tb[s][1] for s in pairs])
     y = np.array([cb[s][0] if cb[s][0] is not None else cb[s][1] for s in pairs])
-    idx = np.random.default_rng(rng_seed).integers(0, len(pairs), size=(n_boot, len(pairs)))
+    idx = _resampled_pairs(len(pairs), n_boot, rng_seed)
     boot = x[idx].sum(axis=1) / y[idx].sum(axis=1)
     lo, hi = np.percentile(boot, [2.5, 97.5])
     return {"seeds": pairs, "method": x.tolist(), "control": y.tolist(),
@@ -154,8 +159,7 @@ def paired_difference(method: list[float], control: list[float], n_boot: int = 2
     diff = np.asarray(method, float) - np.asarray(control, float)
     if diff.size == 0:
         raise ValueError("no pairs")
-    idx = np.random.default_rng(rng_seed).integers(0, diff.size, size=(n_boot, diff.size))
-    lo, hi = np.percentile(diff[idx].mean(axis=1), [2.5, 97.5])
+    lo, hi = np.percentile(diff[_resampled_pairs(diff.size, n_boot, rng_seed)].mean(axis=1), [2.5, 97.5])
     return {"mean": float(diff.mean()), "ci95": [float(lo), float(hi)], "ahead": int((diff > 0).sum()),
             "behind": int((diff < 0).sum())}
 

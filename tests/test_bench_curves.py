@@ -111,7 +111,7 @@ def test_the_paired_difference_resamples_seeds_together():
     assert d["mean"] == pytest.approx(0.1 / 3) and (d["ahead"], d["behind"]) == (2, 1)
     # A resample of the one seed behind, 3 times over, has probability 1/27 > 2.5 %: the interval reaches it.
     assert d["ci95"] == pytest.approx([-0.1, 0.1])
-    # Unpaired, the same means would be far less certain; paired, a constant lead has no spread at all.
+    # Paired, a constant lead has no spread at all, however far apart the seeds are.
     assert paired_difference([0.9, 0.2, 0.5], [0.8, 0.1, 0.4])["ci95"] == pytest.approx([0.1, 0.1])
     with pytest.raises(ValueError):
         paired_difference([], [])
