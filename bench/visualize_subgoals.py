@@ -4,7 +4,9 @@ Loads planner snapshots (`hp-planner --keep-snapshots` writes <checkpoint-dir>/<
 step-<N>.pt), asks each for subgoals for one fixed set of (start, goal) pairs taken from the
 env's own resets, and draws one panel per snapshot: start (black), final goal (red star),
 subgoals in order (brown, yellow, green, blue, ...), joined by a line; x-y plane of the goal
-space (for Fetch: the table seen from above; for a maze: the maze from above, walls in grey).
+space (for Fetch: the table seen from above; for a maze: the maze from above, walls in grey; for a
+Hand task: the rotation left to the final goal at each step of the plan, and in MuJoCo the target
+block in each planned pose, as in the paper's Fig. 4 middle row).
 
     python bench/visualize_subgoals.py --checkpoint-dir runs/<run>/planner --task FetchPush-v4 --panels 4
 """
@@ -25,6 +27,7 @@ import tyro
 
 from agent_worker.envs import make_env
 from planner_service import checkpoint as ckpt
+from hp_common.goal_geometry import rotation_angle
 from planner_service.planner import PlannerSettings, TaskPlanner
 
 ORDER_COLORS = ["#8c510a", "#dfc27d", "#35978f", "#2166ac", "#762a83", "#1b7837"]
@@ -59,7 +62,9 @@ def load_planner(path: Path, reverse: bool) -> TaskPlanner:
     hidden = int(state["model"]["encoder.weight_hh"].shape[1])  # LSTMCell: (4 * hidden, hidden)
     planner = TaskPlanner(PlannerSettings(goal_dim=int(state["settings_goal_dim"]), k=int(state["settings_k"]),
                                           hidden_size=hidden, buffer_episodes=len(state["labels"]),
-                                          warmup_episodes=0, min_train_steps=0, reverse_decoding=reverse))
+                                          warmup_episodes=0, min_train_steps=0, reverse_decoding=reverse,
+                                          # the plans' quaternions are written unit, w >= 0, as the service's
+                                          rotation_threshold=state.get("settings_rotation_threshold")))
     planner.load_state_dict(state)
     return planner
 
@@ -89,6 +94,25 @@ def sample_pairs(task: str, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         starts.append(obs["achieved_goal"])
         goals.append(obs["desired_goal"])
     return np.array(starts, np.float32), np.array(goals, np.float32)
+
+
+def draw_rotation_plans(ax, planner: TaskPlanner, starts: np.ndarray, goals: np.ndarray) -> None:
+    """A Hand plan in numbers: the rotation angle (q and -q one orientation) left to the final goal at the
+    start, at each subgoal and at the goal (0). A planner that splits the turn falls step by step; one that
+    has not learnt yet jumps about."""
+    for s, g in zip(starts, goals):
+        subgoals, _ = planner.plan(s, g)
+        poses = np.concatenate([s[None], subgoals, g[None]])
+        left = rotation_angle(poses[:, 3:], np.broadcast_to(g[3:], poses[:, 3:].shape))
+        ax.plot(range(len(poses)), left, "-", color="0.6", lw=0.8, zorder=1)
+        ax.scatter(0, left[0], c="k", s=14, zorder=3)
+        for j in range(len(subgoals)):
+            ax.scatter(j + 1, left[j + 1], color=ORDER_COLORS[j % len(ORDER_COLORS)], s=22, zorder=2)
+        ax.scatter(len(poses) - 1, 0.0, c="r", marker="*", s=60, zorder=3)
+    ax.set_xticks(range(planner.s.k + 2), ["start", *[f"sg {j + 1}" for j in range(planner.s.k)], "goal"],
+                  fontsize=7)
+    ax.set_ylabel("angle to the final goal (rad)", fontsize=8)
+    ax.set_ylim(bottom=0.0)
 
 
 def draw_maze_walls(ax, task: str) -> None:
@@ -123,9 +147,14 @@ def main(args: Args) -> Path:
     if args.worker_metrics is not None:
         metrics = [json.loads(line) for line in args.worker_metrics.read_text().splitlines() if line.strip()]
     fig, axes = plt.subplots(1, len(picks), figsize=(max(3.2 * len(picks), 8.0), 3.9), dpi=120, squeeze=False)
+    hand = is_hand_task(args.task)
     for ax, path in zip(axes[0], picks):
         draw_maze_walls(ax, args.task)
         planner = load_planner(path, args.reverse_decoding)
+        if hand:
+            draw_rotation_plans(ax, planner, starts, goals)
+            ax.set_title(panel_title(planner.train_steps, metrics), fontsize=9)
+            continue
         for s, g in zip(starts, goals):
             subgoals, version = planner.plan(s, g)
             route = np.concatenate([s[None], subgoals, g[None]])
@@ -138,14 +167,65 @@ def main(args: Args) -> Path:
         ax.set_aspect("equal", adjustable="datalim")
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{args.task}: planned subgoals (black start, red goal, colours in order)", fontsize=10)
+    fig.suptitle(f"{args.task}: " + ("rotation left to the final goal along each plan" if hand else
+                                      "planned subgoals (black start, red goal, colours in order)"), fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.94))  # room for the suptitle above two-line titles
     out = args.out or args.checkpoint_dir / f"{args.task}-subgoals.png"
     fig.savefig(out)
     plt.close(fig)
     print(out)
     if args.render:
-        print(render_panels(args, picks, out.with_name(out.stem + "-render.png"), metrics))
+        render = render_hand_panels if is_hand_task(args.task) else render_panels
+        print(render(args, picks, out.with_name(out.stem + "-render.png"), metrics))
+    return out
+
+
+def is_hand_task(task: str) -> bool:
+    return task.startswith("HandManipulate")
+
+
+def render_hand_panels(args: Args, picks: list[Path], out: Path, metrics: list[dict] | None = None) -> Path:
+    """A Hand task's subgoals as rendered blocks (paper Fig. 4, middle row): one row per snapshot, one
+    image per subgoal and one for the final goal, each the env's target block put in that pose. The
+    hand holds the block in its start pose in every image of one episode start; on the tasks that
+    ignore position (RotateZ, Parallel, XYZ) every pose is drawn at the final goal's position, which the
+    env puts 0.15 m to the side."""
+    import matplotlib.pyplot as plt
+
+    env = make_env(args.task, render_mode="rgb_array")
+    rows, titles = [], []
+    for path in picks:
+        planner = load_planner(path, args.reverse_decoding)
+        obs, _ = env.reset(seed=args.seed)
+        goal = obs["desired_goal"].copy()
+        subgoals, _ = planner.plan(obs["achieved_goal"], goal)
+        images = []
+        for pose in [*subgoals, goal]:
+            pose = np.asarray(pose, np.float64).copy()
+            if env.unwrapped.target_position == "ignore":  # a position the task never judges: draw it beside the goal's
+                pose[:3] = goal[:3]
+            env.unwrapped.goal = pose
+            images.append(env.render())
+        env.unwrapped.goal = goal
+        rows.append(images)
+        titles.append(panel_title(planner.train_steps, metrics).replace("\n", " "))
+    env.close()
+    columns = len(rows[0])
+    fig, axes = plt.subplots(len(rows), columns, figsize=(2.4 * columns, 2.6 * len(rows)), dpi=120, squeeze=False)
+    for r, (images, title) in enumerate(zip(rows, titles)):
+        for c, image in enumerate(images):
+            ax = axes[r, c]
+            ax.imshow(image)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title("final goal" if c == columns - 1 else f"subgoal {c + 1}", fontsize=9)
+            if c == 0:
+                ax.set_ylabel(title, fontsize=8)
+    fig.suptitle(f"{args.task}: the target block in each planned pose (same episode start per row)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.savefig(out)
+    plt.close(fig)
     return out
 
 
