@@ -50,8 +50,8 @@ class Args:
     out: Path | None = None
     """PNG to write (default <checkpoint-dir>/<task>-subgoals.png)."""
     worker_metrics: Path | None = None
-    """A worker's metrics.jsonl from the same run: titles then also say after how many of its
-    episodes the worker first got plans from that snapshot's model (or a newer one)."""
+    """A worker's metrics.jsonl from the same run: titles then also say after how many episodes (of its
+    training group, if it is in one) the worker first got plans from that snapshot's model (or a newer one)."""
     render: bool = True
     """Also render one episode start per snapshot in MuJoCo with the subgoals as spheres
     (<task>-subgoals-render.png; needs offscreen rendering: MUJOCO_GL=egl)."""
@@ -70,11 +70,12 @@ def load_planner(path: Path, reverse: bool) -> TaskPlanner:
 
 
 def episodes_at_train_step(metrics: list[dict], train_step: int) -> int | None:
-    """Episodes the worker had played by the end of the first epoch whose plans came from a model
-    at least `train_step` train steps old (`planner_version` is the model's train step count)."""
+    """Episodes played by the end of the first epoch whose plans came from a model at least `train_step`
+    train steps old (`planner_version` is the model's train step count): a training group's episodes over
+    all its members (`group_episodes`) where the worker is in one, else the worker's own."""
     for row in metrics:
         if row.get("planner_version", -1) >= train_step:
-            return int(row["episodes"])
+            return int(row.get("group_episodes", row["episodes"]))
     return None
 
 

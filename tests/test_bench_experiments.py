@@ -138,6 +138,9 @@ def test_subgoal_panels_say_when_the_worker_first_used_that_model():
     assert episodes_at_train_step(metrics, 5000) is None
     assert panel_title(2000, metrics) == "train step 2,000\n(in use by episode 300)"
     assert panel_title(2000, None) == "train step 2,000"
+    # a member of a training group: the group's episodes, not its own share
+    group = [{"episodes": 100, "group_episodes": 200, "planner_version": 1500}]
+    assert episodes_at_train_step(group, 1000) == 200
 
 
 def stand_in(ready: Path) -> list[str]:
