@@ -26,8 +26,8 @@ import numpy as np
 import tyro
 
 from agent_worker.envs import make_env
-from planner_service import checkpoint as ckpt
 from hp_common.goal_geometry import rotation_angle
+from planner_service import checkpoint as ckpt
 from planner_service.planner import PlannerSettings, TaskPlanner
 
 ORDER_COLORS = ["#8c510a", "#dfc27d", "#35978f", "#2166ac", "#762a83", "#1b7837"]
@@ -176,7 +176,7 @@ def main(args: Args) -> Path:
     plt.close(fig)
     print(out)
     if args.render:
-        render = render_hand_panels if is_hand_task(args.task) else render_panels
+        render = render_hand_panels if hand else render_panels
         print(render(args, picks, out.with_name(out.stem + "-render.png"), metrics))
     return out
 
