@@ -100,11 +100,12 @@ def sample_pairs(task: str, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 def draw_rotation_plans(ax, planner: TaskPlanner, starts: np.ndarray, goals: np.ndarray) -> None:
     """A Hand plan in numbers: the rotation angle (q and -q one orientation) left to the final goal at the
     start, at each subgoal and at the goal (0). A planner that splits the turn falls step by step; one that
-    has not learnt yet jumps about."""
+    has not learnt yet jumps about. The numbers drawn are also printed, one plan a line."""
     for s, g in zip(starts, goals):
         subgoals, _ = planner.plan(s, g)
         poses = np.concatenate([s[None], subgoals, g[None]])
         left = rotation_angle(poses[:, 3:], np.broadcast_to(g[3:], poses[:, 3:].shape))
+        print(f"train step {planner.train_steps}: rad left to the goal " + " ".join(f"{a:.2f}" for a in left))
         ax.plot(range(len(poses)), left, "-", color="0.6", lw=0.8, zorder=1)
         ax.scatter(0, left[0], c="k", s=14, zorder=3)
         for j in range(len(subgoals)):
