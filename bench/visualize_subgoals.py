@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from agent_worker.envs import make_env
+from agent_worker.envs import is_hand_task, make_env
 from hp_common.goal_geometry import rotation_angle
 from planner_service import checkpoint as ckpt
 from planner_service.planner import PlannerSettings, TaskPlanner
@@ -180,10 +180,6 @@ def main(args: Args) -> Path:
         render = render_hand_panels if hand else render_panels
         print(render(args, picks, out.with_name(out.stem + "-render.png"), metrics))
     return out
-
-
-def is_hand_task(task: str) -> bool:
-    return task.startswith("HandManipulate")
 
 
 def render_hand_panels(args: Args, picks: list[Path], out: Path, metrics: list[dict] | None = None) -> Path:
