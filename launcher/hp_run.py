@@ -71,9 +71,10 @@ class RunConfig:
     run_dir: Path | None = None
     """Run directory (default runs/hp-<env>-<time>)."""
     worker_args: str = ""
-    """Extra flags for every hp-worker, one string: --worker-args="--test-episodes 20 --updates 40"."""
+    """Extra flags for every hp-worker, one string: --worker-args="--test-episodes 20 --updates 40" (given
+    twice, the strings are joined)."""
     planner_args: str = ""
-    """Extra flags for hp-planner, one string: --planner-args="--qualify-factor 1.0"."""
+    """Extra flags for hp-planner, one string: --planner-args="--qualify-factor 1.0" (given twice, joined)."""
     max_restarts: int = 3
     """Restarts of a dead planner, and of a dead worker's group (or of an independent worker), before giving up."""
     group_timeout_s: float = 120.0
@@ -503,8 +504,36 @@ def main(c: RunConfig) -> int:
     return 0 if all(w.returncode == 0 for w in sup.workers) else 1
 
 
+PASS_THROUGH_FLAGS = ("--worker-args", "--planner-args")
+
+
+def join_repeated_flags(argv: list[str], names: tuple[str, ...] = PASS_THROUGH_FLAGS) -> list[str]:
+    """Join the values of a pass-through flag given more than once into one, in order, where the argument
+    parser would keep only the last (a script that adds its own --worker-args to a user's would otherwise
+    drop the user's flags without a word). Both `--flag=value` and `--flag value` are read."""
+    values: dict[str, list[str]] = {}
+    rest: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        name, eq, value = arg.partition("=")
+        if name in names and eq:
+            values.setdefault(name, []).append(value)
+        elif arg in names and i + 1 < len(argv):
+            values.setdefault(arg, []).append(argv[i + 1])
+            i += 1
+        else:
+            rest.append(arg)
+        i += 1
+    return rest + [f"{name}={' '.join(v for v in vs if v)}" for name, vs in values.items()]
+
+
+def parse_args(argv: list[str]) -> RunConfig:
+    return tyro.cli(RunConfig, prog="hp-run", args=join_repeated_flags(argv), config=(tyro.conf.EnumChoicesFromValues,))
+
+
 def cli() -> None:
-    sys.exit(main(tyro.cli(RunConfig, prog="hp-run", config=(tyro.conf.EnumChoicesFromValues,))))
+    sys.exit(main(parse_args(sys.argv[1:])))
 
 
 if __name__ == "__main__":

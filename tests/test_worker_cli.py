@@ -168,3 +168,16 @@ def test_a_run_stopped_mid_epoch_resumes_inside_that_epoch(tmp_path):
     assert first["env_steps_per_s"] > 0 and first["epoch_time_s"] > 0
     second = resumed.train_epoch()
     assert (second["epoch"], second["episodes"], resumed.progress.cycle) == (1, 12, 0)
+
+
+def test_hp_run_joins_a_pass_through_flag_given_twice(tmp_path):
+    """bench_group.py adds its own --worker-args (test episodes) before the user's: the parser alone would keep
+    only the last one and drop the rest without a word."""
+    from launcher.hp_run import join_repeated_flags, parse_args, worker_command
+
+    c = parse_args(["--env", "FetchPush-v4", "--worker-args=--test-episodes 25 --no-tensorboard", "--workers", "2",
+                    "--worker-args", "--prioritize energy", "--planner-args=--keep-snapshots"])
+    assert c.workers == 2 and c.planner_args == "--keep-snapshots"
+    argv = worker_command(c, 0, "tcp/127.0.0.1:1", tmp_path, rendezvous_port=2)
+    assert argv[-5:] == ["--test-episodes", "25", "--no-tensorboard", "--prioritize", "energy"]
+    assert join_repeated_flags(["--env", "X", "--worker-args="]) == ["--env", "X", "--worker-args="]
