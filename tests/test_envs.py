@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agent_worker.envs import EnvSpecError, env_info, env_state, make_env, restore_env_state
-from hp_common.goal_geometry import GoalGeometry
+from hp_common.goal_geometry import GoalGeometry, reached
 
 
 @pytest.mark.parametrize("env_id", ["FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4"])
@@ -79,6 +79,41 @@ def test_hand_tasks_read_their_geometry_from_the_env():
     full = env_info(make_env("HandManipulateBlockFull-v1", seed=0)).geometry
     assert full == GoalGeometry(3, 0.01, rotation_threshold=0.1, ignore_position=False)
     assert env_info(make_env("FetchPush-v4", seed=0)).geometry == GoalGeometry(3, 0.05)
+
+
+def _turned(q: np.ndarray, angle: float, axis: np.ndarray) -> np.ndarray:
+    """q followed by a turn of `angle` about `axis` (w, x, y, z); for a small angle the result keeps q's sign."""
+    w1, v1 = q[0], q[1:]
+    w2, v2 = np.cos(angle / 2), np.sin(angle / 2) * axis / np.linalg.norm(axis)
+    return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+
+
+@pytest.mark.parametrize("env_id", ["HandManipulateBlockRotateZ-v1", "HandManipulateBlockRotateParallel-v1",
+                                    "HandManipulateBlockRotateXYZ-v1", "HandManipulateBlockFull-v1",
+                                    "HandManipulateEggFull-v1"])
+def test_the_hand_geometry_calls_reached_what_the_env_rewards(env_id):
+    """Subgoal switching judges a Hand goal as the env's reward does: the same position rule (ignored or within
+    0.01) and the whole rotation, z included (the Parallel tasks judge z too: gymnasium-robotics sets
+    ignore_z_target_rotation for the Pen tasks only). Achieved goals are the env's own goals moved up to 0.02 m
+    and turned up to 0.2 rad, about z or any axis, so about half are reached; same sign, as the env's verdict
+    differs from ours only on the far side of the double cover."""
+    env = make_env(env_id, seed=0)
+    unwrapped, geometry = env.unwrapped, env_info(env).geometry
+    rng = np.random.default_rng(0)
+    desired, achieved = [], []
+    for i in range(400):
+        goal = np.asarray(unwrapped._sample_goal(), np.float64)
+        axis = np.array([0.0, 0.0, 1.0]) if i % 2 else rng.normal(size=3)
+        offset = rng.normal(size=3)
+        moved = np.concatenate([goal[:3] + rng.uniform(0, 0.02) * offset / np.linalg.norm(offset),
+                                _turned(goal[3:], rng.uniform(0, 0.2), axis)])
+        desired.append(goal)
+        achieved.append(moved)
+    desired, achieved = np.stack(desired), np.stack(achieved)
+    env_reached = unwrapped.compute_reward(achieved, desired, None) == 0
+    ours = reached(achieved, desired, geometry)
+    assert 0.2 < env_reached.mean() < 0.8, env_reached.mean()  # the sample straddles the thresholds
+    np.testing.assert_array_equal(ours, env_reached)
 
 
 def _episodes(env, n: int, seed: int) -> list[np.ndarray]:
