@@ -184,11 +184,8 @@ def finished(run_dir: Path, epochs: int, workers: int) -> bool:
 
 
 def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Path) -> list[str]:
-    if args.test_episodes is not None:  # hp-run takes one --worker-args string: add to the method's, if any
-        prefix = "--worker-args="
-        method_args = [f.removeprefix(prefix) for f in flags if f.startswith(prefix)]
-        flags = [f for f in flags if not f.startswith(prefix)]
-        flags.append(prefix + " ".join([*method_args, f"--test-episodes {args.test_episodes}"]))
+    if args.test_episodes is not None:  # hp-run joins it to the method's own --worker-args, if any
+        flags = [*flags, f"--worker-args=--test-episodes {args.test_episodes}"]
     # --port 0: every run gets its own free router port, so runs can share the machine.
     return [sys.executable, "-m", "launcher", "--env", task, "--workers", str(args.workers),
             "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),

@@ -12,6 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from experiments import (STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_command,  # noqa: E402
                          run_lock, runs_for, set_aside_unresumable_epochs)
 from agent_worker.config import StoredGoal  # noqa: E402
+from launcher.hp_run import parse_args  # noqa: E402
 from planner_start import episodes_in_order, interleave_members, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
 from subgoal_stats import subgoal_reach  # noqa: E402
@@ -45,14 +46,16 @@ def test_her_ebp_is_her_with_energy_prioritised_replay():
     assert plan[1].run_dir == Path("results/experiments/FetchPickAndPlace-v4/her-ebp/seed1")
 
 
-def test_test_episodes_join_the_methods_own_worker_flags_in_one_string():
-    """hp-run takes a single --worker-args (a second would replace the first, and EBP's flag with it)."""
+def test_test_episodes_reach_the_workers_beside_the_methods_own_worker_flags():
+    """EBP's --prioritize and --test-episodes are two --worker-args; hp-run hands the workers both."""
     [ebp, hp] = runs_for(Args(tasks=["PointMazeU-v3"], methods=["her-ebp", "hp-time"], seeds=[0], test_episodes=20))
-    cmd = run_command(Args(test_episodes=20), ebp.task, 0, list(ebp.flags), ebp.run_dir)
-    assert [f for f in cmd if f.startswith("--worker-args")] == ["--worker-args=--prioritize energy --test-episodes 20"]
-    cmd = run_command(Args(test_episodes=20), hp.task, 0, list(hp.flags), hp.run_dir)
-    assert [f for f in cmd if f.startswith("--worker-args")] == ["--worker-args=--test-episodes 20"]
-    assert not [f for f in run_command(Args(), hp.task, 0, list(hp.flags), hp.run_dir) if f.startswith("--worker-args")]
+
+    def worker_args(run, args):
+        return parse_args(run_command(args, run.task, 0, list(run.flags), run.run_dir)[3:]).worker_args.split()  # [python, -m, launcher, ...]
+
+    assert worker_args(ebp, Args(test_episodes=20)) == ["--prioritize", "energy", "--test-episodes", "20"]
+    assert worker_args(hp, Args(test_episodes=20)) == ["--test-episodes", "20"]
+    assert worker_args(hp, Args()) == []
 
 
 def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
