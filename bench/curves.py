@@ -196,6 +196,43 @@ def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] 
     return "\n".join(lines)
 
 
+def paired_budget_means(summary: dict, control: str = "her", budget_epochs: int | None = None,
+                        held_level: float | None = None, held_epochs: int = 3) -> str:
+    """Markdown: Fig. 8's measure paired by seed, every other method against ``control``: each seed's mean test
+    success over the first ``budget_epochs`` epochs (by default the longest run's; a run a success rule stopped
+    is held at its level, mean_success_over_budget), and the mean difference with its bootstrap interval. A seed
+    either method has no figure for yet (a run still going) is left out and counted. Empty if there is no control."""
+    if control not in summary:
+        return ""
+    if budget_epochs is None:
+        budget_epochs = max(s["epochs"] for s in summary.values())
+
+    def means(method: str) -> dict[str, float | None]:
+        s = summary[method]
+        return {seed_of(r): mean_success_over_budget(c, budget_epochs, held_level, held_epochs)
+                for r, c in zip(s["runs"], s["success_per_run"]) if seed_of(r) is not None}
+
+    ctrl = means(control)
+    lines = [f"Mean test success over the first {budget_epochs} epochs, paired by seed against {control}:", "",
+             f"| method | paired seeds | per seed (method / {control}) | mean difference | 95 % bootstrap interval | "
+             "ahead / behind |", "| --- | --- | --- | --- | --- | --- |"]
+    for method in summary:
+        if method == control:
+            continue
+        ours = means(method)
+        both = sorted(set(ours) & set(ctrl), key=int)
+        seeds = [k for k in both if ours[k] is not None and ctrl[k] is not None]
+        unfinished = f" (+{len(both) - len(seeds)} unfinished)" if len(seeds) < len(both) else ""
+        if not seeds:
+            lines.append(f"| {method} | 0{unfinished} | | | | |")
+            continue
+        d = paired_difference([ours[k] for k in seeds], [ctrl[k] for k in seeds])
+        cells = "; ".join(f"seed {k}: {ours[k]:.3f} / {ctrl[k]:.3f}" for k in seeds)
+        lines.append(f"| {method} | {len(seeds)}{unfinished} | {cells} | {d['mean']:+.3f} | "
+                     f"{d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f} | {d['ahead']} / {d['behind']} |")
+    return "\n".join(lines)
+
+
 def _reach_cell(values: list[float | None]) -> str:
     hit = [v for v in values if v is not None]
     if not hit:
@@ -254,10 +291,16 @@ def plot(summary: dict, path: Path, title: str, ylabel: str = "test success rate
     plt.close(fig)
 
 
-def write_report(summary: dict, out: Path, title: str, ylabel: str = "test success rate") -> None:
+def write_report(summary: dict, out: Path, title: str, ylabel: str = "test success rate",
+                 budget_epochs: int | None = None, held_level: float | None = None, held_epochs: int = 3) -> None:
+    """summary.json, curve.png and report.md: the table over seeds and, where there is a HER arm, each method
+    paired with it by seed (episodes to 0.5 / 0.9, and the mean success over the budget; the budget and the stop
+    rule as in paired_budget_means)."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot(summary, out / "curve.png", title, ylabel)
     paired = paired_table(summary)
-    paired = f"\n\nPaired by seed against HER:\n\n{paired}" if paired else ""
+    if paired:
+        means = paired_budget_means(summary, budget_epochs=budget_epochs, held_level=held_level, held_epochs=held_epochs)
+        paired = f"\n\nPaired by seed against HER:\n\n{paired}\n\n{means}"
     (out / "report.md").write_text(f"## {title}\n\n{markdown_table(summary)}{paired}\n\n![curve](curve.png)\n")

@@ -356,7 +356,8 @@ def main(args: Args) -> None:
         name += "-direct" if direct else ""
         write_report(summary, args.out / name,
                      title=f"{name}: test success{' without subgoals' if direct else ''} (mean +- std over seeds)",
-                     ylabel="test success rate, final goal only" if direct else "test success rate")
+                     ylabel="test success rate, final goal only" if direct else "test success rate",
+                     budget_epochs=args.epochs, held_level=args.stop_at_success, held_epochs=args.stop_patience)
         if args.ablation_k:
             write_k_ablation(summary, args.out / name, args.epochs, args.stop_at_success, args.stop_patience)
         if not args.aggregate_only:  # keep the record of the command that ran the runs

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from curves import (aggregate_runs, markdown_table, mean_success_over_budget, paired_difference,  # noqa: E402
-                    paired_ratio, paired_table, seed_of, share_of_seeds_reached)
+from curves import (aggregate_runs, markdown_table, mean_success_over_budget, paired_budget_means,  # noqa: E402
+                    paired_difference, paired_ratio, paired_table, seed_of, share_of_seeds_reached, write_report)
 
 
 def write_run(path: Path, successes: list[float], per_epoch: int = 100) -> Path:
@@ -115,6 +115,26 @@ def test_the_paired_difference_resamples_seeds_together():
     assert paired_difference([0.9, 0.2, 0.5], [0.8, 0.1, 0.4])["ci95"] == pytest.approx([0.1, 0.1])
     with pytest.raises(ValueError):
         paired_difference([], [])
+
+
+def test_the_mean_over_the_budget_is_paired_by_seed_in_the_report(tmp_path):
+    her = [write_run(tmp_path / "her" / f"seed{i}" / "metrics.jsonl", c) for i, c in enumerate(
+        [[0.0, 0.2, 0.4, 0.6], [0.0, 0.0, 0.2, 0.2], [0.1, 0.1, 0.1, 0.1]])]
+    hp = [write_run(tmp_path / "hp" / f"seed{i}" / "metrics.jsonl", c) for i, c in enumerate(
+        [[0.2, 0.4, 0.6, 0.8],    # seed 0: +0.2 a seed over HER's 0.3
+         [0.5, 0.9, 0.9],         # seed 1: stopped by the rule (0.9 for 2 epochs), held there: 0.8 against 0.1
+         [0.3],                   # seed 2: still running, no figure yet
+         [0.9, 0.9, 0.9, 0.9]])]  # seed 3: no HER run
+    summary = aggregate_runs({"her": her, "hp": hp})
+    table = paired_budget_means(summary, budget_epochs=4, held_level=0.9, held_epochs=2)
+    row = [line for line in table.splitlines() if line.startswith("| hp |")][0]
+    assert row.startswith("| hp | 2 (+1 unfinished) | seed 0: 0.500 / 0.300; seed 1: 0.800 / 0.100 | +0.450 |"), row
+    assert "| +0.200 to +0.700 | 2 / 0 |" in row  # the resamples: seed 0 twice, seed 1 twice
+    # Without a rule, seed 1's short run has no figure either.
+    assert "| hp | 1 (+2 unfinished) |" in paired_budget_means(summary, budget_epochs=4)
+    write_report(summary, tmp_path / "report", "t", budget_epochs=4, held_level=0.9, held_epochs=2)
+    assert row in (tmp_path / "report" / "report.md").read_text()
+    assert paired_budget_means({"hp": summary["hp"]}) == ""
 
 
 def write_group_run(run_dir: Path, successes: list[float], group: int = 2) -> None:
