@@ -52,6 +52,9 @@ class Args:
     worker_metrics: Path | None = None
     """A worker's metrics.jsonl from the same run: titles then also say after how many episodes (of its
     training group, if it is in one) the worker first got plans from that snapshot's model (or a newer one)."""
+    wall_check_pairs: int = 200
+    """For a maze: episode starts over which each snapshot's subgoals are checked against the walls (printed:
+    how many lie inside one); 0 to skip."""
     render: bool = True
     """Also render one episode start per snapshot in MuJoCo with the subgoals as spheres
     (<task>-subgoals-render.png; needs offscreen rendering: MUJOCO_GL=egl)."""
@@ -134,6 +137,32 @@ def draw_maze_walls(ax, task: str) -> None:
     env.close()
 
 
+def in_wall(points: np.ndarray, maze) -> np.ndarray:
+    """Whether each (x, y) lies in a wall cell of a gymnasium-robotics maze or outside its map: the cell as the
+    maze's own cell_xy_to_rowcol finds it, batched."""
+    points = np.asarray(points, np.float64)
+    rows = np.floor((maze.y_map_center - points[..., 1]) / maze.maze_size_scaling).astype(int)
+    cols = np.floor((points[..., 0] + maze.x_map_center) / maze.maze_size_scaling).astype(int)
+    grid = np.array([[cell == 1 for cell in row] for row in maze.maze_map])
+    inside = (rows >= 0) & (rows < grid.shape[0]) & (cols >= 0) & (cols < grid.shape[1])
+    return ~inside | grid[np.clip(rows, 0, grid.shape[0] - 1), np.clip(cols, 0, grid.shape[1] - 1)]
+
+
+def wall_share_line(planner: TaskPlanner, task: str, pairs: int, seed: int) -> str | None:
+    """For a maze: how many of the planner's subgoals, over `pairs` episode starts, lie inside a wall (a planner
+    that has learnt the corridors puts none there); None for an env without a maze."""
+    env = make_env(task)
+    maze = getattr(env.unwrapped, "maze", None)
+    env.close()
+    if maze is None:
+        return None
+    starts, goals = sample_pairs(task, pairs, seed + 1)  # other starts than the panels'
+    subgoals = np.stack([planner.plan(s, g)[0] for s, g in zip(starts, goals)])
+    walled = in_wall(subgoals[..., :2], maze)
+    return (f"train step {planner.train_steps}: {int(walled.sum())} of {walled.size} subgoals inside a wall "
+            f"({walled.mean():.0%}; {pairs} episode starts)")
+
+
 def main(args: Args) -> Path:
     import matplotlib
 
@@ -166,6 +195,8 @@ def main(args: Args) -> Path:
             for j, sg in enumerate(subgoals):
                 ax.scatter(*sg[:2], color=ORDER_COLORS[j % len(ORDER_COLORS)], s=22, zorder=2)
         ax.set_title(panel_title(planner.train_steps, metrics), fontsize=9)
+        if args.wall_check_pairs and (line := wall_share_line(planner, args.task, args.wall_check_pairs, args.seed)):
+            print(line)
         ax.set_aspect("equal", adjustable="datalim")
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)

@@ -146,6 +146,25 @@ def test_subgoal_panels_say_when_the_worker_first_used_that_model():
     assert episodes_at_train_step(group, 1000) == 200
 
 
+def test_the_wall_check_finds_the_maze_cell_of_each_subgoal_as_the_env_does():
+    from visualize_subgoals import in_wall
+
+    from agent_worker.envs import make_env
+
+    maze = make_env("PointMazeG-v3").unwrapped.maze
+    rows, cols = len(maze.maze_map), len(maze.maze_map[0])
+    cells = [(r, c) for r in range(rows) for c in range(cols)]
+    rng = np.random.default_rng(0)
+    # Points anywhere in each cell (not only its centre), batched as plans are: (pairs, k, 2).
+    points = np.stack([maze.cell_rowcol_to_xy(np.array(rc)) + rng.uniform(-0.49, 0.49, 2) * maze.maze_size_scaling
+                       for rc in cells]).reshape(rows, cols, 2)
+    expected = np.array([[cell == 1 for cell in row] for row in maze.maze_map])
+    np.testing.assert_array_equal(in_wall(points, maze), expected)
+    assert [tuple(maze.cell_xy_to_rowcol(p)) for p in points.reshape(-1, 2)] == cells  # the env's own verdict
+    far = maze.cell_rowcol_to_xy(np.array([0, 0])) + np.array([-5.0, 5.0])  # off the map: no corridor there
+    assert in_wall(far[None], maze).tolist() == [True]
+
+
 def stand_in(ready: Path) -> list[str]:
     """A stand-in for hp-run: exits 0 on SIGTERM, as hp-run does once its workers have checkpointed;
     touches `ready` once its handler is installed."""
