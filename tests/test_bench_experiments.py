@@ -51,7 +51,8 @@ def test_test_episodes_reach_the_workers_beside_the_methods_own_worker_flags():
     [ebp, hp] = runs_for(Args(tasks=["PointMazeU-v3"], methods=["her-ebp", "hp-time"], seeds=[0], test_episodes=20))
 
     def worker_args(run, args):
-        return parse_args(run_command(args, run.task, 0, list(run.flags), run.run_dir)[3:]).worker_args.split()  # [python, -m, launcher, ...]
+        cmd = run_command(args, run.task, 0, list(run.flags), run.run_dir)  # [python, -m, launcher, flags...]
+        return parse_args(cmd[3:]).worker_args.split()
 
     assert worker_args(ebp, Args(test_episodes=20)) == ["--prioritize", "energy", "--test-episodes", "20"]
     assert worker_args(hp, Args(test_episodes=20)) == ["--test-episodes", "20"]
@@ -155,7 +156,7 @@ def test_the_wall_check_finds_the_maze_cell_of_each_subgoal_as_the_env_does():
     rows, cols = len(maze.maze_map), len(maze.maze_map[0])
     cells = [(r, c) for r in range(rows) for c in range(cols)]
     rng = np.random.default_rng(0)
-    # Points anywhere in each cell (not only its centre), batched as plans are: (pairs, k, 2).
+    # A point anywhere in each cell (not only at its centre), in a (rows, cols, 2) batch, as plans are (pairs, k, 2).
     points = np.stack([maze.cell_rowcol_to_xy(np.array(rc)) + rng.uniform(-0.49, 0.49, 2) * maze.maze_size_scaling
                        for rc in cells]).reshape(rows, cols, 2)
     expected = np.array([[cell == 1 for cell in row] for row in maze.maze_map])
