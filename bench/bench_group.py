@@ -31,7 +31,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from curves import held_at_least, mean_success_over_budget, paired_difference, paired_table  # noqa: E402
+from curves import held_at_least, mean_success_over_budget, pair_by_seed, paired_table  # noqa: E402
 
 from agent_worker.metrics import read_metrics  # noqa: E402
 
@@ -198,7 +198,7 @@ def control_runs(folders: list[Path], group: int, seeds: list[int]) -> dict[int,
 
 def paired_against(args: Args, out: Path, controls: list[Path]) -> str:
     """This folder's runs against the control's, seed by seed, per group size: episodes to 0.5 / 0.9
-    (curves.paired_table) and the mean test success over the budget (curves.paired_difference)."""
+    (curves.paired_table) and the mean test success over the budget (curves.pair_by_seed)."""
     control = args.control_label or "+".join(c.name for c in controls)
     method = args.label or out.name
     parts = []
@@ -232,16 +232,13 @@ def budget_mean_table(args: Args, group: int, method: str, control: str, summari
         return mean_success_over_budget([y for _, y in s["curve"]], epochs, args.stop_at, args.stop_patience)
 
     means = {label: {seed: budget_mean(s) for seed, s in by_seed.items()} for label, by_seed in summaries.items()}
-    seeds = sorted(seed for seed in means[method] if means[method][seed] is not None
-                   and means[control].get(seed) is not None)
-    unfinished = sorted((set(means[method]) & set(means[control])) - set(seeds))
+    seeds, unfinished, d = pair_by_seed(means[method], means[control])
     lines = [f"Mean test success over the budget ({budget_for(args, group):,} episodes; a run stopped by the rule "
              f"held at its last {args.stop_patience} epochs' level):", "",
              f"| seed | {method} | {control} | difference |", "| --- | --- | --- | --- |"]
     lines += [f"| {seed} | {means[method][seed]:.3f} | {means[control][seed]:.3f} | "
               f"{means[method][seed] - means[control][seed]:+.3f} |" for seed in seeds]
-    if seeds:
-        d = paired_difference([means[method][s] for s in seeds], [means[control][s] for s in seeds])
+    if d is not None:
         lines.append(f"| mean over {len(seeds)} | {np.mean([means[method][s] for s in seeds]):.3f} | "
                      f"{np.mean([means[control][s] for s in seeds]):.3f} | {d['mean']:+.3f} (95 % bootstrap interval "
                      f"{d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f}; ahead on {d['ahead']}, behind on {d['behind']}) |")

@@ -196,6 +196,17 @@ def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] 
     return "\n".join(lines)
 
 
+def pair_by_seed(method: dict, control: dict) -> tuple[list, list, dict | None]:
+    """Two methods' per-seed figures (seed -> value, None while a run has none yet) paired by seed: the seeds both
+    have a value for, the common seeds either lacks one for (unfinished), and paired_difference over the first
+    (None if there are none)."""
+    both = sorted(set(method) & set(control), key=int)
+    seeds = [k for k in both if method[k] is not None and control[k] is not None]
+    unfinished = [k for k in both if k not in seeds]
+    return seeds, unfinished, (paired_difference([method[k] for k in seeds], [control[k] for k in seeds])
+                               if seeds else None)
+
+
 def paired_budget_means(summary: dict, control: str = "her", budget_epochs: int | None = None,
                         held_level: float | None = None, held_epochs: int = 3) -> str:
     """Markdown: Fig. 8's measure paired by seed, every other method against ``control``: each seed's mean test
@@ -220,13 +231,11 @@ def paired_budget_means(summary: dict, control: str = "her", budget_epochs: int 
         if method == control:
             continue
         ours = means(method)
-        both = sorted(set(ours) & set(ctrl), key=int)
-        seeds = [k for k in both if ours[k] is not None and ctrl[k] is not None]
-        unfinished = f" (+{len(both) - len(seeds)} unfinished)" if len(seeds) < len(both) else ""
-        if not seeds:
+        seeds, left_out, d = pair_by_seed(ours, ctrl)
+        unfinished = f" (+{len(left_out)} unfinished)" if left_out else ""
+        if d is None:
             lines.append(f"| {method} | 0{unfinished} | | | | |")
             continue
-        d = paired_difference([ours[k] for k in seeds], [ctrl[k] for k in seeds])
         cells = "; ".join(f"seed {k}: {ours[k]:.3f} / {ctrl[k]:.3f}" for k in seeds)
         lines.append(f"| {method} | {len(seeds)}{unfinished} | {cells} | {d['mean']:+.3f} | "
                      f"{d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f} | {d['ahead']} / {d['behind']} |")
