@@ -1,16 +1,18 @@
-"""Where did the agent push the block? Read back from a push run's replay, per window of episodes.
+"""Where did the achieved goal go (the block a push run pushed, the ant of a maze run)? Read back from a
+run's replay, per window of episodes.
 
-Test success says only whether a goal was reached. On a restricted push task, where no run may
-reach one for thousands of episodes, this shows what happened meanwhile: how often the block
-was pushed far (> --far-m from its start), which share of those pushes went towards the
-episode's goal rather than away from it, and how much nearer to the goal the block got
-(its start-to-goal distance minus its closest approach, best and 90th percentile).
+Test success says only whether a goal was reached. On a restricted push task or an ant maze, where no
+run may reach one for thousands of episodes, this shows what happened meanwhile: how often the
+achieved goal moved far (> --far-m from its start), which share of those moves went towards the
+episode's goal rather than away from it, and how much nearer to the goal it got (its start-to-goal
+distance minus its closest approach, best and 90th percentile).
 
 Reads <run>/checkpoint/replay.npz of a worker (bench_worker.py or experiments.py run dirs);
 the goal of each episode is the stored desired goal, which is the task's goal only for workers
 run with the default `--stored-goal final`; runs that stored the pursued subgoal are refused.
 
     python bench/push_progress.py results/experiments/RestrictedFetchPush-v4/*/seed0/worker-0
+    python bench/push_progress.py results/experiments/AntMazeU-v5/*/seed0/worker-0 --far-m 1.0 --window 400
 """
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ class Args:
     runs: tyro.conf.Positional[list[Path]]
     """Worker run directories (each with checkpoint/replay.npz)."""
     far_m: float = 0.10
-    """A push counts as far when the block ends more than this many metres from its start."""
+    """A move counts as far when the achieved goal ends more than this many metres from its start."""
     window: int = 1000
     """Episodes per row."""
     out: Path | None = None
@@ -38,7 +40,8 @@ class Args:
 
 
 def push_progress(achieved_goals: np.ndarray, lengths: np.ndarray, goals: np.ndarray, far_m: float) -> dict[str, float]:
-    """achieved_goals (n, T+1, 3) padded past each length, lengths (n,), goals (n, 3)."""
+    """achieved_goals (n, T+1, d) padded past each length, lengths (n,), goals (n, d): any goal of positions (d = 3
+    for Fetch, 2 for a maze)."""
     n = len(lengths)
     steps = np.arange(achieved_goals.shape[1])[None, :] <= lengths[:, None]  # (n, T+1) real steps
     start = achieved_goals[:, 0]
@@ -75,8 +78,8 @@ def main(args: Args) -> dict[str, list[dict]]:
             rows.append({"first_episode": first + 1, **push_progress(ag[window], lengths[window], goals[window], args.far_m)})
         report[str(run)] = rows
         print(f"\n{run}\n")
-        print(f"| episodes | pushes > {args.far_m * 100:.0f} cm | of which towards the goal | "
-              "block's approach to the goal, p90 / best (cm) |")
+        print(f"| episodes | moves > {args.far_m * 100:.0f} cm | of which towards the goal | "
+              "approach to the goal, p90 / best (cm) |")
         print("| --- | --- | --- | --- |")
         for r in rows:
             share = "-" if np.isnan(r["far_towards_goal"]) else f"{r['far_towards_goal']:.0%}"

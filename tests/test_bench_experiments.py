@@ -220,6 +220,8 @@ def test_push_progress_tells_pushes_towards_the_goal_from_pushes_away():
     assert r["far_pushes"] == 3 and r["far_towards_goal"] == pytest.approx(2 / 3)
     assert r["progress_best_m"] == pytest.approx(0.20)  # not 0.27: the padding that sits on the goal is ignored
     assert push_progress(achieved[2:3], lengths[2:3], goals[2:3], 0.10)["far_pushes"] == 0
+    # A maze's 2-D goals (x, y): the same moves give the same figures.
+    assert push_progress(achieved[..., :2], lengths, goals[:, :2], far_m=0.10) == r
 
 
 def test_subgoal_reach_counts_the_subgoals_passed_before_the_object_moves():
