@@ -55,6 +55,14 @@ def episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
     return replay["achieved_goals"][:n_episodes], replay["lengths"][:n_episodes]
 
 
+def kept_episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[int, np.ndarray]:
+    """The rows of the episodes a replay still holds, oldest first, and how many episodes the run played
+    before the oldest of them (0 unless the replay wrapped: its ring then continues at next_row)."""
+    next_row, n_episodes, episodes_stored = (int(x) for x in replay["counters"])
+    rows = np.arange(n_episodes)
+    return episodes_stored - n_episodes, (np.roll(rows, -next_row) if episodes_stored > n_episodes else rows)
+
+
 def qualified_flags(achieved_goals: np.ndarray, lengths: np.ndarray, distance_threshold: float,
                     factor: float = 2.0) -> np.ndarray:
     return np.array([moved(ag[: n + 1], GoalGeometry(ag.shape[1], distance_threshold), factor)

@@ -7,7 +7,8 @@ achieved goal moved far (> --far-m from its start), which share of those moves w
 episode's goal rather than away from it, and how much nearer to the goal it got (its start-to-goal
 distance minus its closest approach, best and 90th percentile).
 
-Reads <run>/checkpoint/replay.npz of a worker (bench_worker.py or experiments.py run dirs);
+Reads <run>/checkpoint/replay.npz of a worker (bench_worker.py or experiments.py run dirs; of a replay
+that wrapped, the episodes it still holds);
 the goal of each episode is the stored desired goal, which is the task's goal only for workers
 run with the default `--stored-goal final`; runs that stored the pursued subgoal are refused.
 
@@ -24,7 +25,7 @@ import numpy as np
 import tyro
 
 from agent_worker.checkpoint import load_replay
-from planner_start import episodes_in_order
+from planner_start import kept_episodes_in_order
 
 
 @dataclass
@@ -70,14 +71,17 @@ def main(args: Args) -> dict[str, list[dict]]:
         replay = load_replay(run / "checkpoint")
         if replay is None:
             raise SystemExit(f"{run}: no checkpoint/replay.npz")
-        ag, lengths = episodes_in_order(replay)
-        goals = replay["desired_goals"][: len(lengths), 0]
+        gone, kept = kept_episodes_in_order(replay)
+        ag, lengths, goals = replay["achieved_goals"][kept], replay["lengths"][kept], replay["desired_goals"][kept, 0]
         rows = []
         for first in range(0, len(lengths), args.window):
             window = slice(first, first + args.window)
-            rows.append({"first_episode": first + 1, **push_progress(ag[window], lengths[window], goals[window], args.far_m)})
+            rows.append({"first_episode": gone + first + 1,
+                         **push_progress(ag[window], lengths[window], goals[window], args.far_m)})
         report[str(run)] = rows
         print(f"\n{run}\n")
+        if gone:
+            print(f"(the replay wrapped: its first {gone:,} episodes are gone)\n")
         print(f"| episodes | moves > {args.far_m * 100:.0f} cm | of which towards the goal | "
               "approach to the goal, p90 / best (cm) |")
         print("| --- | --- | --- | --- |")

@@ -13,7 +13,7 @@ from experiments import (STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, 
                          run_lock, runs_for, set_aside_unresumable_epochs)
 from agent_worker.config import StoredGoal  # noqa: E402
 from launcher.hp_run import parse_args  # noqa: E402
-from planner_start import episodes_in_order, interleave_members, planner_start_episode, qualified_flags  # noqa: E402
+from planner_start import episodes_in_order, interleave_members, kept_episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
 from subgoal_stats import subgoal_reach  # noqa: E402
 
@@ -123,13 +123,18 @@ def test_a_groups_episodes_reach_the_planner_member_by_member_in_lockstep():
     assert planner_start_episode(interleave_members([rank0, rank1]), 2) == 6
 
 
-def test_a_wrapped_replay_is_refused():
+def test_a_wrapped_replay_is_refused_by_the_planner_start_and_read_oldest_first_by_progress():
     replay = {"achieved_goals": np.zeros((2, 3, 3)), "lengths": np.full(2, 2), "counters": np.array([1, 2, 3])}
     with pytest.raises(ValueError, match="wrapped"):
         episodes_in_order(replay)
     replay["counters"] = np.array([0, 2, 2])
     ag, lengths = episodes_in_order(replay)
     assert ag.shape == (2, 3, 3) and lengths.tolist() == [2, 2]
+    assert kept_episodes_in_order(replay)[0] == 0 and kept_episodes_in_order(replay)[1].tolist() == [0, 1]
+    # Wrapped: 5 played into a ring of 3 whose next row is 2, so row 2 holds the oldest kept one (episode 3).
+    replay["counters"] = np.array([2, 3, 5])
+    gone, rows = kept_episodes_in_order(replay)
+    assert gone == 2 and rows.tolist() == [2, 0, 1]
 
 
 def test_subgoal_panels_say_when_the_worker_first_used_that_model():
