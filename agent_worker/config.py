@@ -31,6 +31,10 @@ class WorkerConfig:
     """gymnasium-robotics goal-conditioned env id (FetchReach-v4, FetchPush-v4, FetchSlide-v4,
     FetchPickAndPlace-v4, Hand* ids) or one of ours: RestrictedFetchPush-v4, RestrictedFetchPushStraight-v4,
     AntMazeU-v5, AntMazeG-v5, PointMazeU-v3, PointMazeG-v3."""
+    end_on_flip: bool = False
+    """Ant mazes only: an episode ends, as a terminal state (no reward or value after it), once the ant lies on
+    its back. Off by default: the env's own semantics run every episode to its time limit, where the ant ends
+    91-100 % of episodes on its back (docs/results.md, section 7)."""
     seed: int = 0
     """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i);
     -1 derives one from the worker id (for replicas started with identical flags)."""

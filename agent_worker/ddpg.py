@@ -171,6 +171,8 @@ class DDPGAgent:
         rewards = torch.as_tensor(batch["rewards"]).unsqueeze(-1)
         with torch.no_grad():
             q_next = self.critic_target(x_next, self.actor_target(x_next))
+            if "dones" in batch:  # a terminal step's value is its reward alone; time limits still bootstrap
+                q_next = q_next * (1.0 - torch.as_tensor(batch["dones"]).unsqueeze(-1))
             target = (rewards + self.hp.gamma * q_next).clamp(self.target_lo, self.target_hi)
         q = self.critic(x, actions)
         critic_loss = (q - target).pow(2).mean()

@@ -11,7 +11,7 @@ from typing import Callable
 import gymnasium as gym
 import numpy as np
 
-from agent_worker.mazes import MAZES, register_mazes
+from agent_worker.mazes import MAZES, EndOnFlip, register_mazes
 from hp_common.goal_geometry import GoalGeometry
 
 _REGISTERED = False
@@ -79,8 +79,12 @@ def is_maze_task(env_id: str) -> bool:
     return "Maze" in env_id
 
 
-def make_env(env_id: str, seed: int | None = None, **kwargs) -> gym.Env:
+def make_env(env_id: str, seed: int | None = None, end_on_flip: bool = False, **kwargs) -> gym.Env:
+    """A goal env by id (gymnasium-robotics' or ours), checked. ``end_on_flip``: an ant maze's episode ends, as a
+    terminal state, once the ant lies on its back (mazes.EndOnFlip); for any other env an error."""
     register_envs()
+    if end_on_flip and not env_id.startswith("AntMaze"):
+        raise EnvSpecError(f"{env_id}: --end-on-flip is for the ant mazes ({', '.join(m for m in MAZES if m.startswith('Ant'))})")
     if env_id.startswith("HandManipulatePen"):
         # Its batched reward overwrites a row instead of a column (a batch of 1-2 raises, a larger one gives
         # wrong rewards), and HER recomputes every reward in batches.
@@ -98,6 +102,8 @@ def make_env(env_id: str, seed: int | None = None, **kwargs) -> gym.Env:
         ) from exc
     check_goal_env(env, env_id)
     remove_maze_model_file(env)
+    if end_on_flip:
+        env = EndOnFlip(env)
     if seed is not None:
         env.reset(seed=seed)
         env.action_space.seed(seed)

@@ -41,6 +41,8 @@ class Episode:
     achieved_goals: np.ndarray  # (T+1, goal_dim)
     desired_goals: np.ndarray  # (T, goal_dim): the goal each transition is stored with
     actions: np.ndarray  # (T, action_dim)
+    # The last step ended in a terminal state (the env's `terminated`, not a time limit): no value follows it.
+    terminal: bool = False
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -115,6 +117,7 @@ class HerReplayBuffer:
         self.desired_goals = np.zeros((C, T, goal_dim), np.float32)
         self.actions = np.zeros((C, T, action_dim), np.float32)
         self.lengths = np.zeros(C, np.int64)
+        self.terminal = np.zeros(C, bool)  # each row's last transition ends in a terminal state
         self.prioritize = Prioritize(prioritize)
         self.clip_energy = clip_energy
         self.energy_temperature = energy_temperature
@@ -142,6 +145,7 @@ class HerReplayBuffer:
         self.desired_goals[row, :n] = episode.desired_goals
         self.actions[row, :n] = episode.actions
         self.lengths[row] = n
+        self.terminal[row] = episode.terminal
         if self.prioritize is Prioritize.ENERGY:
             self.energies[row] = self._energy(episode.achieved_goals)
         self.next_row = (row + 1) % self.capacity
@@ -176,20 +180,23 @@ class HerReplayBuffer:
         goals = np.where(relabel[:, None], self.achieved_goals[ep, gi], self.desired_goals[ep, t])
         next_ag = self.achieved_goals[ep, t + 1]
         rewards = np.asarray(self.compute_reward(next_ag, goals, None), np.float32).reshape(-1)
-        return {
+        batch = {
             "obs": self.obs[ep, t],
             "next_obs": self.obs[ep, t + 1],
             "goals": goals,
             "actions": self.actions[ep, t],
             "rewards": rewards,
         }
+        if self.terminal[: self.n_episodes].any():  # only then: a batch without "dones" bootstraps every step
+            batch["dones"] = (self.terminal[ep] & (t == self.lengths[ep] - 1)).astype(np.float32)
+        return batch
 
     def state_dict(self) -> dict[str, np.ndarray]:
         n = self.n_episodes
         return {
             "obs": self.obs[:n], "achieved_goals": self.achieved_goals[:n],
             "desired_goals": self.desired_goals[:n], "actions": self.actions[:n],
-            "lengths": self.lengths[:n],
+            "lengths": self.lengths[:n], "terminal": self.terminal[:n],
             "counters": np.array([self.next_row, self.n_episodes, self.episodes_stored], np.int64),
         }
 
@@ -199,6 +206,8 @@ class HerReplayBuffer:
             raise ValueError("replay buffer checkpoint does not match this buffer's shape")
         for name in ("obs", "achieved_goals", "desired_goals", "actions", "lengths"):
             getattr(self, name)[:n] = state[name]
+        self.terminal[:] = False  # a checkpoint from before terminal flags: no episode of it ended in one
+        self.terminal[:n] = state.get("terminal", False)
         self.next_row, self.n_episodes, self.episodes_stored = (int(x) for x in state["counters"])
         if self.prioritize is Prioritize.ENERGY:  # recomputed, so a checkpoint of any run can be resumed with EBP
             for row in range(n):

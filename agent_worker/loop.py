@@ -90,8 +90,10 @@ class Worker:
         self.group = group if group is not None else LoneGroup()
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
-        self.envs = [make_env(config.env, seed=config.seed + i) for i in range(config.rollouts)]
-        self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i) for i in range(config.rollouts)]
+        self.envs = [make_env(config.env, seed=config.seed + i, end_on_flip=config.end_on_flip)
+                     for i in range(config.rollouts)]
+        self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i, end_on_flip=config.end_on_flip)
+                          for i in range(config.rollouts)]
         self.info = env_info(self.envs[0])
         i = self.info
         # gamma unset: 1 - 1/T of this env (0.98 for Fetch's 50 steps).

@@ -22,6 +22,7 @@ ant (700 on the U).
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 
 RESET = "r"  # the start cell (gymnasium-robotics' map legend: 1 wall, 0 free, "r" reset cell)
 
@@ -63,4 +64,31 @@ def register_mazes() -> None:
         if env_id not in gym.registry:
             gym.register(env_id, entry_point=entry_point, max_episode_steps=steps,
                          kwargs={"maze_map": maze_map, **_EPISODE, **extra})
+
+
+# AntMaze's observation: [torso height, torso orientation as a unit quaternion (w, x, y, z), joint angles, velocities].
+ANT_TORSO_QUATERNION = slice(1, 5)
+
+
+def upside_down(quaternions: np.ndarray) -> np.ndarray:
+    """Whether a body is upside down: the world z component of its own z axis is negative. quaternions (..., 4),
+    unit, w first; q and -q give the same answer."""
+    x, y = quaternions[..., 1], quaternions[..., 2]
+    return 1.0 - 2.0 * (x * x + y * y) < 0.0
+
+
+class EndOnFlip(gym.Wrapper):
+    """Ends an ant maze's episode, as a terminal state, once the ant lies on its back.
+
+    AntMaze never ends an episode early, and an ant that flips stays flipped: the rest of the attempt is spent
+    crawling on its back, where every goal HER takes from its own trajectory is met for free (docs/results.md,
+    section 7). Ending the episode there, with no reward after it and no bootstrapped value (the worker stores
+    the terminal flag), makes flipping cost the whole future return instead."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if upside_down(np.asarray(obs["observation"][ANT_TORSO_QUATERNION])):
+            terminated = True
+            info = {**info, "flipped": True}
+        return obs, reward, terminated, truncated, info
 

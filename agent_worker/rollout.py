@@ -72,6 +72,7 @@ def run_episodes(
     act_hist: list[list[np.ndarray]] = [[] for _ in range(n)]
     active = np.ones(n, bool)
     successes = np.zeros(n, np.float32)
+    terminal = np.zeros(n, bool)
 
     while active.any():
         for i in np.flatnonzero(active):  # Algorithm 1, step 7: switch before acting
@@ -88,6 +89,7 @@ def run_episodes(
             if terminated or truncated:
                 active[i] = False
                 successes[i] = episode_success(info)
+                terminal[i] = terminated
 
     episodes = [
         Episode(
@@ -95,6 +97,7 @@ def run_episodes(
             achieved_goals=np.asarray(ag_hist[i], np.float32),
             desired_goals=np.asarray(goal_hist[i], np.float32),
             actions=np.asarray(act_hist[i], np.float32),
+            terminal=bool(terminal[i]),
         )
         for i in range(n)
     ]

@@ -21,9 +21,9 @@ import numpy as np
 import tyro
 
 from agent_worker.checkpoint import load_replay
+from agent_worker.mazes import ANT_TORSO_QUATERNION as QUATERNION
+from agent_worker.mazes import upside_down
 from planner_start import kept_episodes_in_order
-
-QUATERNION = slice(1, 5)  # AntMaze observation: [torso z, torso quaternion (w, x, y, z), joints, velocities]
 
 
 @dataclass
@@ -39,13 +39,6 @@ class Args:
     env: str = "AntMazeU-v5"
     """The maze for --exploration."""
     seed: int = 0
-
-
-def upside_down(quaternions: np.ndarray) -> np.ndarray:
-    """Whether a body is upside down: the world z component of its own z axis is negative. quaternions (..., 4),
-    unit, w first; q and -q give the same answer."""
-    x, y = quaternions[..., 1], quaternions[..., 2]
-    return 1.0 - 2.0 * (x * x + y * y) < 0.0
 
 
 def flip_stats(flipped: np.ndarray, lengths: np.ndarray) -> dict[str, float]:

@@ -15,7 +15,7 @@ from agent_worker.config import StoredGoal  # noqa: E402
 from launcher.hp_run import parse_args  # noqa: E402
 from planner_start import episodes_in_order, interleave_members, kept_episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
-from ant_flips import flip_stats, upside_down  # noqa: E402
+from ant_flips import flip_stats  # noqa: E402
 from subgoal_stats import subgoal_reach  # noqa: E402
 
 
@@ -230,15 +230,7 @@ def test_push_progress_tells_pushes_towards_the_goal_from_pushes_away():
     assert push_progress(achieved[..., :2], lengths, goals[:, :2], far_m=0.10) == r
 
 
-def test_an_ant_is_upside_down_once_its_own_z_axis_points_below_the_horizon():
-    def about(axis: int, degrees: float) -> np.ndarray:
-        q = np.zeros(4)
-        q[0], q[axis] = np.cos(np.radians(degrees) / 2), np.sin(np.radians(degrees) / 2)
-        return q
-    upright, on_its_back = np.array([1.0, 0, 0, 0]), about(1, 180)
-    assert not upside_down(upright) and upside_down(on_its_back) and upside_down(-on_its_back)  # q and -q alike
-    assert [bool(upside_down(about(2, d))) for d in (80, 100)] == [False, True]  # tipped past 90 degrees about y
-    assert not upside_down(about(3, 180))  # turned about the vertical, still on its feet
+def test_flip_stats_count_only_the_steps_each_episode_played():
     flipped = np.array([[False, False, True, True, True],
                         [False, False, False, True, True]])  # the second one's last 2 steps are padding
     r = flip_stats(flipped, np.array([4, 2]))

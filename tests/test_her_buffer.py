@@ -122,3 +122,26 @@ def test_rejects_episode_longer_than_time_limit():
     buf = HerReplayBuffer(100, 10, 2, 3, 2, compute_reward=fetch_like_reward)
     with pytest.raises(ValueError):
         buf.add(marked_episode(0.0, T=11))
+
+
+def test_only_the_last_transition_of_a_terminal_episode_is_done_and_the_flag_survives_a_checkpoint():
+    buf = HerReplayBuffer(60, 10, 2, 3, 2, compute_reward=fetch_like_reward, seed=7)
+    buf.add(marked_episode(0.0))
+    assert "dones" not in buf.sample(64)  # no terminal episode stored: every step bootstraps, as before
+    ended = marked_episode(1.0, T=6)
+    ended.terminal = True
+    buf.add(ended)
+    batch = buf.sample(4_000)
+    episode, t = batch["obs"][:, 0], batch["obs"][:, 1]
+    done = batch["dones"] == 1.0
+    assert (done == ((episode == 1.0) & (t == 5))).all()  # the step into the terminal state, and only it
+    assert done.any() and ((episode == 0.0) & (t == 9)).any()  # the other episode's last step is a time limit
+    restored = HerReplayBuffer(60, 10, 2, 3, 2, compute_reward=fetch_like_reward, seed=7)
+    restored.load_state_dict(buf.state_dict())
+    assert restored.terminal[:2].tolist() == [False, True]
+    old = {k: v for k, v in buf.state_dict().items() if k != "terminal"}  # a checkpoint from before the flag
+    restored.load_state_dict(old)
+    assert not restored.terminal.any()
+    for marker in range(2, 8):  # a ring of 6 rows: the sixth of these lands on row 1, the terminal episode's
+        buf.add(marked_episode(float(marker)))
+    assert not buf.terminal.any() and "dones" not in buf.sample(64)

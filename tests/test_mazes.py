@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from agent_worker.ddpg import DDPGAgent, DDPGHyperParams, td_target_range
-from agent_worker.envs import env_info, episode_success, make_env, probe_rewards, probe_success_radius
-from agent_worker.mazes import G_MAP, MAZES, U_MAP
+from agent_worker.envs import EnvSpecError, env_info, episode_success, make_env, probe_rewards, probe_success_radius
+from agent_worker.mazes import ANT_TORSO_QUATERNION, G_MAP, MAZES, U_MAP, upside_down
 
 FETCH = ["FetchReach-v4", "FetchPush-v4"]
 
@@ -139,6 +139,60 @@ def test_an_episode_is_one_attempt_at_one_goal_from_a_fixed_cell(env_id):
             break
     assert not terminated and steps == env.spec.max_episode_steps  # never ends early: judged at the last step
     env.close()
+
+
+def test_an_ant_is_upside_down_once_its_own_z_axis_points_below_the_horizon():
+    def about(axis: int, degrees: float) -> np.ndarray:
+        q = np.zeros(4)
+        q[0], q[axis] = np.cos(np.radians(degrees) / 2), np.sin(np.radians(degrees) / 2)
+        return q
+    upright, on_its_back = np.array([1.0, 0, 0, 0]), about(1, 180)
+    assert not upside_down(upright) and upside_down(on_its_back) and upside_down(-on_its_back)  # q and -q alike
+    assert [bool(upside_down(about(2, d))) for d in (80, 100)] == [False, True]  # tipped past 90 degrees about y
+    assert not upside_down(about(3, 180))  # turned about the vertical, still on its feet
+
+
+def test_end_on_flip_ends_an_ant_maze_episode_as_a_terminal_state_when_the_ant_lies_on_its_back():
+    """Uniformly random actions flip the ant within a few hundred steps (bench/ant_flips.py: 10 of 10 episodes,
+    the first flip at a median step of 142). With end_on_flip the episode ends there, terminated, with the ant
+    on its back; without it, the same actions run the whole 700 steps."""
+    lengths = {}
+    for end_on_flip in (False, True):
+        env = make_env("AntMazeU-v5", seed=0, end_on_flip=end_on_flip)
+        rng = np.random.default_rng(0)
+        env.reset(seed=0)
+        for step in range(1, env.spec.max_episode_steps + 1):
+            obs, _, terminated, truncated, info = env.step(rng.uniform(-1, 1, 8))
+            if terminated or truncated:
+                break
+        lengths[end_on_flip] = step
+        flipped = bool(upside_down(obs["observation"][ANT_TORSO_QUATERNION]))
+        if end_on_flip:
+            assert terminated and not truncated and flipped and info["flipped"]
+        else:
+            assert truncated and not terminated
+        env.close()
+    assert lengths[True] < lengths[False] == 700
+    with pytest.raises(EnvSpecError, match="ant mazes"):
+        make_env("PointMazeU-v3", end_on_flip=True)
+
+
+def test_a_worker_with_end_on_flip_stores_its_flipped_episodes_as_terminal():
+    """Through the worker's own envs and rollout: random actions flip the ant, the episode stops there and is
+    stored terminal, so replay marks its last step done; without the option nothing is terminal."""
+    from agent_worker.config import WorkerConfig
+    from agent_worker.loop import Worker
+    from agent_worker.rollout import run_episodes
+    from hp_common.goal_geometry import GoalGeometry
+
+    for end_on_flip in (True, False):
+        w = Worker(WorkerConfig(env="AntMazeU-v5", end_on_flip=end_on_flip, cycles=1, updates=1, batch_size=16,
+                                test_episodes=1, ddpg=DDPGHyperParams(hidden=16), progress=False, tensorboard=False))
+        batch = run_episodes(w.envs, w.agent, w.rng, random_eps=1.0, subgoal_geometry=GoalGeometry(2, 0.45))
+        assert [e.terminal for e in batch.episodes] == [end_on_flip] * 2
+        assert all((len(e) < 700) == end_on_flip for e in batch.episodes)
+        w.buffer.add(batch.episodes[0])
+        assert ("dones" in w.buffer.sample(8)) == end_on_flip
 
 
 @pytest.mark.parametrize("env_id", ["PointMazeU-v3", "AntMazeG-v5"])

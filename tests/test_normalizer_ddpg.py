@@ -68,6 +68,32 @@ def test_critic_regresses_onto_clipped_target():
     assert q.abs().max() < 0.5
 
 
+def test_a_terminal_step_is_valued_at_its_reward_alone_and_no_dones_is_bit_identical_to_no_terminal():
+    """dones = 1: the target is the reward, whatever the target critic says after it; dones = 0 everywhere
+    gives exactly the update of a batch without dones (Fetch, Hand and the mazes never terminate)."""
+    rng = np.random.default_rng(0)
+    batch = make_batch(rng, reward=1.0)
+    agents = {}
+    for name, dones in (("plain", None), ("zeros", 0.0), ("terminal", 1.0)):
+        torch.manual_seed(0)
+        agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=32, layers=2, gamma=0.9),
+                          reward_range=(0.0, 1.0))
+        with torch.no_grad():
+            agent.critic_target.net[-1].bias.fill_(5.0)  # Q' ~ 5: a bootstrapped target would be ~ 1 + 4.5
+        b = batch if dones is None else {**batch, "dones": np.full(len(batch["rewards"]), dones, np.float32)}
+        losses = [agent.update(b)["critic_loss"] for _ in range(200)]
+        agents[name] = (agent, losses)
+    assert agents["zeros"][1] == agents["plain"][1]  # bit for bit
+    for p, q in zip(agents["zeros"][0].critic.parameters(), agents["plain"][0].critic.parameters()):
+        assert torch.equal(p, q)
+    x = agents["terminal"][0].preprocess(batch["obs"], batch["goals"])
+    with torch.no_grad():
+        q_terminal = agents["terminal"][0].critic(x, torch.as_tensor(batch["actions"]))
+        q_plain = agents["plain"][0].critic(x, torch.as_tensor(batch["actions"]))
+    assert abs(float(q_terminal.mean()) - 1.0) < 0.1  # the reward alone
+    assert float(q_plain.mean()) > 4.0  # the same transitions bootstrapped from Q' ~ 5
+
+
 def test_actions_respect_bounds_with_and_without_noise():
     agent = DDPGAgent(5, 3, 2, max_u=0.5, hp=DDPGHyperParams(hidden=16, layers=1, gamma=0.98))
     rng = np.random.default_rng(1)
