@@ -91,4 +91,3 @@ class EndOnFlip(gym.Wrapper):
             terminated = True
             info = {**info, "flipped": True}
         return obs, reward, terminated, truncated, info
-
