@@ -81,9 +81,10 @@ class EndOnFlip(gym.Wrapper):
     """Ends an ant maze's episode, as a terminal state, once the ant lies on its back.
 
     AntMaze never ends an episode early, and an ant that flips stays flipped: the rest of the attempt is spent
-    crawling on its back, where every goal HER takes from its own trajectory is met for free (docs/results.md,
-    section 7). Ending the episode there, with no reward after it and no bootstrapped value (the worker stores
-    the terminal flag), makes flipping cost the whole future return instead."""
+    crawling on its back, where (as we read the runs of docs/results.md, section 7) the goals HER takes from its
+    own trajectory are met for free. Ending the episode there, with no reward after it and no bootstrapped value
+    (the worker stores the terminal flag), makes flipping cost the whole future return instead; at 1,600
+    episodes it did not keep the ant upright (same section)."""
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)

@@ -5,9 +5,9 @@ at one goal), so an ant that flips stays flipped for the rest of the episode, an
 crawls, but slowly. This reads each episode's torso orientation from the stored observations
 (AntMaze's observation starts with the torso's height and its unit quaternion w, x, y, z) and reports,
 per window of episodes, the share that ended upside down and the median step of the first flip. With
---exploration it also plays episodes with exploration alone (the worker's rule: a uniformly random
-action with probability random_eps, else Gaussian noise of std noise_eps around a zero action), which
-says how much of the flipping the exploration does by itself.
+--exploration it also plays episodes with exploration alone (the worker's rule with a zero action in
+place of the policy's: a uniformly random action with probability random_eps, else Gaussian noise of
+std noise_eps around zero), which says how much of the flipping the exploration does by itself.
 
     python bench/ant_flips.py results/experiments/AntMazeU-v5/*/seed0/worker-0 --window 400
     python bench/ant_flips.py --exploration 1.0 0.2 0.3 0.2 0.1 0.2 0.0 0.2 --episodes 10

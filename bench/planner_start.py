@@ -48,11 +48,11 @@ class Args:
 def episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Achieved goals and lengths of every episode the run played, oldest first.
     Refuses a replay that has wrapped, because its first episodes are gone."""
-    next_row, n_episodes, episodes_stored = (int(x) for x in replay["counters"])
-    if episodes_stored > n_episodes:
-        raise ValueError(f"the replay wrapped ({episodes_stored} episodes played, {n_episodes} kept): "
+    gone, rows = kept_episodes_in_order(replay)
+    if gone:
+        raise ValueError(f"the replay wrapped ({gone + len(rows)} episodes played, {len(rows)} kept): "
                          "its first episodes are gone")
-    return replay["achieved_goals"][:n_episodes], replay["lengths"][:n_episodes]
+    return replay["achieved_goals"][rows], replay["lengths"][rows]
 
 
 def kept_episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[int, np.ndarray]:
