@@ -152,7 +152,10 @@ def test_a_member_asked_to_stop_stops_the_group_and_the_others_exit_to_be_restar
     assert [processes[0].wait(timeout=120), processes[1].wait(timeout=120)] == [EXIT_GROUP_LOST, 0]
     assert "another member of the training group was asked to stop" in (tmp_path / "0.log").read_text()
     metas = [load_meta(tmp_path / f"w{r}" / "checkpoint") for r in (0, 1)]
-    assert metas[0]["epoch"] == metas[1]["epoch"] and metas[0]["epoch_progress"] == metas[1]["epoch_progress"]
+    # Stopped at the same cycle of the same epoch. (The rest of epoch_progress is each member's own: its losses on
+    # its own batches, its timings; comparing all of it failed whenever the stop came after a cycle's updates.)
+    stopped_at = [(m["epoch"], m["epoch_progress"]["cycle"], m["epoch_progress"]["env_steps"]) for m in metas]
+    assert stopped_at[0] == stopped_at[1]
     processes.clear()  # restarted together, they go on from that cycle
     processes += start_group(2, tmp_path, "--epochs", str(metas[0]["epoch"] + 1))
     assert [p.wait(timeout=200) for p in processes] == [0, 0]
