@@ -35,6 +35,10 @@ class WorkerConfig:
     """Ant mazes only: an episode ends, as a terminal state (no reward or value after it), once the ant lies on
     its back. Off by default: the env's own semantics run every episode to its time limit, where the ant ends
     91-100 % of episodes on its back (docs/results.md, section 7)."""
+    ant_gear: float | None = None
+    """Ant mazes only: the torque of each of the ant's 8 motors per unit of action (None: gymnasium's 150). A
+    gentler ant flips less: random actions end 10 of 10 episodes with it on its back
+    at 150, 1 of 10 at 60 (docs/results.md, section 7)."""
     seed: int = 0
     """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i);
     -1 derives one from the worker id (for replicas started with identical flags)."""

@@ -11,7 +11,7 @@ from typing import Callable
 import gymnasium as gym
 import numpy as np
 
-from agent_worker.mazes import MAZES, EndOnFlip, register_mazes
+from agent_worker.mazes import MAZES, EndOnFlip, register_mazes, set_ant_gear
 from hp_common.goal_geometry import GoalGeometry
 
 _REGISTERED = False
@@ -79,12 +79,17 @@ def is_maze_task(env_id: str) -> bool:
     return "Maze" in env_id
 
 
-def make_env(env_id: str, seed: int | None = None, end_on_flip: bool = False, **kwargs) -> gym.Env:
-    """A goal env by id (gymnasium-robotics' or ours), checked. ``end_on_flip``: an ant maze's episode ends, as a
-    terminal state, once the ant lies on its back (mazes.EndOnFlip); for any other env an error."""
+def make_env(env_id: str, seed: int | None = None, end_on_flip: bool = False, ant_gear: float | None = None,
+             **kwargs) -> gym.Env:
+    """A goal env by id (gymnasium-robotics' or ours), checked. Ant mazes only, for any other env an error:
+    ``end_on_flip``, the episode ends as a terminal state once the ant lies on its back (mazes.EndOnFlip);
+    ``ant_gear``, the torque of the ant's motors per unit of action (mazes.set_ant_gear; None keeps the 150)."""
     register_envs()
+    ants = ", ".join(m for m in MAZES if m.startswith("Ant"))
     if end_on_flip and not env_id.startswith("AntMaze"):
-        raise EnvSpecError(f"{env_id}: --end-on-flip is for the ant mazes ({', '.join(m for m in MAZES if m.startswith('Ant'))})")
+        raise EnvSpecError(f"{env_id}: --end-on-flip is for the ant mazes ({ants})")
+    if ant_gear is not None and not (env_id.startswith("AntMaze") and np.isfinite(ant_gear) and ant_gear > 0):
+        raise EnvSpecError(f"{env_id}: --ant-gear {ant_gear} must be a positive torque and is for the ant mazes ({ants})")
     if env_id.startswith("HandManipulatePen"):
         # Its batched reward overwrites a row instead of a column (a batch of 1-2 raises, a larger one gives
         # wrong rewards), and HER recomputes every reward in batches.
@@ -102,6 +107,8 @@ def make_env(env_id: str, seed: int | None = None, end_on_flip: bool = False, **
         ) from exc
     check_goal_env(env, env_id)
     remove_maze_model_file(env)
+    if ant_gear is not None:
+        set_ant_gear(env, ant_gear)
     if end_on_flip:
         env = EndOnFlip(env)
     if seed is not None:

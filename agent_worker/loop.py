@@ -90,9 +90,11 @@ class Worker:
         self.group = group if group is not None else LoneGroup()
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
-        self.envs = [make_env(config.env, seed=config.seed + i, end_on_flip=config.end_on_flip)
+        self.envs = [make_env(config.env, seed=config.seed + i, end_on_flip=config.end_on_flip,
+                              ant_gear=config.ant_gear)
                      for i in range(config.rollouts)]
-        self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i, end_on_flip=config.end_on_flip)
+        self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i, end_on_flip=config.end_on_flip,
+                                   ant_gear=config.ant_gear)
                           for i in range(config.rollouts)]
         self.info = env_info(self.envs[0])
         i = self.info

@@ -77,6 +77,19 @@ def upside_down(quaternions: np.ndarray) -> np.ndarray:
     return 1.0 - 2.0 * (x * x + y * y) < 0.0
 
 
+GYMNASIUM_ANT_GEAR = 150.0  # gymnasium's ant.xml: every motor gives 150 x its action (in [-1, 1])
+
+
+def set_ant_gear(env: gym.Env, gear: float) -> None:
+    """Sets the torque per unit of action of an ant maze's 8 motors (gymnasium's ant: 150); the action space
+    stays [-1, 1]. Why: at 150,
+    uniformly random actions end 10 of 10 episodes with the ant on its back, at 60 1 of 10, at 30 none
+    (bench/ant_flips.py --exploration 1.0 0.2 --ant-gear G); a HER run at 60 ended 6-27 % of its episodes
+    there, against 91-100 % at 150, and still learnt nothing in 1,600 episodes (docs/results.md, section 7)."""
+    model = env.unwrapped.ant_env.model
+    model.actuator_gear[:, 0] = gear
+
+
 class EndOnFlip(gym.Wrapper):
     """Ends an ant maze's episode, as a terminal state, once the ant lies on its back.
 

@@ -11,6 +11,7 @@ std noise_eps around zero), which says how much of the flipping the exploration 
 
     python bench/ant_flips.py results/experiments/AntMazeU-v5/*/seed0/worker-0 --window 400
     python bench/ant_flips.py --exploration 1.0 0.2 0.3 0.2 0.1 0.2 0.0 0.2 --episodes 10
+    python bench/ant_flips.py --exploration 1.0 0.2 0.3 0.2 --episodes 10 --ant-gear 60
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import tyro
 
 from agent_worker.checkpoint import load_replay
 from agent_worker.mazes import ANT_TORSO_QUATERNION as QUATERNION
+from agent_worker.mazes import GYMNASIUM_ANT_GEAR
 from agent_worker.mazes import upside_down
 from planner_start import kept_episodes_in_order
 
@@ -38,6 +40,8 @@ class Args:
     """Episodes per --exploration pair."""
     env: str = "AntMazeU-v5"
     """The maze for --exploration."""
+    ant_gear: float | None = None
+    """The ant's motor gear for --exploration (None: gymnasium's 150; the worker's --ant-gear)."""
     seed: int = 0
 
 
@@ -64,10 +68,11 @@ def from_replay(run: Path, window: int) -> list[dict]:
             for first in range(0, len(kept), window)]
 
 
-def from_exploration(env_id: str, random_eps: float, noise_eps: float, episodes: int, seed: int) -> dict[str, float]:
+def from_exploration(env_id: str, random_eps: float, noise_eps: float, episodes: int, seed: int,
+                     ant_gear: float | None = None) -> dict[str, float]:
     from agent_worker.envs import make_env
 
-    env = make_env(env_id, seed=seed)
+    env = make_env(env_id, seed=seed, ant_gear=ant_gear)
     rng = np.random.default_rng(seed)
     low, high = env.action_space.low, env.action_space.high
     rows = []
@@ -99,11 +104,12 @@ def main(args: Args) -> dict:
             print(f"| {r['first_episode']:,}-{r['first_episode'] + r['episodes'] - 1:,} | {r['ended_upside_down']:.0%} | "
                   f"{r['ever_flipped']:.0%} | {r['median_first_flip_step']:.0f} | {r['steps_upside_down']:.0%} |")
     if args.exploration:
-        print(f"\nExploration alone on {args.env}, {args.episodes} episodes each:\n\n| random_eps | noise_eps | "
-              "ended upside down | median step of the first flip |\n| --- | --- | --- | --- |")
+        gear = args.ant_gear or GYMNASIUM_ANT_GEAR
+        print(f"\nExploration alone on {args.env}, gear {gear:g}, {args.episodes} episodes each:\n\n"
+              "| random_eps | noise_eps | ended upside down | median step of the first flip |\n| --- | --- | --- | --- |")
     for random_eps, noise_eps in args.exploration:
         r = report[f"exploration {random_eps} {noise_eps}"] = from_exploration(args.env, random_eps, noise_eps,
-                                                                             args.episodes, args.seed)
+                                                                             args.episodes, args.seed, args.ant_gear)
         print(f"| {random_eps} | {noise_eps} | {r['ended_upside_down']:.0%} | {r['median_first_flip_step']:.0f} |")
     return report
 

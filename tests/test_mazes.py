@@ -9,7 +9,7 @@ import torch
 
 from agent_worker.ddpg import DDPGAgent, DDPGHyperParams, td_target_range
 from agent_worker.envs import EnvSpecError, env_info, episode_success, make_env, probe_rewards, probe_success_radius
-from agent_worker.mazes import ANT_TORSO_QUATERNION, G_MAP, MAZES, U_MAP, upside_down
+from agent_worker.mazes import ANT_TORSO_QUATERNION, G_MAP, GYMNASIUM_ANT_GEAR, MAZES, U_MAP, upside_down
 
 FETCH = ["FetchReach-v4", "FetchPush-v4"]
 
@@ -193,6 +193,33 @@ def test_a_worker_with_end_on_flip_stores_its_flipped_episodes_as_terminal():
         assert all((len(e) < 700) == end_on_flip for e in batch.episodes)
         w.buffer.add(batch.episodes[0])
         assert ("dones" in w.buffer.sample(8)) == end_on_flip
+
+
+def test_a_gentler_ant_gear_keeps_the_ant_upright_under_the_random_actions_that_flip_it_at_gymnasiums_150():
+    """The same 700 uniformly random actions: at gymnasium's gear of 150 they put the ant on its back, at 60 they
+    leave it on its feet (bench/ant_flips.py --exploration 1.0 0.2: 10 of 10 episodes flipped at 150, 1 of 10 at
+    60). The worker builds its training and test envs with the gear it is given; any other env refuses it."""
+    from agent_worker.config import WorkerConfig
+    from agent_worker.loop import Worker
+
+    ended_on_its_back = {}
+    for gear in (None, 60.0):
+        env = make_env("AntMazeU-v5", seed=0, ant_gear=gear)
+        assert np.all(env.unwrapped.ant_env.model.actuator_gear[:, 0] == (gear or GYMNASIUM_ANT_GEAR))
+        rng = np.random.default_rng(0)
+        env.reset(seed=0)
+        for _ in range(env.spec.max_episode_steps):
+            obs, *_ = env.step(rng.uniform(-1, 1, 8))
+        ended_on_its_back[gear] = bool(upside_down(obs["observation"][ANT_TORSO_QUATERNION]))
+        env.close()
+    assert ended_on_its_back == {None: True, 60.0: False}
+
+    w = Worker(WorkerConfig(env="AntMazeU-v5", ant_gear=30.0, cycles=1, updates=1, batch_size=16, test_episodes=1,
+                            ddpg=DDPGHyperParams(hidden=16), progress=False, tensorboard=False))
+    assert {float(g) for e in w.envs + w.test_envs for g in e.unwrapped.ant_env.model.actuator_gear[:, 0]} == {30.0}
+    for env_id, gear in (("PointMazeU-v3", 60.0), ("AntMazeU-v5", 0.0), ("AntMazeU-v5", float("nan"))):
+        with pytest.raises(EnvSpecError, match="ant mazes"):
+            make_env(env_id, ant_gear=gear)
 
 
 @pytest.mark.parametrize("env_id", ["PointMazeU-v3", "AntMazeG-v5"])
