@@ -101,6 +101,9 @@ class Args:
     """Goal the HP workers store transitions with before HER relabelling: final (the paper's Algorithm 1)
     or subgoal (the goal being pursued, as the authors' code does). A subgoal run is a variant with its
     own `-sg` directories."""
+    gamma: float | None = None
+    """Discount of every run's DDPG (None: the worker's default, 1 - 1/T of the env). A set gamma changes every
+    method, HER included, so such runs need an --out of their own (e.g. results/experiments-gamma0.98)."""
 
 
 DEFAULT_WARMUP_EPISODES = 500  # the reference's; a run with another warm-up is a variant with its own label
@@ -186,6 +189,8 @@ def finished(run_dir: Path, epochs: int, workers: int) -> bool:
 def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Path) -> list[str]:
     if args.test_episodes is not None:  # hp-run joins it to the method's own --worker-args, if any
         flags = [*flags, f"--worker-args=--test-episodes {args.test_episodes}"]
+    if args.gamma is not None:
+        flags = [*flags, f"--worker-args=--gamma {args.gamma}"]
     # --port 0: every run gets its own free router port, so runs can share the machine.
     return [sys.executable, "-m", "launcher", "--env", task, "--workers", str(args.workers),
             "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),
@@ -291,6 +296,12 @@ def log_line(line: str) -> None:
 
 
 def main(args: Args) -> None:
+    if args.gamma is not None and args.out == Args.out:
+        # The default folder holds the default-gamma runs: resuming them with another gamma would mix the two.
+        raise SystemExit(f"--gamma {args.gamma}: give these runs a folder of their own, e.g. --out "
+                         f"results/experiments-gamma{args.gamma:g}")
+    if args.gamma is not None and args.her_runs_from is not None:
+        raise SystemExit(f"--gamma {args.gamma} with --her-runs-from: those HER runs have the default gamma")
     plan = runs_for(args)
     if not args.aggregate_only:
         todo = [r for r in plan if r.reused_metrics is None and not finished(r.run_dir, args.epochs, args.workers)]

@@ -10,7 +10,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from experiments import (STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_command,  # noqa: E402
-                         run_lock, runs_for, set_aside_unresumable_epochs)
+                         main, run_lock, runs_for, set_aside_unresumable_epochs)
 from agent_worker.config import StoredGoal  # noqa: E402
 from launcher.hp_run import parse_args  # noqa: E402
 from planner_start import episodes_in_order, interleave_members, kept_episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
@@ -58,6 +58,20 @@ def test_test_episodes_reach_the_workers_beside_the_methods_own_worker_flags():
     assert worker_args(ebp, Args(test_episodes=20)) == ["--prioritize", "energy", "--test-episodes", "20"]
     assert worker_args(hp, Args(test_episodes=20)) == ["--test-episodes", "20"]
     assert worker_args(hp, Args()) == []
+
+
+def test_a_set_gamma_reaches_every_methods_workers_and_needs_a_folder_of_its_own(tmp_path):
+    args = Args(tasks=["PointMazeG-v3"], methods=["her", "her-ebp", "hp-route"], seeds=[1], test_episodes=20,
+                gamma=0.98, out=tmp_path / "g")
+    for run in runs_for(args):
+        cmd = run_command(args, run.task, 1, list(run.flags), run.run_dir)
+        worker_args = parse_args(cmd[3:]).worker_args.split()
+        assert worker_args[-4:] == ["--test-episodes", "20", "--gamma", "0.98"], run.label
+    with pytest.raises(SystemExit, match="folder of their own"):
+        main(Args(tasks=["PointMazeG-v3"], seeds=[1], gamma=0.98, aggregate_only=True))
+    with pytest.raises(SystemExit, match="default gamma"):
+        main(Args(tasks=["PointMazeG-v3"], seeds=[1], gamma=0.98, aggregate_only=True, out=tmp_path / "g",
+                  her_runs_from=tmp_path / "bench"))
 
 
 def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
@@ -264,7 +278,6 @@ def test_the_plan_runs_the_methods_of_one_seed_together():
 
 
 def test_a_command_for_some_of_the_runs_leaves_the_report_of_all_of_them_alone(tmp_path, capsys):
-    from experiments import main
     task_dir = tmp_path / "RestrictedFetchPush-v4"
     for seed in (0, 1):
         write_metrics(task_dir / "her" / f"seed{seed}", 0, [0.0, 0.1 * (seed + 1)])
