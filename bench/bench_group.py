@@ -131,8 +131,10 @@ def first_reach(rows: list[dict], level: float) -> dict | None:
     return None
 
 
-def summarise(run_dir: Path) -> dict | None:
-    rows = group_rows(run_dir)
+def summarise(run_dir: Path, budget: int | None = None) -> dict | None:
+    """One run's figures over its epochs within ``budget`` episodes (None: all it ran), so that a run carried on
+    past the budget of the command reporting it is read like the runs it is paired with."""
+    rows = [r for r in group_rows(run_dir) if budget is None or r["group_episodes"] <= budget]
     if not rows:
         return None
     at_half, at_top = first_reach(rows, 0.5), first_reach(rows, 0.9)
@@ -161,7 +163,7 @@ def report(args: Args, out: Path) -> str:
     summaries: dict[int, list[dict]] = {}
     for group in args.groups:
         for seed in args.seeds:
-            s = summarise(run_dir_for(out, group, seed))
+            s = summarise(run_dir_for(out, group, seed), budget_for(args, group))
             if s is None:
                 continue
             summaries.setdefault(group, []).append(s)
@@ -191,7 +193,7 @@ def control_runs(folders: list[Path], group: int, seeds: list[int]) -> dict[int,
     runs = {}
     for folder in folders:
         for seed in seeds:
-            if summarise(run_dir_for(folder, group, seed)) is not None:
+            if group_rows(run_dir_for(folder, group, seed)):
                 runs[seed] = run_dir_for(folder, group, seed)
     return runs
 
@@ -204,9 +206,10 @@ def paired_against(args: Args, out: Path, controls: list[Path]) -> str:
     parts = []
     for group in args.groups:
         runs = {method: {seed: run_dir_for(out, group, seed) for seed in args.seeds
-                           if summarise(run_dir_for(out, group, seed)) is not None},
+                           if group_rows(run_dir_for(out, group, seed))},
                 control: control_runs(controls, group, args.seeds)}
-        summaries = {label: {seed: summarise(d) for seed, d in by_seed.items()} for label, by_seed in runs.items()}
+        budget = budget_for(args, group)
+        summaries = {label: {seed: summarise(d, budget) for seed, d in by_seed.items()} for label, by_seed in runs.items()}
         summary = {label: {"runs": [d.name for d in by_seed.values()],
                            "reach_0.5": [s["episodes_to_0.5"] for s in summaries[label].values()],
                            "reach_0.9": [s["episodes_to_0.9"] for s in summaries[label].values()],

@@ -168,3 +168,21 @@ def test_a_group_benchmark_pairs_each_seed_with_the_control_run_of_the_last_fold
     write_group_run(hp / "g3-s0", [0.5, 0.9], group=3)
     args.groups = [2, 3]
     assert "Group of 3" not in bench_group.report(args, hp)
+
+
+def test_a_group_run_carried_on_past_the_budget_is_read_to_the_budget_alone(tmp_path):
+    """A run resumed to a larger budget is paired, under the smaller budget's command, with runs that stopped
+    there: its 0.9 after the budget is not a crossing, and its budget mean counts the budget's epochs only."""
+    import bench_group
+
+    hp, her = tmp_path / "hp", tmp_path / "her"
+    write_group_run(hp / "g2-s0", [0.1, 0.2, 0.3, 0.4, 0.5, 0.9, 0.9])  # 1,400 episodes, 0.9 from 1,200 on
+    write_group_run(her / "g2-s0", [0.1, 0.2, 0.5, 0.5, 0.6])
+    args = bench_group.Args(seeds=[0], groups=[2], total_episodes=1000, lone_runs=None, planner="on", out=hp,
+                            compare_with=[her])
+    text = bench_group.report(args, hp)
+    assert "| 2 | 0 | 1,000 | 1,000 | not reached | not reached | 0.40 |" in text
+    assert "seed 0: 1000 / 600" in text and "0.9 | 0 (neither reached it on 1)" in text
+    assert "| 0 | 0.300 | 0.380 | -0.080 |" in text
+    args.total_episodes = 1400  # the larger budget reads the whole run
+    assert "| 2 | 0 | 1,400 | 1,000 | 1,200 |" in bench_group.report(args, hp)
