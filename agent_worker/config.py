@@ -37,8 +37,8 @@ class WorkerConfig:
     91-100 % of episodes on its back (docs/results.md, section 7)."""
     ant_gear: float | None = None
     """Ant mazes only: the torque of each of the ant's 8 motors per unit of action (None: gymnasium's 150). A
-    gentler ant flips less: random actions end 10 of 10 episodes with it on its back
-    at 150, 1 of 10 at 60 (docs/results.md, section 7)."""
+    gentler ant flips less: random actions end 10 of 10 episodes with it on its back at 150, 1 of 10 at 60
+    (docs/results.md, section 7)."""
     seed: int = 0
     """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i);
     -1 derives one from the worker id (for replicas started with identical flags)."""
