@@ -104,6 +104,9 @@ class Args:
     gamma: float | None = None
     """Discount of every run's DDPG (None: the worker's default, 1 - 1/T of the env). A set gamma changes every
     method, HER included, so such runs need an --out of their own (e.g. results/experiments-gamma0.98)."""
+    ant_gear: float | None = None
+    """Torque of the ant's motors per unit of action, for every run (ant mazes only; None: gymnasium's 150). Like
+    --gamma it changes every method, so such runs need an --out of their own."""
 
 
 DEFAULT_WARMUP_EPISODES = 500  # the reference's; a run with another warm-up is a variant with its own label
@@ -191,6 +194,8 @@ def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Pat
         flags = [*flags, f"--worker-args=--test-episodes {args.test_episodes}"]
     if args.gamma is not None:
         flags = [*flags, f"--worker-args=--gamma {args.gamma}"]
+    if args.ant_gear is not None:
+        flags = [*flags, f"--worker-args=--ant-gear {args.ant_gear:g}"]
     # --port 0: every run gets its own free router port, so runs can share the machine.
     return [sys.executable, "-m", "launcher", "--env", task, "--workers", str(args.workers),
             "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),
@@ -296,12 +301,18 @@ def log_line(line: str) -> None:
 
 
 def main(args: Args) -> None:
-    if args.gamma is not None and args.out == Args.out:
-        # The default folder holds the default-gamma runs: resuming them with another gamma would mix the two.
-        raise SystemExit(f"--gamma {args.gamma}: give these runs a folder of their own, e.g. --out "
-                         f"results/experiments-gamma{args.gamma:g}")
-    if args.gamma is not None and args.her_runs_from is not None:
-        raise SystemExit(f"--gamma {args.gamma} with --her-runs-from: those HER runs have the default gamma")
+    # Settings that change every method, HER included: the runs they make are a variant of the default ones.
+    variant = [(flag, value) for flag, value in (("gamma", args.gamma), ("ant-gear", args.ant_gear))
+               if value is not None]
+    flags = " ".join(f"--{flag} {value:g}" for flag, value in variant)
+    if variant and args.out == Args.out:
+        # The default folder holds the default runs: resuming them with another setting would mix the two.
+        raise SystemExit(f"{flags}: give these runs a folder of their own, e.g. --out "
+                         f"results/experiments-{'-'.join(f'{flag}{value:g}' for flag, value in variant)}")
+    if variant and args.her_runs_from is not None:
+        raise SystemExit(f"{flags} with --her-runs-from: those HER runs have the default settings")
+    if args.ant_gear is not None and not all(task.startswith("AntMaze") for task in args.tasks):
+        raise SystemExit(f"--ant-gear {args.ant_gear:g} is for the ant mazes alone: {args.tasks}")
     plan = runs_for(args)
     if not args.aggregate_only:
         todo = [r for r in plan if r.reused_metrics is None and not finished(r.run_dir, args.epochs, args.workers)]

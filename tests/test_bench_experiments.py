@@ -69,9 +69,23 @@ def test_a_set_gamma_reaches_every_methods_workers_and_needs_a_folder_of_its_own
         assert worker_args[-4:] == ["--test-episodes", "20", "--gamma", "0.98"], run.label
     with pytest.raises(SystemExit, match="folder of their own"):
         main(Args(tasks=["PointMazeG-v3"], seeds=[1], gamma=0.98, aggregate_only=True))
-    with pytest.raises(SystemExit, match="default gamma"):
+    with pytest.raises(SystemExit, match="default settings"):
         main(Args(tasks=["PointMazeG-v3"], seeds=[1], gamma=0.98, aggregate_only=True, out=tmp_path / "g",
                   her_runs_from=tmp_path / "bench"))
+
+
+def test_a_set_ant_gear_reaches_every_methods_workers_on_the_ant_mazes_alone_in_a_folder_of_its_own(tmp_path):
+    args = Args(tasks=["AntMazeU-v5"], methods=["her", "hp-route"], seeds=[0], test_episodes=20, gamma=0.98,
+                ant_gear=60.0, out=tmp_path / "g")
+    for run in runs_for(args):
+        cmd = run_command(args, run.task, 0, list(run.flags), run.run_dir)
+        worker_args = parse_args(cmd[3:]).worker_args.split()
+        assert worker_args[-6:] == ["--test-episodes", "20", "--gamma", "0.98", "--ant-gear", "60"], run.label
+    with pytest.raises(SystemExit, match="experiments-gamma0.98-ant-gear60"):
+        main(Args(tasks=["AntMazeU-v5"], seeds=[0], gamma=0.98, ant_gear=60.0, aggregate_only=True))
+    with pytest.raises(SystemExit, match="ant mazes alone"):
+        main(Args(tasks=["AntMazeU-v5", "PointMazeU-v3"], seeds=[0], ant_gear=60.0, aggregate_only=True,
+                  out=tmp_path / "g"))
 
 
 def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
