@@ -174,15 +174,24 @@ class EvalConfig:
     """Zenoh endpoints for --planner on (default: the ones the checkpoint was trained with)."""
 
 
-def evaluate(config: EvalConfig) -> dict:
-    torch.set_num_threads(1)
-    meta = checkpoint.load_meta(config.checkpoint)
+def eval_worker_config(meta: dict, config: EvalConfig) -> WorkerConfig:
+    """The worker that plays a checkpoint's policy: the env as it was trained on (an ant maze's gear, its end on
+    a flip, the subgoal threshold), the evaluation's seed and planner, a replay too small to matter."""
     saved = meta["config"]
-    wc = tyro.cli(WorkerConfig, args=[], default=WorkerConfig(
+    return tyro.cli(WorkerConfig, args=[], default=WorkerConfig(
         env=meta["env"], ddpg=DDPGHyperParams(**saved["ddpg"]), seed=config.seed,
         rollouts=min(config.episodes, 10), planner=config.planner, prefix=saved["prefix"],
         connect=config.connect or saved["connect"], buffer_size=1000, tensorboard=False,
+        # .get: checkpoints written before these flags existed trained with their defaults.
+        ant_gear=saved.get("ant_gear"), end_on_flip=saved.get("end_on_flip", False),
+        subgoal_threshold_factor=saved.get("subgoal_threshold_factor", WorkerConfig.subgoal_threshold_factor),
     ))
+
+
+def evaluate(config: EvalConfig) -> dict:
+    torch.set_num_threads(1)
+    meta = checkpoint.load_meta(config.checkpoint)
+    wc = eval_worker_config(meta, config)
     with contextlib.ExitStack() as stack:
         link = None
         if config.planner is PlannerMode.ON:

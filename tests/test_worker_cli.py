@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from agent_worker.__main__ import EvalConfig, evaluate, run
+from dataclasses import asdict
+
+from agent_worker.__main__ import EvalConfig, eval_worker_config, evaluate, run
+from agent_worker.loop import Worker
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.metrics import read_metrics
@@ -49,6 +52,20 @@ def test_metrics_checkpoint_resume_and_eval(tmp_path):
 
     result = evaluate(EvalConfig(checkpoint=run_dir / "checkpoint", episodes=3))
     assert result["episodes"] == 3 and result["success_rate"] in (0.0, 1 / 3, 2 / 3, 1.0) and result["trained_epochs"] == 3
+
+
+def test_eval_plays_an_ant_checkpoint_on_the_ant_it_was_trained_on(tmp_path):
+    # An ant trained with a gentler gear and ending on a flip is evaluated on that ant, not gymnasium's.
+    trained = WorkerConfig(env="AntMazeU-v5", ant_gear=60.0, end_on_flip=True, subgoal_threshold_factor=3.0)
+    meta = {"env": trained.env, "config": asdict(trained)}
+    config = eval_worker_config(meta, EvalConfig(checkpoint=tmp_path, episodes=2, seed=5))
+    assert (config.ant_gear, config.end_on_flip, config.subgoal_threshold_factor, config.seed) == (60.0, True, 3.0, 5)
+    worker = Worker(config)
+    assert np.all(worker.test_envs[0].unwrapped.model.actuator_gear[:, 0] == 60.0)
+    # A checkpoint from before the flags: gymnasium's ant.
+    old = {k: v for k, v in meta["config"].items() if k not in ("ant_gear", "end_on_flip", "subgoal_threshold_factor")}
+    config = eval_worker_config({"env": trained.env, "config": old}, EvalConfig(checkpoint=tmp_path, episodes=2))
+    assert (config.ant_gear, config.end_on_flip, config.subgoal_threshold_factor) == (None, False, 2.0)
 
 
 def test_a_run_dir_whose_checkpoint_is_gone_starts_afresh_and_keeps_the_old_metrics(tmp_path):
