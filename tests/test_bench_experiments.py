@@ -16,6 +16,7 @@ from launcher.hp_run import parse_args  # noqa: E402
 from planner_start import episodes_in_order, interleave_members, kept_episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
 from push_progress import push_progress  # noqa: E402
 from ant_flips import flip_stats  # noqa: E402
+from maze_reach import play, start_corridor  # noqa: E402
 from subgoal_stats import subgoal_reach  # noqa: E402
 
 
@@ -264,6 +265,34 @@ def test_flip_stats_count_only_the_steps_each_episode_played():
     r = flip_stats(flipped, np.array([4, 2]))
     assert r["ended_upside_down"] == 0.5 and r["ever_flipped"] == 0.5 and r["median_first_flip_step"] == 2
     assert r["steps_upside_down"] == pytest.approx(3 / 8)
+
+
+def test_the_start_corridor_runs_east_on_the_u_and_west_on_the_g():
+    from agent_worker.mazes import G_MAP, U_MAP
+
+    direction, cells = start_corridor(U_MAP)
+    assert direction.tolist() == [1.0, 0.0] and cells == 2
+    direction, cells = start_corridor(G_MAP)
+    assert direction.tolist() == [-1.0, 0.0] and cells == 3
+    north = [[1, 1, 1], [1, 0, 1], [1, 0, 1], [1, "r", 1], [1, 1, 1]]  # rows run north to south
+    direction, cells = start_corridor(north)
+    assert direction.tolist() == [0.0, 1.0] and cells == 2
+
+
+def test_the_reach_probe_judges_the_goal_it_placed_not_the_envs():
+    # A policy that never acts leaves the point where it starts: a goal placed there is met, one placed 0.8 m
+    # down the corridor is not, and the env's own goal (a cell or more away) would have been met by neither.
+    from agent_worker.config import WorkerConfig
+    from agent_worker.loop import Worker
+
+    worker = Worker(WorkerConfig(env="PointMazeU-v3", buffer_size=1000, tensorboard=False, rollouts=1))
+    for p in worker.agent.actor.net[-1].parameters():
+        p.data.zero_()
+    east = np.array([1.0, 0.0])
+    here = play(worker, 0.0, east, episodes=2)
+    assert here["success"] == 1.0 and here["final_m_median"] < 1e-6
+    away = play(worker, 0.8, east, episodes=2)
+    assert away["success"] == 0.0 and away["start_m"] == pytest.approx(0.8) and away["final_m_median"] > 0.79
 
 
 def test_subgoal_reach_counts_the_subgoals_passed_before_the_object_moves():
