@@ -11,7 +11,7 @@ from typing import Callable
 import gymnasium as gym
 import numpy as np
 
-from agent_worker.mazes import MAZES, EndOnFlip, register_mazes, set_ant_gear
+from agent_worker.mazes import MAZES, AntPositionInObservation, EndOnFlip, register_mazes, set_ant_gear
 from hp_common.goal_geometry import GoalGeometry
 
 _REGISTERED = False
@@ -107,6 +107,8 @@ def make_env(env_id: str, seed: int | None = None, end_on_flip: bool = False, an
         ) from exc
     check_goal_env(env, env_id)
     remove_maze_model_file(env)
+    if env_id.startswith("AntMaze"):
+        env = AntPositionInObservation(env)
     if ant_gear is not None:
         set_ant_gear(env, ant_gear)
     if end_on_flip:

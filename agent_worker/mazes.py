@@ -10,6 +10,8 @@ the goal, so "fixed" means fixed to within a quarter of a cell.
 - `AntMazeU-v5`, `AntMazeG-v5`: gymnasium-robotics' AntMaze v5 (8-DoF ant, cells of 4 m, success
   within 0.45 m, reward 0/1). The observation leaves out the contact forces (27 numbers, not 105):
   the gym ant the paper built on reported them as zeros under MuJoCo 2, and they are large and noisy.
+  The worker appends the ant's x, y to it (29), which gymnasium-robotics reports only as the achieved
+  goal (AntPositionInObservation).
 - `PointMazeU-v3`, `PointMazeG-v3`: the same maps with a point mass (cells of 1 m), whose steps are
   an order of magnitude cheaper: the cheap replicate, and the CI run of the 0/1 path.
 
@@ -88,6 +90,30 @@ def set_ant_gear(env: gym.Env, gear: float) -> None:
     1,600 episodes (docs/results.md, section 7)."""
     model = env.unwrapped.ant_env.model
     model.actuator_gear[:, 0] = gear
+
+
+class AntPositionInObservation(gym.ObservationWrapper):
+    """Appends the ant's x, y (the achieved goal) to an ant maze's observation.
+
+    gymnasium-robotics' AntMaze leaves the torso's x, y out of `observation` and reports them only as
+    `achieved_goal`, and the policy and critic see (observation, desired goal): without this the agent
+    cannot tell where it is, only where the goal is, so no goal can be learnt but by chance (its deterministic
+    policy stood still on goals 1 m away, bench/maze_reach.py, docs/results.md section 7). PointMaze and Fetch
+    keep the position in their observations already. Appended, not prepended, so the torso's height and
+    quaternion keep their indices (ANT_TORSO_QUATERNION)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        space = env.observation_space
+        inner, position = space["observation"], space["achieved_goal"]
+        self.observation_space = gym.spaces.Dict({
+            **space.spaces,
+            "observation": gym.spaces.Box(np.concatenate([inner.low, position.low]),
+                                          np.concatenate([inner.high, position.high]), dtype=inner.dtype),
+        })
+
+    def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {**obs, "observation": np.concatenate([obs["observation"], obs["achieved_goal"]])}
 
 
 class EndOnFlip(gym.Wrapper):

@@ -141,6 +141,26 @@ def test_an_episode_is_one_attempt_at_one_goal_from_a_fixed_cell(env_id):
     env.close()
 
 
+@pytest.mark.parametrize("env_id", ["AntMazeU-v5", "AntMaze_UMaze-v5", "PointMazeU-v3"])
+def test_every_maze_observation_holds_the_agents_position(env_id):
+    """The policy sees (observation, desired goal), so its observation must say where the agent is: PointMaze's
+    does (x, y first); gymnasium's AntMaze reports x, y only as the achieved goal, and the worker appends them.
+    The ant's torso height and quaternion keep their places; a step away, the observation follows the ant."""
+    env = make_env(env_id, seed=0)
+    obs, _ = env.reset()
+    where = slice(0, 2) if env_id.startswith("Point") else slice(-2, None)
+    assert env.observation_space["observation"].shape == obs["observation"].shape
+    assert env.observation_space.contains(obs)
+    for _ in range(30):
+        np.testing.assert_array_equal(obs["observation"][where], obs["achieved_goal"])
+        obs, *_ = env.step(env.action_space.sample())
+    if env_id.startswith("Ant"):
+        assert obs["observation"].shape == (env.unwrapped.observation_space["observation"].shape[0] + 2,)
+        assert np.linalg.norm(obs["observation"][ANT_TORSO_QUATERNION]) == pytest.approx(1.0)
+        assert 0.2 < obs["observation"][0] < 1.5  # the torso's height, where it was
+    env.close()
+
+
 def test_an_ant_is_upside_down_once_its_own_z_axis_points_below_the_horizon():
     def about(axis: int, degrees: float) -> np.ndarray:
         q = np.zeros(4)
