@@ -86,8 +86,8 @@ def set_ant_gear(env: gym.Env, gear: float) -> None:
     """Sets the torque per unit of action of an ant maze's 8 motors (gymnasium's ant: 150); the action space
     stays [-1, 1]. Why: at 150, uniformly random actions end 10 of 10 episodes with the ant on its back, at 60
     1 of 10, at 30 none (bench/ant_flips.py --exploration 1.0 0.2 --ant-gear G); a HER run at 60 ended 6-27 %
-    of its episodes there against 91-100 % at 150, and 0-1 % with gamma 0.98 as well, but learnt no goal in
-    1,600 episodes (docs/results.md, section 7)."""
+    of its episodes there against 91-100 % at 150, and 0-1 % with gamma 0.98 as well (docs/results.md, section
+    7; those runs' policy did not see the ant's position yet, AntPositionInObservation)."""
     model = env.unwrapped.ant_env.model
     model.actuator_gear[:, 0] = gear
 
