@@ -8,7 +8,7 @@ the maze's start on goals placed `d` metres down the straight corridor that leav
 U, west on the G), where no wall stands between the two, and reports per distance the env's success at the
 last step, the closest approach and the final distance to the goal.
 
-    python bench/maze_reach.py results/maze/AntMazeU-v5-her-gear60-gamma098-long-s0/worker-0/checkpoint \\
+    python bench/maze_reach.py results/experiments-gamma0.98-ant-gear60/AntMazeU-v5/her/seed0/worker-0/checkpoint \\
         --distances 1 2 4 8 --episodes 10
 """
 from __future__ import annotations

@@ -3,12 +3,11 @@ eval, repeatable seeds, --help."""
 import json
 import subprocess
 import sys
+from dataclasses import asdict
 
 import numpy as np
 import pytest
 import torch
-
-from dataclasses import asdict
 
 from agent_worker.__main__ import EvalConfig, eval_worker_config, evaluate, run
 from agent_worker.loop import Worker
