@@ -54,6 +54,8 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_e
                     for _, c in curves]
         at = [np.array([s[i] for s in per_seed if len(s) > i]) for i in range(len(episodes))]
         final = np.array([s[-FINAL_WINDOW:].mean() for s in per_seed])
+        # The first epoch whose training episodes had plans (a HER run, or a planner never ready: None).
+        plans_from = [next((i for i, r in enumerate(c) if r.get("plan_share", 0) > 0), None) for _, c in curves]
         speed = [np.mean([r["env_steps_per_s"] for r in c]) for _, c in curves]
         summary[method] = {
             "runs": [str(p) for p, _ in curves], "epochs": len(episodes), "episodes": episodes.tolist(),
@@ -63,6 +65,7 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_e
             "success_mean": [float(a.mean()) for a in at], "success_std": [float(a.std()) for a in at],
             "reach_0.5": [episodes_to_reach(episodes[:len(s)], s, 0.5) for s in per_seed],
             "reach_0.9": [episodes_to_reach(episodes[:len(s)], s, 0.9) for s in per_seed],
+            "plans_from_epoch": plans_from,
             "final_mean": float(final.mean()), "final_std": float(final.std()),
             "steps_per_s_mean": float(np.mean(speed)), "steps_per_s_std": float(np.std(speed)),
         }
@@ -242,6 +245,72 @@ def paired_budget_means(summary: dict, control: str = "her", budget_epochs: int 
     return "\n".join(lines)
 
 
+def paired_evaluations(summary: dict, control: str = "her", budget_epochs: int | None = None,
+                       windows: tuple[int, ...] = (1, 5)) -> str:
+    """Markdown: at each evaluation (epoch) from the first one whose training episodes had plans, whether a
+    method's test success was above, equal to or below ``control``'s, per seed and on the mean over the paired
+    seeds; also on the means of consecutive windows of evaluations (``windows``; at 20 test episodes an epoch a
+    success of 0.05 is one goal, so single evaluations tie at 0 often). The measure of a target "HP above HER at
+    every evaluation after the planner starts". Only the first ``budget_epochs`` epochs count (by default the
+    longest run's); each pair counts the epochs both runs have, and the mean over seeds starts where the
+    last seed's plans started and ends where the shortest run ends. Empty if there is no control."""
+    if control not in summary:
+        return ""
+    if budget_epochs is None:
+        budget_epochs = max(s["epochs"] for s in summary.values())
+
+    def curves(method: str) -> dict[str, tuple[np.ndarray, int | None]]:
+        s = summary[method]
+        starts = s.get("plans_from_epoch", [0] * len(s["runs"]))
+        return {seed_of(r): (np.asarray(c, float)[:budget_epochs], start)
+                for r, c, start in zip(s["runs"], s["success_per_run"], starts) if seed_of(r) is not None}
+
+    def window_means(x: np.ndarray, w: int) -> np.ndarray:
+        n = len(x) // w * w
+        return x[:n].reshape(-1, w).mean(axis=1)
+
+    def counts(a: np.ndarray, b: np.ndarray) -> tuple[int, int, int]:
+        # Means of successes over the same number of test episodes: rounded, so that float noise is no lead.
+        a, b = np.round(a, 9), np.round(b, 9)
+        return int((a > b).sum()), int((a == b).sum()), int((a < b).sum())
+
+    ctrl = curves(control)
+    lines = [f"Test success at each evaluation from the first epoch with plans (within {budget_epochs} epochs), "
+             f"paired by seed against {control}: above / equal / below", "",
+             f"| method | window (epochs) | per seed | mean over the paired seeds | above at every one |",
+             "| --- | --- | --- | --- | --- |"]
+    for method in summary:
+        if method == control:
+            continue
+        ours = curves(method)
+        seeds = sorted((k for k in set(ours) & set(ctrl) if ours[k][1] is not None), key=int)
+        if not seeds:
+            never = [k for k in set(ours) & set(ctrl) if ours[k][1] is None]
+            lines.append(f"| {method} | | {'no plans on seeds ' + ', '.join(sorted(never, key=int)) if never else 'no paired seeds'} | | |")
+            continue
+        start = max(ours[k][1] for k in seeds)
+        end = min(min(len(ours[k][0]), len(ctrl[k][0])) for k in seeds)
+        for w in windows:
+            cells, every = [], True
+            for k in seeds:
+                (m, first), c = ours[k], ctrl[k][0]
+                n = min(len(m), len(c))
+                above, equal, below = counts(window_means(m[first:n], w), window_means(c[first:n], w))
+                every &= equal == below == 0 and above > 0
+                cells.append(f"seed {k}: {above} / {equal} / {below}")
+            if end > start:
+                mean_m = np.mean([ours[k][0][start:end] for k in seeds], axis=0)
+                mean_c = np.mean([ctrl[k][0][start:end] for k in seeds], axis=0)
+                above, equal, below = counts(window_means(mean_m, w), window_means(mean_c, w))
+                on_mean = f"{above} / {equal} / {below} (from epoch {start})"
+                every_mean = equal == below == 0 and above > 0
+            else:
+                on_mean, every_mean = "no epoch in common", False
+            verdict = f"each seed: {'yes' if every else 'no'}; the mean: {'yes' if every_mean else 'no'}"
+            lines.append(f"| {method} | {w} | {'; '.join(cells)} | {on_mean} | {verdict} |")
+    return "\n".join(lines)
+
+
 def _reach_cell(values: list[float | None]) -> str:
     hit = [v for v in values if v is not None]
     if not hit:
@@ -311,5 +380,6 @@ def write_report(summary: dict, out: Path, title: str, ylabel: str = "test succe
     paired = paired_table(summary)
     if paired:
         means = paired_budget_means(summary, budget_epochs=budget_epochs, held_level=held_level, held_epochs=held_epochs)
-        paired = f"\n\nPaired by seed against HER:\n\n{paired}\n\n{means}"
+        evaluations = paired_evaluations(summary, budget_epochs=budget_epochs)
+        paired = f"\n\nPaired by seed against HER:\n\n{paired}\n\n{means}\n\n{evaluations}"
     (out / "report.md").write_text(f"## {title}\n\n{markdown_table(summary)}{paired}\n\n![curve](curve.png)\n")

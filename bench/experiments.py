@@ -5,7 +5,9 @@ off (HER) or on (HP with time- or route-sample, k subgoals). Each (task, method,
 its own run directory; a finished one is skipped and an interrupted one resumes from its
 checkpoints, so the script can be stopped (Ctrl-C or SIGTERM: every run in flight checkpoints)
 and started again at will. Results are aggregated into success-vs-episodes curves (mean +- one
-std over seeds) and a table. The methods of one seed run side by side, seed after seed. A command
+std over seeds) and a table; where there is a HER arm, each method paired with it by seed (episodes to
+0.5 / 0.9, the mean success over the budget, and each evaluation from the first epoch with plans above, equal
+to or below HER's). The methods of one seed run side by side, seed after seed. A command
 for only some of the runs on disk (some seeds, some methods) runs them but leaves the task's report
 alone and says so; `--aggregate-only` with the seeds and methods the report should have writes it.
 Commands for different runs may go side by side; a run that another command is running is skipped.

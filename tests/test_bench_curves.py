@@ -7,7 +7,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from curves import (aggregate_runs, markdown_table, mean_success_over_budget, paired_budget_means,  # noqa: E402
-                    paired_difference, paired_ratio, paired_table, seed_of, share_of_seeds_reached, write_report)
+                    paired_difference, paired_evaluations, paired_ratio, paired_table, seed_of,
+                    share_of_seeds_reached, write_report)
 
 
 def write_run(path: Path, successes: list[float], per_epoch: int = 100) -> Path:
@@ -135,6 +136,37 @@ def test_the_mean_over_the_budget_is_paired_by_seed_in_the_report(tmp_path):
     write_report(summary, tmp_path / "report", "t", budget_epochs=4, held_level=0.9, held_epochs=2)
     assert row in (tmp_path / "report" / "report.md").read_text()
     assert paired_budget_means({"hp": summary["hp"]}) == ""
+
+
+def write_planned_run(path: Path, successes: list[float], plans_from: int | None) -> Path:
+    """A run's metrics whose training episodes had plans from epoch ``plans_from`` on (None: never)."""
+    write_run(path, successes)
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    for i, row in enumerate(rows):
+        row["plan_share"] = 1.0 if plans_from is not None and i >= plans_from else 0.0
+    path.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    return path
+
+
+def test_each_evaluation_after_the_plans_start_is_compared_with_her_per_seed_and_on_the_mean(tmp_path):
+    her = [write_run(tmp_path / "her" / f"seed{i}" / "metrics.jsonl", c) for i, c in enumerate(
+        [[0.0, 0.0, 0.1, 0.0, 0.2, 0.1], [0.0] * 6, [0.0] * 6])]
+    hp = [write_planned_run(tmp_path / "hp" / "seed0" / "metrics.jsonl", [0.5, 0.0, 0.2, 0.1, 0.1, 0.3], plans_from=1),
+          write_planned_run(tmp_path / "hp" / "seed1" / "metrics.jsonl", [0.1, 0.2, 0.3, 0.3, 0.4, 0.5], plans_from=0),
+          write_planned_run(tmp_path / "hp" / "seed2" / "metrics.jsonl", [0.9] * 6, plans_from=None)]  # never planned
+    summary = aggregate_runs({"her": her, "hp": hp})
+    assert summary["hp"]["plans_from_epoch"] == [1, 0, None] and summary["her"]["plans_from_epoch"] == [None] * 3
+    rows = [line for line in paired_evaluations(summary, windows=(1, 2)).splitlines() if line.startswith("| hp |")]
+    # Seed 0 from epoch 1 (its 0.5 before the plans is not counted): tie, above, above, below, above. The mean over
+    # seeds 0 and 1 from epoch 1: 0.1, 0.25, 0.2, 0.25, 0.4 against 0, 0.05, 0, 0.1, 0.05. Seed 2 never planned.
+    assert rows[0] == ("| hp | 1 | seed 0: 3 / 1 / 1; seed 1: 6 / 0 / 0 | 5 / 0 / 0 (from epoch 1) | "
+                       "each seed: no; the mean: yes |"), rows[0]
+    # Windows of 2 (a last, incomplete window dropped): seed 0 0.1, 0.1 against 0.05, 0.1.
+    assert rows[1] == ("| hp | 2 | seed 0: 1 / 1 / 0; seed 1: 3 / 0 / 0 | 2 / 0 / 0 (from epoch 1) | "
+                       "each seed: no; the mean: yes |"), rows[1]
+    assert paired_evaluations({"hp": summary["hp"]}) == ""
+    write_report(summary, tmp_path / "report", "t")
+    assert "from the first epoch with plans" in (tmp_path / "report" / "report.md").read_text()
 
 
 def write_group_run(run_dir: Path, successes: list[float], group: int = 2) -> None:
