@@ -277,16 +277,18 @@ def paired_evaluations(summary: dict, control: str = "her", budget_epochs: int |
     ctrl = curves(control)
     lines = [f"Test success at each evaluation from the first epoch with plans (within {budget_epochs} epochs), "
              f"paired by seed against {control}: above / equal / below", "",
-             f"| method | window (epochs) | per seed | mean over the paired seeds | above at every one |",
+             "| method | window (epochs) | per seed | mean over the paired seeds | above at every one |",
              "| --- | --- | --- | --- | --- |"]
     for method in summary:
         if method == control:
             continue
         ours = curves(method)
-        seeds = sorted((k for k in set(ours) & set(ctrl) if ours[k][1] is not None), key=int)
+        paired = sorted(set(ours) & set(ctrl), key=int)
+        seeds = [k for k in paired if ours[k][1] is not None]
+        unplanned = [k for k in paired if ours[k][1] is None]
+        never = f"no plans on seed {', '.join(unplanned)}" if unplanned else ""
         if not seeds:
-            never = [k for k in set(ours) & set(ctrl) if ours[k][1] is None]
-            lines.append(f"| {method} | | {'no plans on seeds ' + ', '.join(sorted(never, key=int)) if never else 'no paired seeds'} | | |")
+            lines.append(f"| {method} | | {never or 'no paired seeds'} | | |")
             continue
         start = max(ours[k][1] for k in seeds)
         end = min(min(len(ours[k][0]), len(ctrl[k][0])) for k in seeds)
@@ -307,6 +309,7 @@ def paired_evaluations(summary: dict, control: str = "her", budget_epochs: int |
             else:
                 on_mean, every_mean = "no epoch in common", False
             verdict = f"each seed: {'yes' if every else 'no'}; the mean: {'yes' if every_mean else 'no'}"
+            cells += [never] if never else []
             lines.append(f"| {method} | {w} | {'; '.join(cells)} | {on_mean} | {verdict} |")
     return "\n".join(lines)
 

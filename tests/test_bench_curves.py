@@ -159,12 +159,14 @@ def test_each_evaluation_after_the_plans_start_is_compared_with_her_per_seed_and
     rows = [line for line in paired_evaluations(summary, windows=(1, 2)).splitlines() if line.startswith("| hp |")]
     # Seed 0 from epoch 1 (its 0.5 before the plans is not counted): tie, above, above, below, above. The mean over
     # seeds 0 and 1 from epoch 1: 0.1, 0.25, 0.2, 0.25, 0.4 against 0, 0.05, 0, 0.1, 0.05. Seed 2 never planned.
-    assert rows[0] == ("| hp | 1 | seed 0: 3 / 1 / 1; seed 1: 6 / 0 / 0 | 5 / 0 / 0 (from epoch 1) | "
+    assert rows[0] == ("| hp | 1 | seed 0: 3 / 1 / 1; seed 1: 6 / 0 / 0; no plans on seed 2 | 5 / 0 / 0 (from epoch 1) | "
                        "each seed: no; the mean: yes |"), rows[0]
     # Windows of 2 (a last, incomplete window dropped): seed 0 0.1, 0.1 against 0.05, 0.1.
-    assert rows[1] == ("| hp | 2 | seed 0: 1 / 1 / 0; seed 1: 3 / 0 / 0 | 2 / 0 / 0 (from epoch 1) | "
+    assert rows[1] == ("| hp | 2 | seed 0: 1 / 1 / 0; seed 1: 3 / 0 / 0; no plans on seed 2 | 2 / 0 / 0 (from epoch 1) | "
                        "each seed: no; the mean: yes |"), rows[1]
     assert paired_evaluations({"hp": summary["hp"]}) == ""
+    only_unplanned = aggregate_runs({"her": her[2:], "hp": hp[2:]})
+    assert "| hp | | no plans on seed 2 | | |" in paired_evaluations(only_unplanned)
     write_report(summary, tmp_path / "report", "t")
     assert "from the first epoch with plans" in (tmp_path / "report" / "report.md").read_text()
 
