@@ -60,6 +60,9 @@ class Args:
     """Output folder (default results/group-<env>-<planner>)."""
     aggregate_only: bool = False
     """Only re-aggregate the runs already in --out."""
+    report_dir: Path | None = None
+    """Where report.md, summary.json and the plots go (default: --out). One folder's runs can then be reported
+    against several controls, or at several budgets, without one report overwriting another."""
     run_args: list[str] = field(default_factory=list)
     """Extra hp-run flags for every run; each item is split as a shell line would be, e.g.
     --run-args="--warmup-episodes=100 --planner-args='--trainer thread'"."""
@@ -173,18 +176,20 @@ def report(args: Args, out: Path) -> str:
                          f"{_cell(s['episodes_to_0.5'])} | {_cell(s['episodes_to_0.9'])} | "
                          f"{_cell(s['minutes_to_0.9'], '{:.0f}')} | {s['final_success']:.2f} | {100 * s['sync_share']:.1f} % | "
                          f"{s['group_env_steps_per_s']:.0f} |")
-    (out / "summary.json").write_text(json.dumps(summaries, indent=2))
+    dest = args.report_dir or out
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "summary.json").write_text(json.dumps(summaries, indent=2))
     lone = {}
     if args.lone_runs is not None:
         for seed in args.seeds:
             rows = read_metrics(args.lone_runs / f"seed{seed}" / "metrics.jsonl")
             if rows:
                 lone[seed] = [(r["episodes"], r["test_success"]) for r in rows]
-    _plot(summaries, lone, out / "curve.png", f"{args.env}, planner {args.planner}: training groups")
+    _plot(summaries, lone, dest / "curve.png", f"{args.env}, planner {args.planner}: training groups")
     if args.compare_with:
-        lines += ["", paired_against(args, out, args.compare_with)]
+        lines += ["", paired_against(args, out, args.compare_with, dest)]
     text = "\n".join(lines) + "\n"
-    (out / "report.md").write_text(text)
+    (dest / "report.md").write_text(text)
     return text
 
 
@@ -198,9 +203,9 @@ def control_runs(folders: list[Path], group: int, seeds: list[int]) -> dict[int,
     return runs
 
 
-def paired_against(args: Args, out: Path, controls: list[Path]) -> str:
+def paired_against(args: Args, out: Path, controls: list[Path], dest: Path) -> str:
     """This folder's runs against the control's, seed by seed, per group size: episodes to 0.5 / 0.9
-    (curves.paired_table) and the mean test success over the budget (curves.pair_by_seed)."""
+    (curves.paired_table) and the mean test success over the budget (curves.pair_by_seed); the plots go to dest."""
     control = args.control_label or "+".join(c.name for c in controls)
     method = args.label or out.name
     parts = []
@@ -220,7 +225,7 @@ def paired_against(args: Args, out: Path, controls: list[Path]) -> str:
             continue
         sources = "; ".join(f"seed {seed}: {d.parent}" for seed, d in sorted(runs[control].items()))
         picture = f"paired-g{group}.png"
-        _plot_pair(group, method, control, summaries, out / picture, f"{args.env}, groups of {group}, paired seeds")
+        _plot_pair(group, method, control, summaries, dest / picture, f"{args.env}, groups of {group}, paired seeds")
         parts.append(f"Group of {group}, paired by seed with {control} ({sources}):\n\n{table}\n\n"
                      + budget_mean_table(args, group, method, control, summaries) + f"\n\n![paired]({picture})")
     return "\n\n".join(parts)

@@ -361,7 +361,7 @@ def plot(summary: dict, path: Path, title: str, ylabel: str = "test success rate
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.set_title(title, fontsize="medium")
-    ax.legend(loc="lower right")
+    ax.legend(loc="best")  # lower right hides the curves of runs that stay low (the ant mazes)
     reached_ax.set_xlabel("training episodes")
     reached_ax.set_ylabel("share of seeds that have reached 0.9")
     reached_ax.set_ylim(-0.02, 1.02)

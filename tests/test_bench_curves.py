@@ -218,5 +218,9 @@ def test_a_group_run_carried_on_past_the_budget_is_read_to_the_budget_alone(tmp_
     assert "| 2 | 0 | 1,000 | 1,000 | not reached | not reached | 0.40 |" in text
     assert "seed 0: 1000 / 600" in text and "0.9 | 0 (neither reached it on 1)" in text
     assert "| 0 | 0.300 | 0.380 | -0.080 |" in text
-    args.total_episodes = 1400  # the larger budget reads the whole run
+    # The larger budget reads the whole run; reported elsewhere, it leaves the folder's own report as it was.
+    args.total_episodes, args.report_dir = 1400, tmp_path / "report-1400"
     assert "| 2 | 0 | 1,400 | 1,000 | 1,200 |" in bench_group.report(args, hp)
+    assert (hp / "report.md").read_text() == text
+    assert "| 2 | 0 | 1,400 | 1,000 | 1,200 |" in (args.report_dir / "report.md").read_text()
+    assert (args.report_dir / "paired-g2.png").exists() and (args.report_dir / "summary.json").exists()
