@@ -60,6 +60,10 @@ class Args:
     """Output folder (default results/group-<env>-<planner>)."""
     aggregate_only: bool = False
     """Only re-aggregate the runs already in --out."""
+    runs_also_in: list[Path] = field(default_factory=list)
+    """Other folders holding runs of this folder's method, for the report (e.g. a seed carried on to a larger
+    budget in its old folder, the other seeds run from 0 in a new one): a seed with no run in --out is read from
+    the last of these that holds one, and its row names that folder. Runs still go to --out."""
     report_dir: Path | None = None
     """Where report.md, summary.json and the plots go (default: --out). One folder's runs can then be reported
     against several controls, or at several budgets, without one report overwriting another."""
@@ -165,14 +169,16 @@ def report(args: Args, out: Path) -> str:
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     summaries: dict[int, list[dict]] = {}
     for group in args.groups:
+        runs = method_runs(args, out, group)
         for seed in args.seeds:
-            s = summarise(run_dir_for(out, group, seed), budget_for(args, group))
+            s = summarise(runs[seed], budget_for(args, group)) if seed in runs else None
             if s is None:
                 continue
             summaries.setdefault(group, []).append(s)
             state = (" (stopped: held 0.9)" if s["stopped_by_rule"] else
                      " (unfinished: running, or stopped short)" if s["episodes"] < budget_for(args, group) else "")
-            lines.append(f"| {group} | {seed} | {s['episodes']:,}{state} | "
+            where = "" if runs[seed].parent == out else f" (in {runs[seed].parent})"
+            lines.append(f"| {group} | {seed}{where} | {s['episodes']:,}{state} | "
                          f"{_cell(s['episodes_to_0.5'])} | {_cell(s['episodes_to_0.9'])} | "
                          f"{_cell(s['minutes_to_0.9'], '{:.0f}')} | {s['final_success']:.2f} | {100 * s['sync_share']:.1f} % | "
                          f"{s['group_env_steps_per_s']:.0f} |")
@@ -203,6 +209,11 @@ def control_runs(folders: list[Path], group: int, seeds: list[int]) -> dict[int,
     return runs
 
 
+def method_runs(args: Args, out: Path, group: int) -> dict[int, Path]:
+    """Per seed, this folder's method's run: out's own, else that of the last --runs-also-in folder holding one."""
+    return control_runs([*args.runs_also_in, out], group, args.seeds)
+
+
 def paired_against(args: Args, out: Path, controls: list[Path], dest: Path) -> str:
     """This folder's runs against the control's, seed by seed, per group size: episodes to 0.5 / 0.9
     (curves.paired_table) and the mean test success over the budget (curves.pair_by_seed); the plots go to dest."""
@@ -210,9 +221,7 @@ def paired_against(args: Args, out: Path, controls: list[Path], dest: Path) -> s
     method = args.label or out.name
     parts = []
     for group in args.groups:
-        runs = {method: {seed: run_dir_for(out, group, seed) for seed in args.seeds
-                           if group_rows(run_dir_for(out, group, seed))},
-                control: control_runs(controls, group, args.seeds)}
+        runs = {method: method_runs(args, out, group), control: control_runs(controls, group, args.seeds)}
         budget = budget_for(args, group)
         summaries = {label: {seed: summarise(d, budget) for seed, d in by_seed.items()} for label, by_seed in runs.items()}
         summary = {label: {"runs": [d.name for d in by_seed.values()],

@@ -224,3 +224,27 @@ def test_a_group_run_carried_on_past_the_budget_is_read_to_the_budget_alone(tmp_
     assert (hp / "report.md").read_text() == text
     assert "| 2 | 0 | 1,400 | 1,000 | 1,200 |" in (args.report_dir / "report.md").read_text()
     assert (args.report_dir / "paired-g2.png").exists() and (args.report_dir / "summary.json").exists()
+
+
+def test_a_method_s_seeds_are_read_from_several_folders_its_own_first(tmp_path):
+    """Seed 0 carried on in its old folder, seeds 1-2 run from 0 in a new one: the new folder's report reads seed 0
+    from the old, says so in its row, and pairs all three; a seed both hold is read from --out."""
+    import bench_group
+
+    old, new, her = tmp_path / "hp-old", tmp_path / "hp-new", tmp_path / "her"
+    write_group_run(old / "g2-s0", [0.1, 0.5, 0.9])
+    write_group_run(old / "g2-s1", [0.0, 0.0, 0.0])                  # the 3-epoch run superseded by the new folder's
+    write_group_run(new / "g2-s1", [0.2, 0.5, 0.5])
+    write_group_run(new / "g2-s2", [0.0, 0.1, 0.2])
+    for seed in (0, 1, 2):
+        write_group_run(her / f"g2-s{seed}", [0.1, 0.1, 0.1])
+    args = bench_group.Args(seeds=[0, 1, 2], groups=[2], total_episodes=600, lone_runs=None, planner="on", out=new,
+                            compare_with=[her])
+    assert bench_group.method_runs(args, new, 2) == {1: new / "g2-s1", 2: new / "g2-s2"}
+    assert "| 0 |" not in bench_group.report(args, new)              # without the option seed 0 is simply absent
+    args.runs_also_in = [old]
+    assert bench_group.method_runs(args, new, 2) == {0: old / "g2-s0", 1: new / "g2-s1", 2: new / "g2-s2"}
+    text = bench_group.report(args, new)
+    assert f"| 2 | 0 (in {old}) | 600 | 400 | 600 |" in text and "| 2 | 1 | 600 | 400 | not reached |" in text
+    assert "| 0 | 0.500 | 0.100 | +0.400 |" in text and "| 1 | 0.400 | 0.100 | +0.300 |" in text
+    assert "| 2 | 0.100 | 0.100 | +0.000 |" in text and "| mean over 3 |" in text
