@@ -31,7 +31,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from curves import held_at_least, mean_success_over_budget, pair_by_seed, paired_table  # noqa: E402
+from curves import held_at_least, mean_success_over_budget, pair_by_seed, paired_evaluations, paired_table  # noqa: E402
 
 from agent_worker.metrics import read_metrics  # noqa: E402
 
@@ -156,6 +156,8 @@ def summarise(run_dir: Path, budget: int | None = None) -> dict | None:
         "group_env_steps_per_s": float(np.mean([r["group_env_steps_per_s"] for r in rows])),
         "minutes": rows[-1]["wall_time_s"] / 60,
         "curve": [(r["group_episodes"], r["group_test_success"]) for r in rows],
+        # The first epoch whose training episodes had plans (member 0's; None: no planner, or never ready).
+        "plans_from_epoch": next((i for i, r in enumerate(rows) if r.get("plan_share", 0) > 0), None),
     }
 
 
@@ -236,7 +238,8 @@ def paired_against(args: Args, out: Path, controls: list[Path], dest: Path) -> s
         picture = f"paired-g{group}.png"
         _plot_pair(group, method, control, summaries, dest / picture, f"{args.env}, groups of {group}, paired seeds")
         parts.append(f"Group of {group}, paired by seed with {control} ({sources}):\n\n{table}\n\n"
-                     + budget_mean_table(args, group, method, control, summaries) + f"\n\n![paired]({picture})")
+                     + budget_mean_table(args, group, method, control, summaries)
+                     + evaluations_table(args, group, method, control, summaries) + f"\n\n![paired]({picture})")
     return "\n\n".join(parts)
 
 
@@ -262,6 +265,20 @@ def budget_mean_table(args: Args, group: int, method: str, control: str, summari
     if unfinished:
         lines += ["", f"Left out, unfinished: seed{'s' if len(unfinished) > 1 else ''} {', '.join(map(str, unfinished))}."]
     return "\n".join(lines)
+
+
+def evaluations_table(args: Args, group: int, method: str, control: str,
+                      summaries: dict[str, dict[int, dict]]) -> str:
+    """Where the method planned: at each evaluation from its first epoch with plans, above / equal / below the
+    control, per seed and on the seed mean, single evaluations and windows of 5 (curves.paired_evaluations).
+    Empty for a method that never planned (a HER variant against HER)."""
+    if all(s["plans_from_epoch"] is None for s in summaries[method].values()):
+        return ""
+    summary = {label: {"runs": [f"g{group}-s{seed}" for seed in by_seed],
+                       "success_per_run": [[y for _, y in s["curve"]] for s in by_seed.values()],
+                       "plans_from_epoch": [s["plans_from_epoch"] for s in by_seed.values()]}
+               for label, by_seed in summaries.items()}
+    return "\n\n" + paired_evaluations(summary, control=control, budget_epochs=epochs_for(args, group))
 
 
 def _draw_runs(ax, runs: list[dict], step: int, color: str, label: str) -> None:

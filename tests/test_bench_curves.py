@@ -171,11 +171,12 @@ def test_each_evaluation_after_the_plans_start_is_compared_with_her_per_seed_and
     assert "from the first epoch with plans" in (tmp_path / "report" / "report.md").read_text()
 
 
-def write_group_run(run_dir: Path, successes: list[float], group: int = 2) -> None:
+def write_group_run(run_dir: Path, successes: list[float], group: int = 2, plans_from: int | None = None) -> None:
     path = run_dir / "worker-0" / "metrics.jsonl"
     path.parent.mkdir(parents=True)
     rows = [{"epoch": i, "group_episodes": (i + 1) * 100 * group, "group_test_success": s, "wall_time_s": 60.0 * (i + 1),
-             "sync_share": 0.2, "group_env_steps_per_s": 200.0} for i, s in enumerate(successes)]
+             "sync_share": 0.2, "group_env_steps_per_s": 200.0,
+             "plan_share": 0.0 if plans_from is None or i < plans_from else 1.0} for i, s in enumerate(successes)]
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
@@ -248,3 +249,27 @@ def test_a_method_s_seeds_are_read_from_several_folders_its_own_first(tmp_path):
     assert f"| 2 | 0 (in {old}) | 600 | 400 | 600 |" in text and "| 2 | 1 | 600 | 400 | not reached |" in text
     assert "| 0 | 0.500 | 0.100 | +0.400 |" in text and "| 1 | 0.400 | 0.100 | +0.300 |" in text
     assert "| 2 | 0.100 | 0.100 | +0.000 |" in text and "| mean over 3 |" in text
+
+
+def test_a_planned_group_run_is_compared_with_the_control_at_each_evaluation_after_its_plans_start(tmp_path):
+    """The U target's measure in a group report: seed 0 plans from epoch 1, so its lead in epoch 0 does not count;
+    a method without plans (HER+EBP against HER) gets no such table."""
+    import bench_group
+
+    hp, her, ebp = tmp_path / "hp", tmp_path / "her", tmp_path / "ebp"
+    write_group_run(hp / "g2-s0", [0.5, 0.0, 0.2, 0.3], plans_from=1)
+    write_group_run(hp / "g2-s1", [0.1, 0.2, 0.1, 0.4], plans_from=0)
+    write_group_run(her / "g2-s0", [0.0, 0.0, 0.1, 0.1])
+    write_group_run(her / "g2-s1", [0.0, 0.1, 0.1, 0.5])
+    write_group_run(ebp / "g2-s0", [0.0, 0.0, 0.1, 0.2])
+    args = bench_group.Args(seeds=[0, 1], groups=[2], total_episodes=800, lone_runs=None, planner="on", out=hp,
+                            compare_with=[her], label="hp", control_label="her")
+    rows = [line for line in bench_group.report(args, hp).splitlines() if line.startswith("| hp | 1 |")]
+    # Seed 0 from epoch 1: tie, above, above. Seed 1: above, above, equal, below. Mean from epoch 1: 0.1, 0.15,
+    # 0.35 against 0.05, 0.1, 0.3.
+    assert rows == ["| hp | 1 | seed 0: 2 / 1 / 0; seed 1: 2 / 1 / 1 | 3 / 0 / 0 (from epoch 1) | "
+                    "each seed: no; the mean: yes |"], rows
+    args = bench_group.Args(seeds=[0], groups=[2], total_episodes=800, lone_runs=None, planner="off", out=ebp,
+                            compare_with=[her])
+    text = bench_group.report(args, ebp)
+    assert "| mean over 1 |" in text and "from the first epoch with plans" not in text
