@@ -273,3 +273,25 @@ def test_a_planned_group_run_is_compared_with_the_control_at_each_evaluation_aft
                             compare_with=[her])
     text = bench_group.report(args, ebp)
     assert "| mean over 1 |" in text and "from the first epoch with plans" not in text
+
+
+def test_window_means_average_each_window_per_seed_and_over_seeds(tmp_path):
+    """Two windows of 2 epochs (a fifth epoch, an incomplete window, left out); subgoals only for the method that
+    reports them."""
+    import window_means
+
+    def rows(test, train, subgoals=None):
+        out = [{"group_episodes": 200 * (i + 1), "group_test_success": t, "train_success": r} for i, (t, r) in
+               enumerate(zip(test, train))]
+        for r, s in zip(out, subgoals or []):
+            r["subgoals_reached"] = s
+        return out
+
+    runs = {"her": [rows([0.0, 0.2, 0.0, 0.0, 0.9], [0.1] * 5), rows([0.0, 0.0, 0.2, 0.2, 0.9], [0.3] * 5)],
+            "hp": [rows([0.2, 0.4, 0.6, 0.6, 0.9], [0.2] * 5, [1, 2, 3, 3, 4]),
+                   rows([0.0, 0.0, 0.2, 0.4, 0.9], [0.4] * 5, [1, 1, 2, 2, 4])]}
+    lines = window_means.window_table(runs, 2).splitlines()
+    assert lines[0] == ("| episodes | her: test, mean of 2 seeds (per seed) | her: train | hp: test, mean of 2 seeds "
+                        "(per seed) | hp: train | hp: subgoals passed |")
+    assert lines[2:] == ["| 1-400 | 0.050 (0.100, 0.000) | 0.200 | 0.150 (0.300, 0.000) | 0.300 | 1.25 |",
+                         "| 401-800 | 0.100 (0.000, 0.200) | 0.200 | 0.450 (0.600, 0.300) | 0.300 | 2.50 |"]
