@@ -14,7 +14,8 @@ steps/s; then a curve (mean +- std over seeds, each seed a thin line) per group 
         --aggregate-only --compare-with results/group-FetchPush-v4-off results/group-FetchPush-v4-off-epyc \
         --label "HP time-sample, warm-up 50" --control-label HER
 
-The same command again resumes unfinished runs from their checkpoints and skips finished ones.
+The same command again resumes unfinished runs from their checkpoints and skips finished ones. A run
+with the planner on keeps its planner's snapshots every 2,000 train steps, for bench/visualize_subgoals.py.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curves import held_at_least, mean_success_over_budget, pair_by_seed, paired_evaluations, paired_table  # noqa: E402
+from experiments import PLANNER_SNAPSHOT_FLAGS  # noqa: E402
 
 from agent_worker.metrics import read_metrics  # noqa: E402
 
@@ -102,16 +104,23 @@ def budget_for(args: Args, group: int) -> int:
     return epochs_for(args, group) * group * 100
 
 
+def run_command(args: Args, group: int, seed: int, run_dir: Path) -> list[str]:
+    """The hp-run command of one run; a planned run keeps planner snapshots for the subgoal figures (hp-run joins
+    them with any --planner-args of --run-args)."""
+    per_member = max(1, round(args.test_episodes / group))
+    snapshots = [PLANNER_SNAPSHOT_FLAGS] if args.planner == "on" else []
+    return [sys.executable, "-m", "launcher", "--env", args.env, "--workers", str(group), "--planner", args.planner,
+            "--epochs", str(epochs_for(args, group)), "--seed", str(seed), "--port", "0", "--run-dir", str(run_dir),
+            f"--worker-args=--test-episodes {per_member} --no-tensorboard", *snapshots,
+            *[a for x in args.run_args for a in shlex.split(x)]]
+
+
 def run_one(args: Args, group: int, seed: int, run_dir: Path) -> None:
     epochs = epochs_for(args, group)
     if (run_dir / STOPPED).is_file() or len(group_rows(run_dir)) >= epochs:
         print(f"{run_dir}: finished, skipped", flush=True)
         return
-    per_member = max(1, round(args.test_episodes / group))
-    cmd = [sys.executable, "-m", "launcher", "--env", args.env, "--workers", str(group), "--planner", args.planner,
-           "--epochs", str(epochs), "--seed", str(seed), "--port", "0", "--run-dir", str(run_dir),
-           f"--worker-args=--test-episodes {per_member} --no-tensorboard",
-           *[a for x in args.run_args for a in shlex.split(x)]]
+    cmd = run_command(args, group, seed, run_dir)
     print("running:", " ".join(cmd), flush=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "hp-run.out", "a") as log:

@@ -126,15 +126,18 @@ def method_label(method: str, warmup_episodes: int, stored_goal: StoredGoal = St
     return method
 
 
+# hp-run's flag that keeps a snapshot of each task's planner every 2,000 train steps: they feed
+# bench/visualize_subgoals.py and subgoal_stats.py (Fig. 4) without anyone copying planner.pt by hand.
+PLANNER_SNAPSHOT_FLAGS = "--planner-args=--keep-snapshots --checkpoint-every 2000"
+
+
 def method_flags(method: str, k: int, stored_goal: StoredGoal = StoredGoal.FINAL) -> list[str]:
     if method == "her" or (method.startswith("hp-") and k == 0):
         return ["--planner", "off"]
     if method == "her-ebp":
         return ["--planner", "off", "--worker-args=--prioritize energy"]
     strategy = method.split("-", 1)[1]
-    # Snapshots of the planner every 2,000 train steps feed bench/visualize_subgoals.py (Fig. 4).
-    flags = ["--planner", "on", "--strategy", strategy, "--k", str(k),
-             "--planner-args=--keep-snapshots --checkpoint-every 2000"]
+    flags = ["--planner", "on", "--strategy", strategy, "--k", str(k), PLANNER_SNAPSHOT_FLAGS]
     if stored_goal is not StoredGoal.FINAL:
         flags.append(f"--worker-args=--stored-goal {stored_goal.value}")
     return flags

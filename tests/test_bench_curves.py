@@ -1,4 +1,5 @@
 """bench/curves.py: episodes-to-threshold and curves over seeds, including runs of different lengths."""
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -295,3 +296,20 @@ def test_window_means_average_each_window_per_seed_and_over_seeds(tmp_path):
                         "(per seed) | hp: train | hp: subgoals passed |")
     assert lines[2:] == ["| 1-400 | 0.050 (0.100, 0.000) | 0.200 | 0.150 (0.300, 0.000) | 0.300 | 1.25 |",
                          "| 401-800 | 0.100 (0.000, 0.200) | 0.200 | 0.450 (0.600, 0.300) | 0.300 | 2.50 |"]
+
+
+def test_a_planned_group_run_keeps_planner_snapshots_beside_the_users_planner_flags(tmp_path):
+    """The subgoal figures need planner snapshots; before, a planned group run kept none unless asked, and they
+    were copied by hand. A HER run has no planner, so no planner flags."""
+    import bench_group
+    from launcher.hp_run import parse_args
+
+    args = bench_group.Args(env="AntMazeU-v5", groups=[2], seeds=[0], total_episodes=400, lone_runs=None,
+                            planner="on", run_args=["--strategy route --planner-args=--rho-weighting"])
+    cmd = bench_group.run_command(args, 2, 0, tmp_path / "g2-s0")
+    assert cmd[:3] == [sys.executable, "-m", "launcher"]
+    c = parse_args(cmd[3:])
+    assert c.planner_args == "--keep-snapshots --checkpoint-every 2000 --rho-weighting"
+    assert (c.epochs, c.workers, c.strategy.value, c.worker_args) == (2, 2, "route", "--test-episodes 25 --no-tensorboard")
+    her = parse_args(bench_group.run_command(dataclasses.replace(args, planner="off", run_args=[]), 2, 0, tmp_path)[3:])
+    assert her.planner_args == ""
