@@ -14,7 +14,8 @@ steps/s; then a curve (mean +- std over seeds, each seed a thin line) per group 
         --aggregate-only --compare-with results/group-FetchPush-v4-off results/group-FetchPush-v4-off-epyc \
         --label "HP time-sample, warm-up 50" --control-label HER
 
-The same command again resumes unfinished runs from their checkpoints and skips finished ones. A run
+The same command again resumes unfinished runs from their checkpoints and skips finished ones; a seed added
+to a folder later (`--seeds 3 --report-seeds 0 1 2 3`) leaves its report covering every seed. A run
 with the planner on keeps its planner's snapshots every 2,000 train steps, for bench/visualize_subgoals.py.
 """
 from __future__ import annotations
@@ -62,6 +63,9 @@ class Args:
     """Output folder (default results/group-<env>-<planner>)."""
     aggregate_only: bool = False
     """Only re-aggregate the runs already in --out."""
+    report_seeds: list[int] | None = None
+    """Seeds the report covers (default: --seeds). A seed run on its own into a folder holding others, e.g.
+    --seeds 2 --report-seeds 0 1 2, then leaves the folder's report covering them all, not seed 2 alone."""
     runs_also_in: list[Path] = field(default_factory=list)
     """Other folders holding runs of this folder's method, for the report (e.g. a seed carried on to a larger
     budget in its old folder, the other seeds run from 0 in a new one): a seed with no run in --out is read from
@@ -84,6 +88,10 @@ class Args:
     """This folder's method in the paired report and plot (default: the folder's name)."""
     control_label: str = ""
     """The control's (default: its folders' names)."""
+
+
+def reported_seeds(args: Args) -> list[int]:
+    return args.seeds if args.report_seeds is None else args.report_seeds
 
 
 def run_dir_for(out: Path, group: int, seed: int) -> Path:
@@ -181,7 +189,7 @@ def report(args: Args, out: Path) -> str:
     summaries: dict[int, list[dict]] = {}
     for group in args.groups:
         runs = method_runs(args, out, group)
-        for seed in args.seeds:
+        for seed in reported_seeds(args):
             s = summarise(runs[seed], budget_for(args, group)) if seed in runs else None
             if s is None:
                 continue
@@ -198,7 +206,7 @@ def report(args: Args, out: Path) -> str:
     (dest / "summary.json").write_text(json.dumps(summaries, indent=2))
     lone = {}
     if args.lone_runs is not None:
-        for seed in args.seeds:
+        for seed in reported_seeds(args):
             rows = read_metrics(args.lone_runs / f"seed{seed}" / "metrics.jsonl")
             if rows:
                 lone[seed] = [(r["episodes"], r["test_success"]) for r in rows]
@@ -222,7 +230,7 @@ def control_runs(folders: list[Path], group: int, seeds: list[int]) -> dict[int,
 
 def method_runs(args: Args, out: Path, group: int) -> dict[int, Path]:
     """Per seed, this folder's method's run: out's own, else that of the last --runs-also-in folder holding one."""
-    return control_runs([*args.runs_also_in, out], group, args.seeds)
+    return control_runs([*args.runs_also_in, out], group, reported_seeds(args))
 
 
 def paired_against(args: Args, out: Path, controls: list[Path], dest: Path) -> str:
@@ -232,7 +240,7 @@ def paired_against(args: Args, out: Path, controls: list[Path], dest: Path) -> s
     method = args.label or out.name
     parts = []
     for group in args.groups:
-        runs = {method: method_runs(args, out, group), control: control_runs(controls, group, args.seeds)}
+        runs = {method: method_runs(args, out, group), control: control_runs(controls, group, reported_seeds(args))}
         budget = budget_for(args, group)
         summaries = {label: {seed: summarise(d, budget) for seed, d in by_seed.items()} for label, by_seed in runs.items()}
         summary = {label: {"runs": [d.name for d in by_seed.values()],

@@ -313,3 +313,23 @@ def test_a_planned_group_run_keeps_planner_snapshots_beside_the_users_planner_fl
     assert (c.epochs, c.workers, c.strategy.value, c.worker_args) == (2, 2, "route", "--test-episodes 25 --no-tensorboard")
     her = parse_args(bench_group.run_command(dataclasses.replace(args, planner="off", run_args=[]), 2, 0, tmp_path)[3:])
     assert her.planner_args == ""
+
+
+def test_a_seed_run_on_its_own_leaves_the_report_covering_the_seeds_named_for_it(tmp_path):
+    """--seeds names the runs to make, --report-seeds those the report covers: adding seed 1 to a folder that holds
+    seed 0 must not shrink the folder's report, and its pairing, to seed 1."""
+    import bench_group
+
+    hp, her = tmp_path / "hp", tmp_path / "her"
+    for folder in (hp, her):
+        write_group_run(folder / "g2-s0", [0.5, 0.9, 0.9])
+        write_group_run(folder / "g2-s1", [0.1, 0.2, 0.5])
+    args = bench_group.Args(seeds=[1], groups=[2], total_episodes=600, lone_runs=None, planner="on", out=hp,
+                            compare_with=[her], aggregate_only=True)
+    alone = bench_group.report(args, hp)
+    assert "| 2 | 1 |" in alone and "| 2 | 0 |" not in alone and "seed 0:" not in alone
+    args.report_seeds = [0, 1]
+    both = bench_group.report(args, hp)
+    assert "| 2 | 0 |" in both and "| 2 | 1 |" in both
+    assert "seed 0: 400 / 400" in both and "seed 1: 600 / 600" in both
+    assert (hp / "report.md").read_text() == both
