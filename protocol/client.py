@@ -180,7 +180,9 @@ class PlannerClient:
                 self._publisher = self.session.declare_publisher(
                     keys.episodes_key(self.prefix, self.task), congestion_control=zenoh.CongestionControl.BLOCK,
                     reliability=zenoh.Reliability.RELIABLE)
-        self._publisher.put(data)
+            # Put under the lock the replay handler takes to read the cache: a replay can then never send an
+            # episode ahead of its live put (the planner would count it as fetched by repair, the put a duplicate).
+            self._publisher.put(data)
         self.counters["published"] += 1
         return seq
 

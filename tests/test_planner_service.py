@@ -466,3 +466,48 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
         assert task_stats(svc2, maze)["distance_threshold"] == 0.45
         assert task_stats(svc2)["distance_threshold"] == 0.05
         assert (task_stats(svc2, hand)["distance_threshold"], task_stats(svc2, hand)["rotation_threshold"]) == (0.01, 0.1)
+
+
+def test_a_replay_never_sends_an_episode_ahead_of_its_live_put(port, client_session_factory):
+    """A replay query that lands while a worker is publishing waits for the put: the planner must not get
+    the episode first by repair and count its live copy as a duplicate (a sound fabric then shows replays)."""
+    from protocol.zenoh_config import make_zenoh_config
+
+    router = zenoh.open(make_zenoh_config(ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"])))
+    try:
+        c = PlannerClient(client_session_factory(port), TASK, worker_id="w0")
+        events: list[str] = []
+        in_put, release = threading.Event(), threading.Event()
+
+        class SlowPublisher:  # the put is handed to Zenoh, and the publishing thread is preempted there
+            def put(self, data):
+                in_put.set()
+                release.wait(10)
+                events.append(f"put {codec.decode_episode(data).seq}")
+
+            def undeclare(self):
+                pass
+
+        class Query:  # a replay request from the planner, as `_on_replay` sees it
+            key_expr = keys.replay_key("hp", TASK, "w0")
+            payload = zenoh.ZBytes(codec.encode(m.ReplayRequest(from_seq=0, max_count=10, stream=c.stream)))
+
+            def reply(self, key, data):
+                events.append(f"replay {codec.decode_episode(data).seq}")
+
+        c._publisher = SlowPublisher()
+        rng = np.random.default_rng(0)
+        publishing = threading.Thread(target=c.publish_episode, args=(traj(rng), np.ones(3), True))
+        publishing.start()
+        assert in_put.wait(10)
+        replaying = threading.Thread(target=c._on_replay, args=(Query(),))
+        replaying.start()
+        replaying.join(0.3)  # it waits for the put (without the lock order it would reply at once)
+        release.set()
+        publishing.join(10)
+        replaying.join(10)
+        assert events == ["put 0", "replay 0"]
+        assert c.counters["replayed"] == 1
+    finally:
+        router.close()
+
