@@ -479,7 +479,7 @@ def test_a_replay_never_sends_an_episode_ahead_of_its_live_put(port, client_sess
         events: list[str] = []
         in_put, release = threading.Event(), threading.Event()
 
-        class SlowPublisher:  # the put is handed to Zenoh, and the publishing thread is preempted there
+        class SlowPublisher:  # a publishing thread preempted just before its put reaches Zenoh
             def put(self, data):
                 in_put.set()
                 release.wait(10)
