@@ -90,7 +90,7 @@ def test_a_worker_trains_with_energy_prioritised_replay():
     w = Worker(WorkerConfig(env="FetchPickAndPlace-v4", prioritize=Prioritize.ENERGY, cycles=3, updates=2,
                             batch_size=16, test_episodes=2, progress=False, tensorboard=False,
                             ddpg=DDPGHyperParams(hidden=16), buffer_size=10_000))
-    assert w.buffer.clip_energy == 0.5  # the authors' value for Fetch
+    assert w.buffer.prioritize is Prioritize.ENERGY and w.buffer.clip_energy == 0.5  # the authors' value for Fetch
     metrics = w.train_epoch()
     n = w.buffer.n_episodes
     assert n == 6 and metrics["episodes"] == 6

@@ -11,7 +11,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -30,16 +29,17 @@ TINY = ["--env", "FetchReach-v4", "--cycles", "3", "--updates", "5", "--batch-si
         "--hidden", "32", "--buffer-size", "10000", "--no-tensorboard", "--no-progress"]
 
 
-def member(rank: int, size: int, port: int, run_dir, *extra: str) -> list[str]:
+def member(rank: int, size: int, port: int, run_dir, *extra: str, timeout_s: int = 60) -> list[str]:
     return [sys.executable, "-m", "agent_worker", *TINY, "--seed", str(rank), "--run-dir", str(run_dir / f"w{rank}"),
             "--group-size", str(size), "--group-rank", str(rank), "--group-rendezvous", f"tcp://127.0.0.1:{port}",
-            "--group-timeout-s", "60", *extra]
+            "--group-timeout-s", str(timeout_s), *extra]
 
 
-def start_group(size: int, run_dir, *extra: str) -> list[subprocess.Popen]:
+def start_group(size: int, run_dir, *extra: str, timeout_s: int = 60) -> list[subprocess.Popen]:
     port = free_port()
     run_dir.mkdir(parents=True, exist_ok=True)
-    return [subprocess.Popen(member(r, size, port, run_dir, *extra), stdout=open(run_dir / f"{r}.log", "a"),
+    return [subprocess.Popen(member(r, size, port, run_dir, *extra, timeout_s=timeout_s),
+                             stdout=open(run_dir / f"{r}.log", "a"),
                              stderr=subprocess.STDOUT) for r in range(size)]
 
 
@@ -121,16 +121,19 @@ def test_members_with_other_settings_refuse_to_train_together(tmp_path, processe
 
 @pytest.mark.timeout(300)
 def test_a_killed_member_stops_the_others_at_once_with_their_checkpoints_intact(tmp_path, processes):
-    processes += start_group(2, tmp_path, "--epochs", "1000")
+    # A group timeout of 600 s, so that a survivor stopping within 120 s of the kill can only have seen the
+    # closed connection: no collective timed out.
+    processes += start_group(2, tmp_path, "--epochs", "1000", timeout_s=600)
     metrics = tmp_path / "w0" / "metrics.jsonl"
     assert wait_for(lambda: len(read_metrics(metrics)) >= 2, timeout_s=200)
     processes[1].send_signal(signal.SIGKILL)
-    killed = time.monotonic()
-    assert processes[0].wait(timeout=60) == EXIT_GROUP_LOST
-    noticed_s = time.monotonic() - killed
+    try:
+        code = processes[0].wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the survivor did not notice the killed member within 120 s (its group timeout is 600 s)")
+    assert code == EXIT_GROUP_LOST
     log = (tmp_path / "0.log").read_text()
     assert "the training group lost a member" in log and "is intact" in log
-    assert noticed_s < 60  # the group timeout is 60 s: gloo saw the closed connection, no timeout was needed
     # The survivor's checkpoint is whole and resumes: the same group restarted goes on from it.
     epoch = load_meta(tmp_path / "w0" / "checkpoint")["epoch"]
     assert epoch >= 2

@@ -17,4 +17,4 @@ def test_trimming_returns_freed_heap_memory_that_malloc_keeps():
     assert kept - before > 70, (before, kept)  # 80 MB touched, 40 MB of it freed and still resident
     assert trim_heap()
     assert rss_mib() < kept - 30, (before, kept, rss_mib())
-    assert len(blocks) == 400
+    del blocks  # the 400 blocks in use stayed alive until here: the trim gave back only the holes between them

@@ -108,10 +108,12 @@ def test_update_changes_actor_and_critic_but_not_targets():
     agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=16, layers=2, gamma=0.98))
     tgt = [p.clone() for p in agent.critic_target.parameters()]
     actor = [p.clone() for p in agent.actor.parameters()]
+    critic = [p.clone() for p in agent.critic.parameters()]
     m = agent.update(make_batch(np.random.default_rng(2)))
     assert set(m) == {"critic_loss", "actor_loss", "q_mean"}
     assert all(torch.equal(a, b) for a, b in zip(tgt, agent.critic_target.parameters()))
     assert not all(torch.equal(a, b) for a, b in zip(actor, agent.actor.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(critic, agent.critic.parameters()))
     assert all(p.requires_grad for p in agent.critic.parameters())
 
 

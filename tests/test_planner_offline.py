@@ -1,5 +1,7 @@
 """The planner without Zenoh: learning an L-shaped corridor, inference copy, checkpoints, options."""
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -180,8 +182,13 @@ def test_checkpoint_round_trip_gives_same_plans(tmp_path):
     a, b = p.plan(np.zeros(2), np.ones(2)), q.plan(np.zeros(2), np.ones(2))
     np.testing.assert_array_equal(a[0], b[0])
     assert a[1] == b[1]
-    # training continues identically-shaped (optimiser state restored)
-    assert q.train_step() is not None
+    # training continues exactly where it stopped: with the same minibatches, the restored Adam moments
+    # give the same loss and the same weights (a fresh optimiser would step differently)
+    q.rng.bit_generator.state = p.rng.bit_generator.state
+    for _ in range(3):
+        assert q.train_step() == p.train_step()
+    for name, tensor in p.model.state_dict().items():
+        assert torch.equal(tensor, q.model.state_dict()[name]), name
     with pytest.raises(ValueError):
         TaskPlanner(small_settings(goal_dim=3)).load_state_dict(st)
 
@@ -190,7 +197,7 @@ def test_checkpoint_loader_refuses_pickled_objects(tmp_path):
     import fractions
     path = tmp_path / "evil.pt"
     torch.save({"x": fractions.Fraction(1, 3)}, path)  # an arbitrary (non-allowlisted) Python object
-    with pytest.raises(Exception):
+    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
         ckpt.load(path)
 
 

@@ -88,7 +88,10 @@ def test_epoch_publishes_every_episode_and_reports_planner_metrics():
     assert ag.shape == (51, 3) and g.shape == (3,) and isinstance(success, bool)
     assert extra == {"had_plan": True, "subgoals_reached": 1, "distance_threshold": 0.05}  # the env's radius, declared
     assert m["plan_share"] == 1.0 and m["subgoals_reached"] == 1.0 and m["planner_version"] == 7
-    assert m["test_success_direct"] in (0.0, 0.5, 1.0) and m["test_plan_share"] == 1.0  # over its 2 test episodes
+    assert m["test_plan_share"] == 1.0  # over its 2 test episodes
+    # 3 training batches and 1 of test episodes asked for plans; the direct test episodes (without plans, on the
+    # same starts and goals) did not
+    assert "test_success_direct" in m and planner.calls == 3 + 1
 
 
 @pytest.mark.parametrize("ready", [True, False])

@@ -50,7 +50,8 @@ def test_metrics_checkpoint_resume_and_eval(tmp_path):
     assert [r["epoch"] for r in read_metrics(run_dir / "metrics.jsonl")] == [0, 1, 2]
 
     result = evaluate(EvalConfig(checkpoint=run_dir / "checkpoint", episodes=3))
-    assert result["episodes"] == 3 and result["success_rate"] in (0.0, 1 / 3, 2 / 3, 1.0) and result["trained_epochs"] == 3
+    assert result["episodes"] == 3 and "success_rate" in result
+    assert (result["trained_epochs"], result["trained_episodes"]) == (3, 12)  # the checkpoint's, read from its meta
 
 
 def test_eval_plays_an_ant_checkpoint_on_the_ant_it_was_trained_on(tmp_path):
