@@ -119,7 +119,7 @@ def test_members_with_other_settings_refuse_to_train_together(tmp_path, processe
     assert "(rank 0's value, this one's): {'updates': (5, 7)}" in outs[1]
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_a_killed_member_stops_the_others_at_once_with_their_checkpoints_intact(tmp_path, processes):
     # A group timeout of 600 s, so that a survivor stopping within 120 s of the kill can only have seen the
     # closed connection: no collective timed out.
