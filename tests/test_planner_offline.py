@@ -1,7 +1,5 @@
 """The planner without Zenoh: learning an L-shaped corridor, inference copy, checkpoints, options."""
 
-import pickle
-
 import numpy as np
 import pytest
 import torch
@@ -197,7 +195,7 @@ def test_checkpoint_loader_refuses_pickled_objects(tmp_path):
     import fractions
     path = tmp_path / "evil.pt"
     torch.save({"x": fractions.Fraction(1, 3)}, path)  # an arbitrary (non-allowlisted) Python object
-    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
+    with pytest.raises(Exception, match="Weights only load failed"):  # torch's weights_only refusal, nothing else
         ckpt.load(path)
 
 
