@@ -262,7 +262,12 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
     member_pid = subprocess.run(["pgrep", "-P", str(agents[1].pid)], capture_output=True, text=True).stdout.split()
     assert len(member_pid) == 1, member_pid
     subprocess.run(["kill", "-9", member_pid[0]], check=True)
-    assert [a.wait(timeout=300) for a in agents] == [0, 0], [(tmp_path / f"{n}.log").read_text()[-3000:] for n in "ab"]
+    logs = lambda: [(tmp_path / f"{n}.log").read_text()[-3000:] for n in "ab"]  # noqa: E731
+    try:
+        codes = [a.wait(timeout=300) for a in agents]
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the group did not finish within 300 s of the kill; the agents' logs: {logs()}")
+    assert codes == [0, 0], logs()
     for d in run_dirs:
         assert [r["epoch"] for r in read_metrics(d / "metrics.jsonl")] == list(range(4))
         assert "resumed from" in (d / "worker.log").read_text()
