@@ -238,7 +238,7 @@ def test_a_checkpoint_of_another_group_size_is_refused(tmp_path):
         Worker(config, group=PairOfRankZero()).restore(tmp_path / "ckpt")
 
 
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(600)  # its waits: 200 s to the first checkpoints, then 300 s to the end
 def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_member(tmp_path, processes):
     """The docker compose path, on 127.0.0.1: `hp-worker rendezvous` hosts the store, two torchrun agents
     (each in its own directory, as each container has its own) form one group; a member SIGKILLed after
@@ -262,7 +262,9 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
     member_pid = subprocess.run(["pgrep", "-P", str(agents[1].pid)], capture_output=True, text=True).stdout.split()
     assert len(member_pid) == 1, member_pid
     subprocess.run(["kill", "-9", member_pid[0]], check=True)
-    logs = lambda: [(tmp_path / f"{n}.log").read_text()[-3000:] for n in "ab"]  # noqa: E731
+    def logs() -> list[str]:
+        return [(tmp_path / f"{n}.log").read_text()[-3000:] for n in "ab"]
+
     try:
         codes = [a.wait(timeout=300) for a in agents]
     except subprocess.TimeoutExpired:
