@@ -102,6 +102,8 @@ def run(config: WorkerConfig) -> list[dict]:
             stack.callback(group.close)
             worker = Worker(config, planner=link, sink=link, group=group)
             ckpt_dir = run_dir / "checkpoint"
+            if ckpt_dir.is_dir():
+                checkpoint.finish_interrupted_save(ckpt_dir)
             if checkpoint.has_checkpoint(ckpt_dir):
                 worker.restore(ckpt_dir)
                 log.info("resumed from %s at epoch %d (%d episodes)", ckpt_dir, worker.epoch, worker.episodes)

@@ -1,9 +1,17 @@
 """Worker checkpoints: state_dicts via torch.save, loaded with weights_only=True; the replay
-buffer as a plain .npz (allow_pickle=False). Every file is written to a temporary name, fsynced and
-renamed (hp_common.atomic), so a crash mid-write never leaves a torn checkpoint."""
+buffer as a plain .npz (allow_pickle=False).
+
+A checkpoint is several files that must agree (weights, optimiser, replay, meta), so one save is
+one transaction: every new file is first written in full beside the old ones as `<name>.next`
+(hp_common.atomic: fsynced, renamed), then `commit.json` names them (the commit point), then each
+is renamed over its old self. A crash before the commit leaves the old checkpoint whole; one after
+it is rolled forward by `finish_interrupted_save` (the worker calls it before it resumes). Without
+the journal a kill mid-save (a docker stop past its grace period, the OOM killer) would leave new
+weights beside an old replay and meta, which resumes silently as neither run."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +23,8 @@ POLICY_FILE = "policy.pt"
 TRAINING_FILE = "training.pt"
 REPLAY_FILE = "replay.npz"
 META_FILE = "meta.json"
+COMMIT_FILE = "commit.json"
+STAGED_SUFFIX = ".next"
 
 
 def save_checkpoint(
@@ -25,20 +35,61 @@ def save_checkpoint(
     replay_state: dict[str, np.ndarray] | None = None,
 ) -> None:
     directory.mkdir(parents=True, exist_ok=True)
-    atomic_write(directory / POLICY_FILE, lambda p: torch.save(policy_state, p))
+    finish_interrupted_save(directory)
+    staged: list[str] = []
+
+    def stage(name: str, write) -> None:
+        atomic_write(directory / (name + STAGED_SUFFIX), write)
+        staged.append(name)
+
+    stage(POLICY_FILE, lambda p: torch.save(policy_state, p))
     if training_state is not None:
-        atomic_write(directory / TRAINING_FILE, lambda p: torch.save(training_state, p))
+        stage(TRAINING_FILE, lambda p: torch.save(training_state, p))
     if replay_state is not None:
         def write_npz(p: Path) -> None:
             with open(p, "wb") as f:
                 np.savez(f, **replay_state)
-        atomic_write(directory / REPLAY_FILE, write_npz)
-    # meta last: its presence says the files beside it are complete.
-    atomic_write(directory / META_FILE, lambda p: p.write_text(json.dumps(meta, indent=2, default=str)))
+        stage(REPLAY_FILE, write_npz)
+    stage(META_FILE, lambda p: p.write_text(json.dumps(meta, indent=2, default=str)))
+    atomic_write(directory / COMMIT_FILE, lambda p: p.write_text(json.dumps(staged)))
+    finish_interrupted_save(directory)
+
+
+def finish_interrupted_save(directory: Path) -> None:
+    """Completes a save that was committed but not fully renamed, and drops the staged files of one
+    that never committed; a no-op after a clean save. Only the process that writes this checkpoint
+    may call it, as it deletes staged files; readers (`load_*`) read the committed files wherever
+    they are at that moment."""
+    commit = directory / COMMIT_FILE
+    if commit.is_file():
+        for name in json.loads(commit.read_text()):
+            staged = directory / (name + STAGED_SUFFIX)
+            if staged.is_file():  # renamed already when the crash came after this file
+                os.replace(staged, directory / name)
+        _fsync_dir(directory)
+        commit.unlink()
+    for leftover in directory.glob("*" + STAGED_SUFFIX):
+        leftover.unlink()
+    _fsync_dir(directory)
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def has_checkpoint(directory: Path) -> bool:
-    return (directory / META_FILE).is_file() and (directory / POLICY_FILE).is_file()
+    return _committed(directory, META_FILE).is_file() and _committed(directory, POLICY_FILE).is_file()
+
+
+def _committed(directory: Path, name: str) -> Path:
+    """Where the last committed save's `name` is: its staged file while the save is being renamed into
+    place (or a crash stopped it there), else the file itself."""
+    staged = directory / (name + STAGED_SUFFIX)
+    return staged if (directory / COMMIT_FILE).is_file() and staged.is_file() else directory / name
 
 
 def checkpoint_epoch(directory: Path) -> int:
@@ -47,21 +98,33 @@ def checkpoint_epoch(directory: Path) -> int:
 
 
 def load_meta(directory: Path) -> dict:
-    return json.loads((directory / META_FILE).read_text())
+    return _read_committed(directory, META_FILE, lambda p: json.loads(p.read_text()))
 
 
 def load_policy(directory: Path) -> dict:
-    return torch.load(directory / POLICY_FILE, weights_only=True)
+    return _read_committed(directory, POLICY_FILE, lambda p: torch.load(p, weights_only=True))
 
 
 def load_training(directory: Path) -> dict | None:
-    path = directory / TRAINING_FILE
-    return torch.load(path, weights_only=True) if path.is_file() else None
+    if not _committed(directory, TRAINING_FILE).is_file():
+        return None
+    return _read_committed(directory, TRAINING_FILE, lambda p: torch.load(p, weights_only=True))
 
 
 def load_replay(directory: Path) -> dict[str, np.ndarray] | None:
-    path = directory / REPLAY_FILE
-    if not path.is_file():
+    if not _committed(directory, REPLAY_FILE).is_file():
         return None
-    with np.load(path, allow_pickle=False) as data:
-        return {k: data[k] for k in data.files}
+
+    def read(path: Path) -> dict[str, np.ndarray]:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    return _read_committed(directory, REPLAY_FILE, read)
+
+
+def _read_committed(directory: Path, name: str, read):
+    """Reads the last committed save's `name`, also while (or after a crash while) that save is being
+    renamed into place: a reader sees what the worker will resume from."""
+    try:
+        return read(_committed(directory, name))
+    except FileNotFoundError:  # the staged file was renamed into place meanwhile
+        return read(directory / name)
