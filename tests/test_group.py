@@ -247,8 +247,14 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
     processes.append(subprocess.Popen([sys.executable, "-m", "agent_worker", "rendezvous", "--host", "127.0.0.1",
                                    "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--nnodes=2", "--nproc-per-node=1", "--rdzv-backend=c10d",
-                f"--rdzv-endpoint=127.0.0.1:{port}", "--rdzv-conf=is_host=false", "--rdzv-id=test", "--max-restarts=1",
-                "-m", "agent_worker", *TINY, "--epochs", "4", "--seed", "-1"]
+                f"--rdzv-endpoint=127.0.0.1:{port}", "--rdzv-conf=is_host=false", "--rdzv-id=test", "--max-restarts=2",
+                "-m", "agent_worker", *TINY, "--epochs", "4", "--seed", "-1", "--group-timeout-s", "90"]
+    # A hang of both agents after the kill was seen once (1 run in ~30), cause not confirmed. The likeliest
+    # one known: without torchrun's shared store its rank 0 agent picks MASTER_PORT by binding port 0 and
+    # closing it (torch's get_free_port), and another process of this suite (tests run in parallel) can
+    # take the port before rank 0's worker binds it, so that group never forms. Hence one restart more than
+    # the kill needs, and a group timeout of 90 s (not 300): a group that does not form ends in a restart or
+    # an error well within this test's waits, with the agents' logs, instead of a hang.
     for node in ("a", "b"):
         (tmp_path / node).mkdir()
         processes.append(subprocess.Popen(torchrun, cwd=tmp_path / node, stdout=open(tmp_path / f"{node}.log", "w"),
