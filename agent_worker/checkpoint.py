@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hp_common.atomic import atomic_write
+from hp_common.atomic import atomic_write, fsync_dir
 
 POLICY_FILE = "policy.pt"
 TRAINING_FILE = "training.pt"
@@ -66,19 +66,11 @@ def finish_interrupted_save(directory: Path) -> None:
             staged = directory / (name + STAGED_SUFFIX)
             if staged.is_file():  # renamed already when the crash came after this file
                 os.replace(staged, directory / name)
-        _fsync_dir(directory)
+        fsync_dir(directory)
         commit.unlink()
     for leftover in directory.glob("*" + STAGED_SUFFIX):
         leftover.unlink()
-    _fsync_dir(directory)
-
-
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    fsync_dir(directory)
 
 
 def has_checkpoint(directory: Path) -> bool:
