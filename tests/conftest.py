@@ -52,8 +52,9 @@ def client_session_factory():
 
     def _open(port: int):
         # A planner process started by the test listens once it has imported torch and warmed it up for its
-        # trainer: seconds on a loaded 2-core machine.
-        end = time.monotonic() + 30
+        # trainer: seconds on a loaded 2-core machine, but more than 30 s once, with two training runs and the
+        # live compose test beside the suite. The wait ends as soon as it listens.
+        end = time.monotonic() + 120
         while True:
             try:
                 s = zenoh.open(make_zenoh_config(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"])))
