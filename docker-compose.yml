@@ -75,8 +75,9 @@ services:
       - /pki/planner.password
       - --prefix
       - ${HP_PREFIX:-hp}
+      # None: each task's own, the paper's (2 for the Hand tasks' position + quaternion goals, 4 for the rest).
       - --k
-      - "${HP_K:-4}"
+      - "${HP_K:-None}"
       - --strategy
       - ${HP_STRATEGY:-time}
       - --warmup-episodes

@@ -36,7 +36,7 @@ from typing import IO
 import tyro
 
 from agent_worker.config import PlannerMode
-from agent_worker.envs import EnvSpecError, is_hand_task, make_env
+from agent_worker.envs import EnvSpecError, make_env
 from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
 from agent_worker.plots import plot_learning_curves
@@ -61,7 +61,8 @@ class RunConfig:
     planner: PlannerMode = PlannerMode.ON
     """off: the same workers run vanilla HER and no planner is started."""
     k: int | None = None
-    """Subgoals per plan; default 2 for the Hand tasks and 4 for the others (the paper's)."""
+    """Subgoals per plan; default: the planner's per-task default, the paper's 2 for the Hand tasks and 4 for the
+    others."""
     strategy: Strategy = Strategy.time
     """Waypoint strategy the planner learns from: time-sample or route-sample."""
     warmup_episodes: int = 500
@@ -133,16 +134,11 @@ def in_group(c: RunConfig) -> bool:
     return not c.independent and c.workers > 1
 
 
-def subgoals_per_plan(c: RunConfig) -> int:
-    """k: as set, else the paper's 2 for the Hand tasks and 4 for Fetch and the mazes."""
-    if c.k is not None:
-        return c.k
-    return 2 if is_hand_task(c.env) else 4
-
-
 def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: tuple[str, ...] = ()) -> list[str]:
     return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", endpoint,
-            "--k", str(subgoals_per_plan(c)), "--strategy", c.strategy.value, "--warmup-episodes", str(c.warmup_episodes),
+            # Without --k the planner gives each task the paper's k by its goals (2 for the Hand's, else 4).
+            *(["--k", str(c.k)] if c.k is not None else []),
+            "--strategy", c.strategy.value, "--warmup-episodes", str(c.warmup_episodes),
             "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *security_flags,
             # The workers share this machine: the planner's training keeps its share of the CPU beside them (at
             # idle priority it would get none while they train); --planner-args can say otherwise.

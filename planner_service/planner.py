@@ -40,8 +40,9 @@ class Strategy(str, enum.Enum):
 class PlannerHyperParams:
     """What a task's planner learns and how; the field docstrings are hp-planner's --help."""
 
-    k: int = 4
-    """Number of subgoals the planner learns and returns."""
+    k: int | None = None
+    """Number of subgoals the planner learns and returns. None: the paper's for the task's goals, 2 for position +
+    quaternion goals (the Hand tasks) and 4 for the rest (Fetch, the mazes)."""
     strategy: Strategy = Strategy.time
     """Hindsight waypoint strategy: time (equal time intervals) or route (equal path-length intervals)."""
     warmup_episodes: int = 500
@@ -83,12 +84,21 @@ class PlannerHyperParams:
     """Random seed (torch and numpy)."""
 
 
+def default_k(goal_dim: int) -> int:
+    """The paper's subgoals per plan: 2 on the Hand tasks (position + quaternion goals), 4 on Fetch and the mazes."""
+    return 2 if goal_dim == 7 else 4
+
+
 @dataclass(kw_only=True)
 class PlannerSettings(PlannerHyperParams):
     """One task's planner: the service-wide hyperparameters plus the task's goal size (inferred from its first
     episode)."""
 
     goal_dim: int
+
+    def __post_init__(self) -> None:
+        if self.k is None:
+            self.k = default_k(self.goal_dim)
 
     @classmethod
     def for_task(cls, params: PlannerHyperParams, goal_dim: int, distance_threshold: float | None = None,

@@ -131,9 +131,11 @@ class PlannerService:
             t = threading.Thread(target=fn, name=f"hp-{name}", daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %d, strategy %s, warm-up %d, "
+        log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %s, strategy %s, warm-up %d, "
                  "training in %s", self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none",
-                 self.cfg.zenoh.connect, p, self.cfg.planner.k, self.cfg.planner.strategy.value,
+                 self.cfg.zenoh.connect, p,
+                 self.cfg.planner.k if self.cfg.planner.k is not None else "per task (2 for 7-D goals, else 4)",
+                 self.cfg.planner.strategy.value,
                  self.cfg.planner.warmup_episodes,
                  f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread")
 

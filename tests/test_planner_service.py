@@ -412,10 +412,10 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
     """One planner, a Fetch task (radius 0.05), a maze task (0.45, 2-D goals) and a Hand task (0.01 m and
     0.1 rad, position + quaternion): an episode qualifies when it moves (or turns) by more than 2 x its own
     task's thresholds, the thresholds survive a restart, bad or other ones are counted without costing the
-    episode, and the Hand's plans are unit quaternions with w >= 0. The Hand task has k = 2 of its own
-    (`--task-settings`); the others keep the service's 4."""
+    episode, and the Hand's plans are unit quaternions with w >= 0. With no k set, each task gets the paper's
+    by its goals (2 for the Hand's, 4 for Fetch's); the maze has k = 3 of its own (`--task-settings`)."""
     maze, hand = "PointMazeU-v3", "HandManipulateBlockRotateZ-v1"
-    cfg = service_config(port, checkpoint_dir=str(tmp_path), task_settings=[f"{hand}:k=2,warmup_episodes=12"])
+    cfg = service_config(port, checkpoint_dir=str(tmp_path), task_settings=[f"{hand}:warmup_episodes=12", f"{maze}:k=3"])
 
     def turned(angle, rng):  # the block stays put and turns about z by `angle` over the episode
         t = np.linspace(0, angle, 21)[:, None]
@@ -452,7 +452,7 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
         assert mz["distance_threshold"] == 0.45 and mz["qualified"] == 5  # 3 long ones + the 2 with odd radii
         assert mz["bad_threshold_info"] == 1 and mz["threshold_mismatch"] == 1
         assert (hd["distance_threshold"], hd["rotation_threshold"], hd["qualified"]) == (0.01, 0.1, 12)
-        assert (hd["k"], hd["ready_after"]["qualified"], fetch["k"], mz["k"]) == (2, 12, 4, 4)
+        assert (hd["k"], hd["ready_after"]["qualified"], fetch["k"], mz["k"]) == (2, 12, 4, 3)
         plans = []
         assert wait_for(lambda: plans.append(hand_w.plan(np.concatenate([[1.0, 0.87, 0.17], [1.0, 0, 0, 0]]),
                                                          np.concatenate([[1.0, 0.87, 0.17], [0.0, 0, 0, 1.0]])))

@@ -174,6 +174,16 @@ def test_the_ingest_queue_is_bounded_in_bytes():
     assert ingest.queued_bytes == 0 and book.find("T").received == 2
 
 
+def test_each_task_gets_the_papers_k_by_its_goals_unless_one_is_set():
+    from planner_service.planner import PlannerHyperParams, PlannerSettings
+
+    paper = PlannerHyperParams()  # k None: by the task's goals
+    assert [PlannerSettings.for_task(paper, d).k for d in (7, 3, 2)] == [2, 4, 4]  # Hand, Fetch, maze
+    assert PlannerSettings(goal_dim=7).k == 2
+    assert [PlannerSettings.for_task(PlannerHyperParams(k=3), d).k for d in (7, 3)] == [3, 3]  # the service's k
+    assert PlannerSettings.for_task(PlannerHyperParams(k=3), 7, overrides={"k": 5}).k == 5  # the task's own wins
+
+
 def test_task_settings_are_parsed_strictly():
     from planner_service.planner import PlannerHyperParams, PlannerSettings, Strategy, parse_task_settings
 
