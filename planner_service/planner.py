@@ -84,11 +84,6 @@ class PlannerHyperParams:
     """Random seed (torch and numpy)."""
 
 
-def default_k(goal_dim: int) -> int:
-    """The paper's subgoals per plan: 2 on the Hand tasks (position + quaternion goals), 4 on Fetch and the mazes."""
-    return 2 if goal_dim == 7 else 4
-
-
 @dataclass(kw_only=True)
 class PlannerSettings(PlannerHyperParams):
     """One task's planner: the service-wide hyperparameters plus the task's goal size (inferred from its first
@@ -97,8 +92,8 @@ class PlannerSettings(PlannerHyperParams):
     goal_dim: int
 
     def __post_init__(self) -> None:
-        if self.k is None:
-            self.k = default_k(self.goal_dim)
+        if self.k is None:  # the paper's: 2 on the Hand tasks (position + quaternion goals), 4 on Fetch and the mazes
+            self.k = 2 if self.has_quaternion else 4
 
     @classmethod
     def for_task(cls, params: PlannerHyperParams, goal_dim: int, distance_threshold: float | None = None,
