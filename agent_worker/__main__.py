@@ -18,7 +18,8 @@ from agent_worker import checkpoint
 from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError
-from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, default_rendezvous_env, open_group
+from agent_worker.group import (EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, SettingsDisagree,
+                                default_rendezvous_env, open_group)
 from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id
 from agent_worker.metrics import MetricsWriter, set_aside_rows_from
 
@@ -99,7 +100,9 @@ def run(config: WorkerConfig) -> list[dict]:
 
                 link = stack.enter_context(open_planner_link(config, worker_id))
             group = open_group(config.group_rendezvous, config.group_rank, config.group_size, config.group_timeout_s)
-            stack.callback(group.close)
+            # A clean close (every member leaves at the same point) when the run ended or the group stopped together.
+            stack.push(lambda kind, exc, tb: group.close(
+                clean=kind is None or isinstance(exc, (PeerStopped, SettingsDisagree))))
             worker = Worker(config, planner=link, sink=link, group=group)
             ckpt_dir = run_dir / "checkpoint"
             if ckpt_dir.is_dir():

@@ -19,12 +19,15 @@ connection at once; a member that hangs is noticed after `timeout_s`).
 from __future__ import annotations
 
 import io
+import ipaddress
 import json
 import logging
 import os
+import socket
 import time
 from datetime import timedelta
 from typing import Iterable
+from urllib.parse import urlparse
 
 import numpy as np
 import torch
@@ -48,6 +51,10 @@ class PeerStopped(RuntimeError):
 
 class GroupMismatch(ValueError):
     """The members were started with settings that cannot train one policy together."""
+
+
+class SettingsDisagree(GroupMismatch):
+    """The members' settings differ (check_settings_agree): raised on every member at the same point."""
 
 
 class GradientAverage:
@@ -84,7 +91,7 @@ class LoneGroup:
         assert data is not None
         return data
 
-    def close(self) -> None:
+    def close(self, clean: bool = True) -> None:
         pass
 
 
@@ -99,10 +106,20 @@ class TorchGroup(LoneGroup):
         import torch.distributed as dist
 
         self._dist = dist
-        kwargs = {} if rendezvous == "env://" else {"rank": rank, "world_size": size}
+        self._lost = False
         started = time.monotonic()
         try:
-            dist.init_process_group("gloo", init_method=rendezvous, timeout=timedelta(seconds=timeout_s), **kwargs)
+            if rendezvous == "env://":  # torchrun's variables; its agent hosts the store
+                dist.init_process_group("gloo", init_method="env://", timeout=timedelta(seconds=timeout_s))
+                self._store = dist.distributed_c10d._get_default_store()
+            else:
+                host, port = parse_tcp_rendezvous(rendezvous)
+                pin_gloo_to_loopback(host)
+                self._store = open_store(host, port, rank, size, timeout_s)
+                dist.init_process_group("gloo", store=self._store, rank=rank, world_size=size,
+                                        timeout=timedelta(seconds=timeout_s))
+        except GroupMismatch:
+            raise
         except Exception as exc:  # a timeout (a member never came) or a refused connection
             raise GroupLost(f"the training group did not form at {rendezvous} within {timeout_s:.0f} s: {exc}") from exc
         self.rank = dist.get_rank()
@@ -116,6 +133,7 @@ class TorchGroup(LoneGroup):
         try:
             fn(*args, **kwargs)
         except Exception as exc:  # DistBackendError and friends: a peer closed, reset or timed out
+            self._lost = True
             raise GroupLost(f"{what} failed in the training group (rank {self.rank} of {self.size}): {exc}") from exc
         finally:
             self.sync_time_s += time.perf_counter() - t0
@@ -151,9 +169,37 @@ class TorchGroup(LoneGroup):
         self._collective("broadcast", self._dist.broadcast, buf, src=src)
         return data if self.rank == src else buf.numpy().tobytes()
 
-    def close(self) -> None:
-        if self._dist.is_initialized():
-            self._dist.destroy_process_group()
+    def close(self, clean: bool = True) -> None:
+        """Leaves the group. `clean`: every member is closing at the same point of the run (the run ended or
+        the group stopped together), so they leave together; otherwise (a member was lost, or this one failed)
+        it just tears down.
+
+        Leaving together matters because the store lives in rank 0's process (tcp://): rank 0 exiting while a
+        peer still tore down its gloo pairs and store connection aborted one of them at exit ("terminate
+        called without an active exception", exit -6) after a run that had finished. So: a barrier (no
+        collective in flight anywhere), then each member destroys its process group, then every member but
+        rank 0 says so on the store, and rank 0 keeps its store until it has heard from all of them."""
+        dist = self._dist
+        if not dist.is_initialized():
+            return
+        together = clean and not self._lost
+        if together:
+            try:
+                self._collective("exit barrier", dist.barrier)
+            except GroupLost as exc:
+                log.warning("a member left before the others: %s", exc)
+                together = False
+        dist.destroy_process_group()
+        store, self._store = self._store, None
+        if together and store is not None:
+            try:
+                if self.rank == 0:
+                    store.wait([_left_key(r) for r in range(1, self.size)], timedelta(seconds=EXIT_WAIT_S))
+                else:
+                    store.set(_left_key(self.rank), "1")
+            except Exception as exc:  # a peer died after the barrier: nothing left to protect
+                log.warning("leaving the training group: %s", exc)
+        del store
 
 
 class _TorchAverage(GradientAverage):
@@ -186,6 +232,67 @@ def open_group(rendezvous: str | None, rank: int, size: int, timeout_s: float) -
     return TorchGroup(rendezvous, rank, size, timeout_s)
 
 
+# How long rank 0 keeps its store for members still leaving the group (each says so within milliseconds
+# of the exit barrier unless it died, which this bounds).
+EXIT_WAIT_S = 30.0
+
+
+def _left_key(rank: int) -> str:
+    return f"hp/left/{rank}"
+
+
+def parse_tcp_rendezvous(rendezvous: str) -> tuple[str, int]:
+    """`tcp://host:port` (host may be an IPv6 address in brackets) as (host, port)."""
+    parsed = urlparse(rendezvous)
+    if parsed.scheme != "tcp" or parsed.hostname is None or parsed.port is None:
+        raise GroupMismatch(f"--group-rendezvous {rendezvous!r} is not tcp://<rank 0 host>:<port> or env://")
+    return parsed.hostname, parsed.port
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return all(ipaddress.ip_address(info[4][0]).is_loopback
+                   for info in socket.getaddrinfo(host, None, type=socket.SOCK_STREAM))
+    except (socket.gaierror, ValueError):
+        return False
+
+
+def pin_gloo_to_loopback(host: str) -> None:
+    """A group that meets on a loopback address is on one host: gloo's own connections then stay on loopback
+    too. Left alone, gloo binds to the address the machine's hostname resolves to, which is reachable from
+    other hosts. GLOO_SOCKET_IFNAME set by the user wins (multi-host groups set it to their interface)."""
+    if is_loopback(host):
+        os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
+
+
+def open_store(host: str, port: int, rank: int, size: int, timeout_s: float):
+    """The group's key-value store at host:port: rank 0 hosts it, listening on that address only, the others
+    connect to it."""
+    from torch.distributed import TCPStore
+
+    timeout = timedelta(seconds=timeout_s)
+    if rank != 0:
+        return TCPStore(host, port, size, is_master=False, timeout=timeout)
+    return TCPStore(host, port, size, is_master=True, timeout=timeout, wait_for_workers=False,
+                    master_listen_fd=listen_on(host, port, "the training group"))
+
+
+def listen_on(host: str, port: int, what: str) -> int:
+    """A socket listening on host:port only, as a file descriptor for TCPStore(master_listen_fd=...): c10d's
+    TCPStore binds every interface when it opens the port itself, whatever host it is given."""
+    family, _, _, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    listener = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(address)
+        listener.listen(128)
+    except OSError as exc:
+        listener.close()
+        raise GroupLost(f"cannot listen on {host}:{port} for {what} ({exc}): the host must be an address of this "
+                        f"machine (rank 0's, for a group), the port a free one") from exc
+    return listener.detach()
+
+
 def torchrun_store_outlives_restarts() -> bool:
     """Whether this torchrun worker's env:// store is the agent's own, which lives on across restarts
     with the keys of the group that came before (torch's default when restarts are allowed)."""
@@ -195,14 +302,14 @@ def torchrun_store_outlives_restarts() -> bool:
 
 # ---- forming the group: agree on settings, then on one training state ----------------------
 def check_settings_agree(group: LoneGroup, settings: dict) -> None:
-    """Raises GroupMismatch on every member if any member's `settings` differ from rank 0's: a
+    """Raises SettingsDisagree on every member if any member's `settings` differ from rank 0's: a
     member with other cycles or updates would call the collectives in another order and hang."""
     mine = json.dumps(settings, sort_keys=True, default=str).encode()
     theirs = group.broadcast_bytes(mine if group.rank == 0 else None, src=0)
     if group.any(theirs != mine):
         ref = json.loads(theirs)
         diff = {k: (ref.get(k), v) for k, v in settings.items() if ref.get(k) != v}
-        raise GroupMismatch("training group members disagree on settings: " + (
+        raise SettingsDisagree("training group members disagree on settings: " + (
             f"rank 0's and this member's (rank 0's value, this one's): {diff}" if diff else
             "another member's differ from rank 0's (this one's); that member's log names the fields"))
 
@@ -234,7 +341,8 @@ def serve_rendezvous(host: str, port: int) -> None:
 
     from torch.distributed import TCPStore
 
-    store = TCPStore(host, port, is_master=True, wait_for_workers=False, multi_tenant=True)
+    store = TCPStore(host, port, is_master=True, wait_for_workers=False, multi_tenant=True,
+                     master_listen_fd=listen_on(host, port, "the rendezvous"))
     done = threading.Event()
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: done.set())

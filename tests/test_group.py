@@ -5,12 +5,14 @@ optimiser state and normalisers; a group of one is the lone worker step for step
 killed with SIGKILL stops the rest at once with their checkpoints intact, and hp-run restarts
 the group from them."""
 import hashlib
+import ipaddress
 import json
 import os
 import re
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -311,3 +313,75 @@ def test_hp_run_restarts_a_dead_independent_worker_alone(tmp_path):
     assert json.loads((run / "summary.json").read_text())["restarts"] == {"worker-0": 0, "worker-1": 1}
     for i in range(2):
         assert [r["epoch"] for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl")] == list(range(6))
+
+
+QUICK = ["--env", "FetchReach-v4", "--epochs", "1", "--cycles", "1", "--updates", "2", "--batch-size", "16",
+         "--test-episodes", "1", "--hidden", "16", "--buffer-size", "2000", "--no-tensorboard", "--no-progress"]
+
+
+@pytest.mark.timeout(900)
+def test_a_finished_group_exits_cleanly_every_time(tmp_path, processes):
+    """Rank 0 hosts the group's store: leaving before its peers were done with it aborted one member at exit
+    ("terminate called without an active exception", -6) after a run that had finished, in 2 of 4 groups of 2
+    on an idle 2-core VM. Every member now leaves together (barrier, then rank 0 waits for the others)."""
+    failures = []
+    for attempt in range(6):
+        size = 2 if attempt % 3 else 3
+        port = free_port()
+        run = tmp_path / f"g{attempt}"
+        run.mkdir()
+        group = [subprocess.Popen([sys.executable, "-m", "agent_worker", *QUICK, "--seed", str(r),
+                                   "--run-dir", str(run / f"w{r}"), "--group-size", str(size), "--group-rank", str(r),
+                                   "--group-rendezvous", f"tcp://127.0.0.1:{port}", "--group-timeout-s", "60"],
+                                  stdout=open(run / f"{r}.log", "w"), stderr=subprocess.STDOUT) for r in range(size)]
+        processes += group
+        codes = [p.wait(timeout=300) for p in group]
+        if codes != [0] * size:
+            failures.append((attempt, codes, [(run / f"{r}.log").read_text()[-300:] for r in range(size)]))
+    assert not failures, failures
+
+
+def _listening_addresses(pid: int) -> list[str]:
+    """The local addresses of the TCP sockets process `pid` listens on (from /proc: no extra package)."""
+    inodes = set()
+    for fd in (Path(f"/proc/{pid}/fd")).iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = []
+    for table, width in (("tcp", 8), ("tcp6", 32)):
+        for row in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            cols = row.split()
+            if cols[3] == "0A" and cols[9] in inodes:  # 0A: LISTEN
+                addr_hex, port_hex = cols[1].split(":")
+                raw = bytes.fromhex(addr_hex)
+                # /proc writes each 32-bit word of the address in host (little-endian) order
+                raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+                found.append(f"{ipaddress.ip_address(raw)}:{int(port_hex, 16)}")
+    return found
+
+
+@pytest.mark.timeout(300)
+def test_a_group_on_loopback_listens_on_loopback_only(tmp_path, processes):
+    """c10d's TCPStore binds every interface when it opens its port, so rank 0 of a group meeting at
+    tcp://127.0.0.1:port was reachable from other hosts, unauthenticated. Now it listens on the rendezvous
+    address alone, and gloo's own connections stay on loopback too."""
+    processes += start_group(2, tmp_path, "--epochs", "1000")
+    assert wait_for(lambda: len(read_metrics(tmp_path / "w0" / "metrics.jsonl")) >= 1, timeout_s=200)
+    addresses = {p.pid: _listening_addresses(p.pid) for p in processes}
+    assert addresses[processes[0].pid], "rank 0 hosts the store: it must listen somewhere"
+    for pid, listening in addresses.items():
+        assert all(ipaddress.ip_address(a.rsplit(":", 1)[0]).is_loopback for a in listening), (pid, listening)
+
+
+def test_a_rendezvous_that_is_not_tcp_host_port_is_a_clear_error():
+    from agent_worker.group import GroupMismatch, parse_tcp_rendezvous
+
+    assert parse_tcp_rendezvous("tcp://127.0.0.1:29500") == ("127.0.0.1", 29500)
+    assert parse_tcp_rendezvous("tcp://[::1]:29500") == ("::1", 29500)
+    for bad in ("127.0.0.1:29500", "tcp://127.0.0.1", "file:///tmp/x"):
+        with pytest.raises(GroupMismatch, match="is not tcp://"):
+            parse_tcp_rendezvous(bad)
