@@ -60,7 +60,7 @@ class Args:
     stop_patience: int = 3
     """... for this many epochs in a row."""
     out: Path | None = None
-    """Output folder (default results/group-<env>-<planner>)."""
+    """Output folder (default runs/group-<env>-<planner>; git ignores runs/, copy a curated set to results/)."""
     aggregate_only: bool = False
     """Only re-aggregate the runs already in --out."""
     report_seeds: list[int] | None = None
@@ -356,7 +356,7 @@ def _plot_pair(group: int, method: str, control: str, summaries: dict[str, dict[
 
 
 def main(args: Args) -> None:
-    out = args.out or Path("results") / f"group-{args.env}-{args.planner}"
+    out = args.out or Path("runs") / f"group-{args.env}-{args.planner}"
     out.mkdir(parents=True, exist_ok=True)
     if not args.aggregate_only:
         for seed in args.seeds:

@@ -3,7 +3,7 @@ echo queryable hosted the same way (a separate router-mode process), and episode
 
     .venv/bin/python bench/bench_planner.py [--queries 3000] [--episodes 20000] [--window 32]
 
-Writes a JSON summary to results/planner.json (and prints it).
+Writes a JSON summary to runs/planner.json (and prints it).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class BenchConfig:
     """Episodes published as fast as possible for the ingest figure."""
     train_steps: int = 300
     """Offline train steps of the model loaded into the planner."""
-    out: str = "results/planner.json"
+    out: str = "runs/planner.json"
     """Where to write the JSON summary."""
     role: str = "bench"
     """Internal: 'echo' runs the bare echo queryable."""

@@ -36,7 +36,7 @@ class Args:
     parallel: int = 2
     """Runs at once (one core each)."""
     out: Path | None = None
-    """Output folder (default results/worker-<env>)."""
+    """Output folder (default runs/worker-<env>; git ignores runs/)."""
     aggregate_only: bool = False
     """Only re-aggregate the runs already in --out."""
     extra: list[str] = field(default_factory=list)
@@ -44,7 +44,7 @@ class Args:
 
 
 def main(args: Args) -> None:
-    out = args.out or Path("results") / f"worker-{args.env}"
+    out = args.out or Path("runs") / f"worker-{args.env}"
     out.mkdir(parents=True, exist_ok=True)
     if not args.aggregate_only:
         pending = list(args.seeds)

@@ -79,7 +79,7 @@ class Args:
     """Run the k ablation instead (k = 0..5 with time-sample; k = 0 is HER). Give its report command the runs'
     --stop-at-success too, or the runs that rule stopped have no Fig. 8 figure (with --report-success direct the
     rule is judged on the direct success, so a run it stopped on planned success may have none there either)."""
-    out: Path = Path("results/experiments")
+    out: Path = Path("runs/experiments")
     """Where every run directory and the aggregated reports go."""
     aggregate_only: bool = False
     """Only aggregate what is already there."""
@@ -313,7 +313,7 @@ def main(args: Args) -> None:
     if variant and args.out == Args.out:
         # The default folder holds the default runs: resuming them with another setting would mix the two.
         raise SystemExit(f"{flags}: give these runs a folder of their own, e.g. --out "
-                         f"results/experiments-{'-'.join(f'{flag}{value:g}' for flag, value in variant)}")
+                         f"runs/experiments-{'-'.join(f'{flag}{value:g}' for flag, value in variant)}")
     if variant and args.her_runs_from is not None:
         raise SystemExit(f"{flags} with --her-runs-from: those HER runs have the default settings")
     if args.ant_gear is not None and not all(task.startswith("AntMaze") for task in args.tasks):

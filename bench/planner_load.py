@@ -17,7 +17,7 @@ used; their RSS.
 
     .venv/bin/python bench/planner_load.py --workers 16 64 256 --trainer process thread
 
-Writes results/planner_load.json (and prints a table).
+Writes runs/planner_load.json (and prints a table).
 """
 from __future__ import annotations
 
@@ -69,7 +69,7 @@ class LoadConfig:
     """The planner's updates per qualified episode."""
     planner_args: str = ""
     """More hp-planner arguments."""
-    out: str = "results/planner_load.json"
+    out: str = "runs/planner_load.json"
     """Where the JSON summary goes."""
     role: str = "bench"
     """Internal: 'sim' runs one client process."""

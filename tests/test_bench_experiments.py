@@ -38,14 +38,14 @@ def test_a_warmup_variant_gets_its_own_run_directories():
     assert method_label("her", 50, StoredGoal.SUBGOAL) == "her"
     plan = runs_for(Args(tasks=["FetchPush-v4"], methods=["her", "hp-route"], seeds=[0], warmup_episodes=20))
     assert [r.label for r in plan] == ["her", "hp-route-w20"]
-    assert plan[1].run_dir == Path("results/experiments/FetchPush-v4/hp-route-w20/seed0")
+    assert plan[1].run_dir == Path("runs/experiments/FetchPush-v4/hp-route-w20/seed0")
 
 
 def test_her_ebp_is_her_with_energy_prioritised_replay():
     plan = runs_for(Args(tasks=["FetchPickAndPlace-v4"], methods=["her", "her-ebp"], seeds=[1], warmup_episodes=20))
     assert [r.label for r in plan] == ["her", "her-ebp"]  # no planner: no warm-up suffix
     assert plan[1].flags == ("--planner", "off", "--worker-args=--prioritize energy")
-    assert plan[1].run_dir == Path("results/experiments/FetchPickAndPlace-v4/her-ebp/seed1")
+    assert plan[1].run_dir == Path("runs/experiments/FetchPickAndPlace-v4/her-ebp/seed1")
 
 
 def test_test_episodes_reach_the_workers_beside_the_methods_own_worker_flags():
