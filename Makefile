@@ -9,7 +9,7 @@ ENV      ?= FetchPush-v4
 WORKERS  ?= 2
 EPOCHS   ?= 50
 # Plans from the 50th qualified episode (hp-run's default is the reference's 500, which starts them when HER alone
-# is at 0.3-0.6): the warm-up that reached 0.9 fastest, measured (docs/results.md, section 5).
+# is at 0.3-0.6): the warm-up that reached 0.9 fastest, measured (docs/results.md, FetchPush).
 WARMUP   ?= 50
 RUN_ARGS ?=
 # Tests run in this many processes (pytest-xdist). Each test has its own ports and tmp dirs; many spend

@@ -34,11 +34,11 @@ class WorkerConfig:
     end_on_flip: bool = False
     """Ant mazes only: an episode ends, as a terminal state (no reward or value after it), once the ant lies on
     its back. Off by default: the env's own semantics run every episode to its time limit, where the ant ends
-    91-100 % of episodes on its back (docs/results.md, section 7)."""
+    91-100 % of episodes on its back (docs/results.md, Mazes)."""
     ant_gear: float | None = None
     """Ant mazes only: the torque of each of the ant's 8 motors per unit of action (None: gymnasium's 150). A
     gentler ant flips less: random actions end 10 of 10 episodes with it on its back at 150, 1 of 10 at 60
-    (docs/results.md, section 7)."""
+    (docs/results.md, Mazes)."""
     seed: int = 0
     """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i);
     -1 derives one from the worker id (for replicas started with identical flags)."""
@@ -54,7 +54,7 @@ class WorkerConfig:
     """Polyak-update the target networks after every this many DDPG updates; 0: once per cycle, after its
     last update (the reference's schedule). Default: 1 on the mazes, whose values must travel back over
     hundreds of steps (PointMaze U, HER, 3 seeds: 0.6-0.8 mean test success over episodes 100-300, against
-    <= 0.03 once per cycle; docs/results.md section 7), 0 elsewhere."""
+    <= 0.03 once per cycle; docs/results.md, Mazes), 0 elsewhere."""
     batch_size: int = 256
     """Transitions per DDPG update."""
     test_episodes: int = 10

@@ -4,7 +4,7 @@ A long-lived service that receives payloads of very different sizes (episodes of
 refused ones of over 1 MiB) leaves glibc's allocator holding memory that was freed: measured in the
 planner under 180,000 junk puts, the bytes in use stayed at ~120 MiB while the heap the allocator
 held went from 126 to 187-344 MiB and RSS from 330 to 411-569 MiB; one malloc_trim(0) took RSS
-from 498 to 364 MiB (docs/results.md, section 6). Calling it now and then is the
+from 498 to 364 MiB (docs/results.md, Hostile input). Calling it now and then is the
 remedy Dask's documentation gives for the same symptom ("memory not released back to the OS").
 """
 from __future__ import annotations

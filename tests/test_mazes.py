@@ -40,7 +40,7 @@ def test_maze_geometry_is_read_from_the_env(env_id):
                                                    ("PointMazeU-v3", 1), ("AntMazeU-v5", 1), ("AntMaze_UMaze-v5", 1)])
 def test_target_networks_follow_every_update_on_the_mazes_only(env_id, target_every):
     """The reference's once-per-cycle target update stays the default for Fetch and Hand; the mazes update
-    their targets after every update (their values must travel back over 300-1,500 steps; results section 7)."""
+    their targets after every update (their values must travel back over 300-1,500 steps; docs/results.md, Mazes)."""
     from agent_worker.config import WorkerConfig
     from agent_worker.loop import Worker
 
@@ -265,7 +265,7 @@ def test_point_maze_u_learns_through_hp_run_with_plans_on_the_zero_one_path(tmp_
     planner has trained 1,000 steps, so in the worker's epoch 3 or 4 depending on the machine: on the 2-core
     AMD VM of 2026-12-17, epoch 4, and with 5 epochs the test rested on that one epoch's 10 episodes (0.1-0.5
     in the 5 runs whose figures were kept, 2 of them under 0.3). With 7, seed 0 there: best planned epoch 0.7
-    and 0.9 (two runs); seeds 1 and 2 with 6 epochs: 0.9 and 0.7 (docs/results.md, section 7)."""
+    and 0.9 (two runs); seeds 1 and 2 with 6 epochs: 0.9 and 0.7 (docs/results.md, Mazes)."""
     import subprocess
     import sys
 
