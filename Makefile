@@ -1,4 +1,4 @@
-# Two entry points (see README): `make run` and `make test`. Both create .venv on first use.
+# Two entry points (see README): `make run` and `make test` (lint, then the tests). Both create .venv on first use.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -16,7 +16,7 @@ RUN_ARGS ?=
 # their time waiting on child processes and fault timeouts, which two runners can overlap.
 TEST_JOBS ?= 2
 
-.PHONY: setup run test test-all bench clean
+.PHONY: setup run lint test test-all bench clean
 
 setup: $(STAMP)
 
@@ -31,10 +31,15 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/hp-run --env $(ENV) --workers $(WORKERS) --epochs $(EPOCHS) --warmup-episodes $(WARMUP) $(RUN_ARGS)
 
-test: $(STAMP)
+# ruff's settings are in pyproject.toml ([tool.ruff]).
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+test: lint
 	$(BIN)/python -m pytest -n $(TEST_JOBS)
 
-test-all: $(STAMP)
+test-all: lint
 	$(BIN)/python -m pytest -n $(TEST_JOBS) -m ''
 
 clean:
