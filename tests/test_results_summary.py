@@ -62,3 +62,17 @@ def test_the_table_is_written_between_the_markers_and_nothing_else_changes(tmp_p
     text = results_summary.replace_between_markers(doc.read_text(), markdown(tmp_path / "runs", (row,)))
     assert text.startswith("# Title\n\nbefore\n" + BEGIN + "\n| task |") and text.endswith(f"|\n{END}\nafter\n")
     assert "old table" not in text
+
+
+def test_the_readme_results_rows_are_the_ones_the_committed_runs_give():
+    generated = {}
+    for line in markdown(results_summary.ROOT / "results").splitlines()[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        task, method, seeds, budget, _, to_09, mean, diff = cells[:8]
+        generated[(task, method)] = [str(len(seeds.split(","))), budget, to_09, mean, diff]
+    readme = (results_summary.ROOT / "README.md").read_text()
+    rows = [line for line in readme[readme.index("## Results"):].splitlines() if line.startswith("| ") and "-v" in line]
+    assert rows, "README.md has no results table"
+    for line in rows:
+        task, method, *figures = [c.strip() for c in line.strip("|").split("|")]
+        assert figures == generated[(task, method)], (line, generated.get((task, method)))
