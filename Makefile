@@ -1,4 +1,4 @@
-# Two entry points (see README): `make run` and `make test`. Both create .venv on first use.
+# Two entry points (see README): `make run` and `make test` (lint, then the tests). Both create .venv on first use.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -9,14 +9,14 @@ ENV      ?= FetchPush-v4
 WORKERS  ?= 2
 EPOCHS   ?= 50
 # Plans from the 50th qualified episode (hp-run's default is the reference's 500, which starts them when HER alone
-# is at 0.3-0.6): the warm-up that reached 0.9 fastest, measured (docs/results.md, section 5).
+# is at 0.3-0.6): the warm-up that reached 0.9 fastest, measured (docs/results.md, FetchPush).
 WARMUP   ?= 50
 RUN_ARGS ?=
 # Tests run in this many processes (pytest-xdist). Each test has its own ports and tmp dirs; many spend
 # their time waiting on child processes and fault timeouts, which two runners can overlap.
 TEST_JOBS ?= 2
 
-.PHONY: setup run test test-all bench clean
+.PHONY: setup run lint test test-all bench clean
 
 setup: $(STAMP)
 
@@ -31,10 +31,15 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/hp-run --env $(ENV) --workers $(WORKERS) --epochs $(EPOCHS) --warmup-episodes $(WARMUP) $(RUN_ARGS)
 
-test: $(STAMP)
+# ruff's settings are in pyproject.toml ([tool.ruff]).
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+test: lint
 	$(BIN)/python -m pytest -n $(TEST_JOBS)
 
-test-all: $(STAMP)
+test-all: lint
 	$(BIN)/python -m pytest -n $(TEST_JOBS) -m ''
 
 clean:
