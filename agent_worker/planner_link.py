@@ -10,6 +10,7 @@ import numpy as np
 import zenoh
 
 from agent_worker.config import WorkerConfig
+from hp_common.goal_bounds import GoalBounds
 from protocol.client import Plan, PlannerClient
 from protocol.zenoh_config import ZenohSettings, make_zenoh_config
 
@@ -17,17 +18,33 @@ log = logging.getLogger("hp.worker.planner")
 
 
 class PlannerLink:
-    """Binds the worker's k and deadline to the client's calls."""
+    """Binds the worker's k and deadline to the client's calls, and has the client refuse subgoals outside the
+    goals this worker has seen (hp_common.goal_bounds: a box learned from its first episodes' achieved and
+    desired goals, grown 10-fold; +-1e6 until then). A refused reply counts as `error.bad_reply` and the
+    episode acts on its final goal alone, as with no planner."""
 
     def __init__(self, client: PlannerClient, k: int | None, timeout_s: float) -> None:
         self.client = client
         self.k = k
         self.timeout_s = timeout_s
+        self.bounds: GoalBounds | None = None  # made at the first call, from its goal size
+        client.plausible = self._plausible
+
+    def _plausible(self, subgoals: np.ndarray) -> bool:
+        return self.bounds is None or self.bounds.admits(subgoals)
+
+    def _bounds_for(self, goal_dim: int) -> GoalBounds:
+        if self.bounds is None or self.bounds.lo.shape != (goal_dim,):
+            self.bounds = GoalBounds(goal_dim)
+        return self.bounds
 
     def plan_many(self, starts: np.ndarray, goals: np.ndarray) -> Sequence[Plan | None]:
+        self._bounds_for(np.shape(goals)[-1])
         return self.client.plan_many(starts, goals, k=self.k, timeout_s=self.timeout_s)
 
     def publish_episode(self, achieved_goals: np.ndarray, desired_goal: np.ndarray, success: bool, **extra) -> int:
+        goals = np.vstack([np.asarray(achieved_goals, np.float32), np.asarray(desired_goal, np.float32)[None]])
+        self._bounds_for(goals.shape[1]).observe(goals)
         return self.client.publish_episode(achieved_goals, desired_goal, success, **extra)
 
     @property

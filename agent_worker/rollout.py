@@ -6,6 +6,7 @@ not ready, too slow) means the episode acts on g alone, on exactly the same code
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
@@ -18,6 +19,8 @@ from agent_worker.envs import episode_success
 from agent_worker.her_buffer import Episode
 from agent_worker.subgoals import advance_subgoal, goal_sequence
 from hp_common.goal_geometry import GoalGeometry
+
+log = logging.getLogger("hp.worker")
 
 
 class PlanLike(Protocol):
@@ -43,6 +46,17 @@ class RolloutBatch:
         return sum(len(e) for e in self.episodes)
 
 
+def fits(subgoals: np.ndarray, goal_dim: int) -> bool:
+    """Whether a plan's subgoals are (k >= 1, goal_dim) finite numbers. The planner link checks every reply
+    (and counts the bad ones, `error.bad_reply`); this is the rollout's own guard for any SubgoalSource: a plan
+    that does not fit is no plan, never an exception in the middle of a training epoch."""
+    sg = np.asarray(subgoals)
+    if sg.ndim == 2 and sg.shape[0] >= 1 and sg.shape[1] == goal_dim and np.isfinite(sg).all():
+        return True
+    log.warning("a plan with subgoals of shape %s for goals of size %d is left out", list(sg.shape), goal_dim)
+    return False
+
+
 def run_episodes(
     envs: Sequence[gym.Env],
     agent: DDPGAgent,
@@ -63,6 +77,7 @@ def run_episodes(
     final_goals = np.stack([o["desired_goal"] for o, _ in resets]).astype(np.float32)
 
     plans = planner.plan_many(ag.copy(), final_goals.copy()) if planner is not None else [None] * n
+    plans = [p if p is None or fits(p.subgoals, final_goals.shape[1]) else None for p in plans]
     schedules = [goal_sequence(p.subgoals if p is not None else None, g) for p, g in zip(plans, final_goals)]
     index = np.zeros(n, np.int64)
 

@@ -13,6 +13,7 @@ import secrets
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,16 +35,23 @@ class Plan:
 class PlannerClient:
     def __init__(self, session: zenoh.Session, task: str, *, prefix: str = "hp", worker_id: str | None = None,
                  timeout_s: float = 0.05, episode_cache_size: int = 10_000,
-                 max_payload_bytes: int = codec.DEFAULT_MAX_PAYLOAD_BYTES):
+                 max_payload_bytes: int = codec.DEFAULT_MAX_PAYLOAD_BYTES,
+                 plausible: Callable[[np.ndarray], bool] | None = None):
         self.session = session
         self.task = keys.check_chunk(task, "task")
         self.prefix = keys.check_prefix(prefix)
         self.timeout_s = float(timeout_s)
         self.max_payload_bytes = max_payload_bytes
         self.stream = secrets.token_hex(4)  # one per client instance: a restarted worker starts a new stream
+        # error.bad_reply: replies that are no answer to their request (not a reply message, subgoals of another
+        # shape, NaN, outside `plausible`), from whatever answered on the subgoal key; the query goes on without.
         self.counters: dict[str, int] = {"ok": 0, "not_ready": 0, "timeout": 0, "error": 0, "no_reply": 0,
-                                         "published": 0, "replayed": 0, "replay_wildcard_ignored": 0}
+                                         "published": 0, "replayed": 0, "replay_wildcard_ignored": 0,
+                                         "error.bad_reply": 0}
         self.last_error: m.ErrorReply | None = None
+        # Whether a reply's subgoals (k, goal size) lie where this task's goals can be (the worker's learned box);
+        # None: any finite values.
+        self.plausible = plausible
         self._seq = 0
         self._lock = threading.Lock()
         self._cache: deque[tuple[int, bytes]] = deque(maxlen=max(1, int(episode_cache_size)))
@@ -108,14 +116,17 @@ class PlannerClient:
             except Exception as e:
                 log.debug("get failed: %s", e)
                 handlers.append(None)
-        return [self._collect(h, t0, timeout) for h in handlers]
+        return [self._collect(h, t0, timeout, goal_dim=goals.shape[1], k=k) for h in handlers]
 
-    def _collect(self, handler, t0: float, timeout: float) -> Plan | None:
+    def _collect(self, handler, t0: float, timeout: float, *, goal_dim: int, k: int | None) -> Plan | None:
+        """The query's outcome from its first usable reply. A bad reply (`_bad_reply`) is counted and passed
+        over: a later good one (the planner's, beside a rogue or broken queryable) still counts."""
         if handler is None:
             self.counters["error"] += 1
             return None
         result: Plan | None = None
         outcome = None
+        bad = 0
         try:
             for reply in handler:
                 if outcome is not None:
@@ -130,9 +141,8 @@ class PlannerClient:
                     if reply.err is not None:  # e.g. Zenoh's own "Timeout" error reply
                         outcome = "timeout" if b"imeout" in payload else "error"
                     else:
-                        outcome = "error"
-                        self.last_error = m.ErrorReply(code=e.code, message=e.message)
-                        self._count_error_code(e.code)
+                        bad += 1
+                        self._bad_reply(f"{e.code}: {e.message}")
                     continue
                 if isinstance(msg, m.ErrorReply):
                     outcome, self.last_error = "error", msg
@@ -140,15 +150,48 @@ class PlannerClient:
                 elif not msg.ready:
                     outcome = "not_ready"
                 else:
+                    why = self._unfit(msg, goal_dim, k)
+                    if why is not None:
+                        bad += 1
+                        self._bad_reply(why)
+                        continue
                     outcome = "ok"
                     result = Plan(subgoals=msg.subgoals, model_version=msg.model_version, train_steps=msg.train_steps)
         except Exception as e:
             log.debug("reply handling failed: %s", e)
             outcome = outcome or "error"
+            result = None
         if outcome is None:
-            outcome = "timeout" if time.monotonic() - t0 >= 0.9 * timeout else "no_reply"
+            if bad:
+                outcome = "error"
+            else:
+                outcome = "timeout" if time.monotonic() - t0 >= 0.9 * timeout else "no_reply"
         self.counters[outcome] += 1
         return result
+
+    def _unfit(self, msg: m.SubgoalReply, goal_dim: int, k: int | None) -> str | None:
+        """Why a ready reply's subgoals cannot be this request's plan (None: they can): (k, goal size) with the k
+        asked for (or, asked for none, the k the reply states, 1..MAX_K), finite (decode_reply checked), where
+        the task's goals can be (`plausible`)."""
+        sg = msg.subgoals
+        want_k = k if k is not None else msg.k
+        if not 1 <= want_k <= codec.MAX_K or sg.shape != (want_k, goal_dim):
+            return (f"subgoals of shape {list(sg.shape)} for a request of goal size {goal_dim} and k "
+                    f"{k if k is not None else 'unset'} (the reply says k {msg.k})")
+        if not np.isfinite(sg).all():
+            return "subgoals contain NaN or inf"
+        if self.plausible is not None and not self.plausible(sg):
+            return (f"subgoals outside the task's plausible goals (largest magnitude "
+                    f"{float(np.abs(sg).max()):.3g})")
+        return None
+
+    def _bad_reply(self, why: str) -> None:
+        n = self.counters["error.bad_reply"] = self.counters["error.bad_reply"] + 1
+        self.last_error = m.ErrorReply(code="bad_reply", message=why)
+        # Logged the first times and then every 1,000th: a rogue queryable answers every query.
+        if n <= 5 or n % 1000 == 0:
+            log.warning("bad subgoal reply on %s (%d so far; the episode acts on its own goal): %s",
+                        self._subgoals_key, n, why[:300])
 
     def _count_error_code(self, code: str) -> None:
         # Beside the total, one counter per code: a worker's first queries, sent before the
