@@ -3,7 +3,9 @@ torch.save of tensors/primitive containers, loaded with ``weights_only=True``; w
 
 from __future__ import annotations
 
+import os
 import shutil
+import time
 from pathlib import Path
 
 import torch
@@ -25,6 +27,14 @@ def save(root: str | Path, task: str, state: dict) -> Path:
 
 def load(path: str | Path) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def set_aside(path: Path) -> Path:
+    """Renames an unusable checkpoint to `<name>.unusable-<unix time>` beside it: kept for a look, no longer
+    restored, and not overwritten by the task's next save."""
+    dest = path.with_name(f"{path.name}.unusable-{int(time.time())}")
+    os.replace(path, dest)
+    return dest
 
 
 def list_tasks(root: str | Path) -> list[str]:

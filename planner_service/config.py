@@ -26,9 +26,9 @@ class PlannerServiceConfig:
     """Every task's planner: model, waypoints, warm-up and training."""
     task_settings: list[str] = field(default_factory=list)
     """Per-task settings over the ones above, TASK:field=value[,field=value...], one per task, e.g.
-    HandManipulateBlockRotateZ-v1:k=2,warmup_episodes=100. Fields: k, strategy, warmup_episodes,
-    min_train_steps, updates_per_episode, qualify_factor, distance_threshold, rotation_threshold (the last
-    two win over what the task's workers declare)."""
+    HandManipulateBlockRotateZ-v1:k=2,warmup_episodes=100. Fields: goal_dim, k, strategy, warmup_episodes,
+    min_train_steps, updates_per_episode, qualify_factor, distance_threshold, rotation_threshold (goal_dim and
+    the thresholds win over the known-env table and over what the task's workers declare)."""
     checkpoint_dir: str | None = None
     """Directory for per-task checkpoints (restored at start); none = no checkpoints."""
     keep_snapshots: bool = False
@@ -67,5 +67,8 @@ class PlannerServiceConfig:
     half the worker's 50 ms deadline."""
     max_tasks: int = 64
     """Tasks this planner serves at most; episodes of a further task are refused (code too_many_tasks)."""
+    max_unknown_tasks: int = 4
+    """Of those, tasks neither in the known-env table nor in --task-settings (their goals are what their first
+    episode says); episodes of a further one are refused (code too_many_tasks)."""
     repair_interval_s: float = 1.0
     """Seconds between replay sweeps that ask live workers for episodes the service has not seen."""

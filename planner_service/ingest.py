@@ -43,9 +43,14 @@ class Ingest:
     def __init__(self, book: TaskBook, settings_for: Callable[[str, int, float | None, float | None], PlannerSettings],
                  max_payload_bytes: int,
                  max_queue: int, on_qualified: Callable[[], None], on_gap: Callable[[str, str], None],
-                 max_queue_bytes: int = 256 * 2**20) -> None:
+                 max_queue_bytes: int = 256 * 2**20, goal_dim_for: Callable[[str], int | None] = lambda task: None,
+                 goals_source: Callable[[str], str] = lambda task: "its first episode") -> None:
         self.book = book
         self.settings_for = settings_for  # task, goal size, declared radius, angle -> a new task's planner settings
+        # A task's goal size where the operator or the known-env table fixes it (TaskCatalog.goal_dim); None:
+        # its first valid episode's.
+        self.goal_dim_for = goal_dim_for
+        self.goals_source = goals_source
         self.max_payload_bytes = max_payload_bytes
         self.max_queue = max_queue
         self.max_queue_bytes = max_queue_bytes
@@ -119,22 +124,25 @@ class Ingest:
                 return
             st = ts.tracker.streams.get((msg.worker_id, msg.stream))
             had_holes = st is not None and st.holes() > 0
-            if ts.planner is not None and ts.planner.s.goal_dim != d:
-                ts.rejected[m.GOAL_SIZE_MISMATCH] += 1
-                log.warning("rejected episode of %s from %s: goal size %d, task has %d", msg.task, msg.worker_id, d,
-                            ts.planner.s.goal_dim)
+            # A known task's goal size is the table's (or --task-settings'), also before its first episode: an
+            # episode that says otherwise cannot make itself the task's.
+            want = ts.planner.s.goal_dim if ts.planner is not None else self.goal_dim_for(msg.task)
+            if want is not None and want != d:
+                self.book.reject(msg.task, m.GOAL_SIZE_MISMATCH, f"episode of {msg.worker_id} has goal size {d}, "
+                                                                 f"the task's goals have {want}")
                 return
             radius, angle = ts.declared_thresholds(msg.info)
             if ts.planner is None:
                 ts.planner = TaskPlanner(self.settings_for(msg.task, d, radius, angle))
                 ts.bounds = GoalBounds(d)
                 s = ts.planner.s
-                log.info("new task %s: goal size %d, k %d, distance threshold %g%s%s", msg.task, d, s.k,
-                         s.distance_threshold, " (declared by its worker)" if radius is not None else "",
-                         f", rotation threshold {s.rotation_threshold:g} rad" if s.rotation_threshold is not None else "")
-            elif ((radius is not None and radius != ts.planner.s.distance_threshold)
-                  or (angle is not None and angle != ts.planner.s.rotation_threshold)):
-                ts.threshold_mismatch += 1  # the episode is still good; the task keeps its first thresholds
+                log.info("new task %s: goal size %d, k %d, distance threshold %g%s, from %s", msg.task, d, s.k,
+                         s.distance_threshold,
+                         f", rotation threshold {s.rotation_threshold:g} rad" if s.rotation_threshold is not None else "",
+                         self.goals_source(msg.task))
+            if ((radius is not None and radius != ts.planner.s.distance_threshold)
+                    or (angle is not None and angle != ts.planner.s.rotation_threshold)):
+                ts.threshold_mismatch += 1  # the episode is still good; the task keeps its thresholds
             if not ts.bounds.admits(msg.achieved_goals):
                 lo, hi = ts.bounds.box()
                 self.book.reject(msg.task, m.IMPLAUSIBLE, f"achieved goals of {msg.worker_id} leave the task's plausible "
@@ -151,8 +159,8 @@ class Ingest:
             self.on_gap(msg.task, msg.worker_id)
 
     def _refuse_task(self, task: str) -> None:
-        self.book.reject(None, m.TOO_MANY_TASKS, f"the planner serves {self.book.max_tasks} tasks already; "
-                                                 f"episode of {task!r} not taken")
+        why = self.book.full_reason(task) or f"the planner serves {self.book.max_tasks} tasks already"
+        self.book.reject(None, m.TOO_MANY_TASKS, f"{why}; episode of {task!r} not taken")
 
     def mark_lost(self, item: MarkLost) -> None:
         ts = self.book.find(item.task)

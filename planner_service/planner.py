@@ -26,7 +26,9 @@ import torch
 from hp_common.goal_geometry import GoalGeometry, canonical, moved
 from hp_common.normalizer import RunningNormalizer
 from planner_service import waypoints as wp
+from planner_service.known_tasks import TaskGoals
 from planner_service.model import NumpyPlanner, Seq2SeqPlanner
+from protocol.codec import MAX_GOAL_DIM
 
 
 class Strategy(str, enum.Enum):
@@ -97,15 +99,19 @@ class PlannerSettings(PlannerHyperParams):
 
     @classmethod
     def for_task(cls, params: PlannerHyperParams, goal_dim: int, distance_threshold: float | None = None,
-                 rotation_threshold: float | None = None, overrides: dict[str, Any] | None = None) -> "PlannerSettings":
+                 rotation_threshold: float | None = None, overrides: dict[str, Any] | None = None,
+                 known: TaskGoals | None = None) -> "PlannerSettings":
         """`distance_threshold`, `rotation_threshold`: the task's own, as its first episode declared them (None:
-        the service-wide ones). `overrides`: the operator's settings for this task (`--task-settings`), which
-        win over both."""
+        the service-wide ones). `known`: the task's goals from the known-env table (known_tasks.py), which win
+        over what an episode declared. `overrides`: the operator's settings for this task (`--task-settings`),
+        which win over all of them."""
         s = cls(goal_dim=goal_dim, **dataclasses.asdict(params))
         if distance_threshold is not None:
             s.distance_threshold = float(distance_threshold)
         if rotation_threshold is not None:
             s.rotation_threshold = float(rotation_threshold)
+        if known is not None:
+            s.distance_threshold, s.rotation_threshold = known.distance_threshold, known.rotation_threshold
         for name, value in (overrides or {}).items():
             setattr(s, name, value)
         return s
@@ -125,7 +131,7 @@ class PlannerSettings(PlannerHyperParams):
 
 
 # What `--task-settings` may set for one task, and how each value is read.
-TASK_SETTINGS = {"k": int, "strategy": Strategy, "warmup_episodes": int, "min_train_steps": int,
+TASK_SETTINGS = {"goal_dim": int, "k": int, "strategy": Strategy, "warmup_episodes": int, "min_train_steps": int,
                  "updates_per_episode": int, "qualify_factor": float, "distance_threshold": float,
                  "rotation_threshold": float}
 
@@ -153,6 +159,8 @@ def parse_task_settings(specs: list[str]) -> dict[str, dict[str, Any]]:
                 raise ValueError(f"--task-settings {spec!r}: {name}={raw!r}: {exc}") from None
         if fields.get("k", 1) < 1:
             raise ValueError(f"--task-settings {spec!r}: k must be >= 1")
+        if not 1 <= fields.get("goal_dim", 1) <= MAX_GOAL_DIM:
+            raise ValueError(f"--task-settings {spec!r}: goal_dim must be in 1..{MAX_GOAL_DIM}")
         out[task] = fields
     return out
 

@@ -22,6 +22,7 @@ from planner_service import checkpoint as ckpt
 from planner_service.ingest import Ingest, MarkLost
 from planner_service.planner import PlannerSettings, TaskPlanner
 from planner_service.plausible import GoalBounds
+from planner_service.seqtrack import SeqTracker
 from planner_service.tasks import TaskBook, TaskState
 from protocol import codec, keys
 from protocol import messages as m
@@ -32,44 +33,84 @@ GIVE_UP_AFTER_REPLAYS = 3
 MAX_LIVE_WORKERS = 10_000  # presence tokens tracked (and swept for replays); more are counted and ignored
 
 
+class UnusableCheckpoint(Exception):
+    """A task's checkpoint file that no restart could use: it is set aside, the task starts fresh."""
+
+
 class Checkpoints:
     def __init__(self, root: Path | None, book: TaskBook, ingest_lock: threading.Lock, keep_snapshots: bool,
-                 settings_for: Callable[[str, int, float | None, float | None], PlannerSettings]) -> None:
+                 settings_for: Callable[[str, int, float | None, float | None], PlannerSettings],
+                 goal_dim_for: Callable[[str], int | None] = lambda task: None) -> None:
         self.root = root
         self.book = book
         self.ingest_lock = ingest_lock
         self.keep_snapshots = keep_snapshots
         self.settings_for = settings_for
+        self.goal_dim_for = goal_dim_for  # TaskCatalog.goal_dim: a known task's goal size, which a checkpoint must have
 
     def restore(self) -> None:
+        """Every task's checkpoint, where it can be used. One that cannot (unreadable, torn, of another goal size
+        than its known env's) is logged with the reason and moved aside (`ckpt.set_aside`), and the task starts
+        fresh: its workers' episodes train it again. A checkpoint is never a reason for the service not to start."""
         if not self.root:
             return
         for task in ckpt.list_tasks(self.root):
+            path = ckpt.task_dir(self.root, task) / ckpt.FILE_NAME
             try:
                 keys.check_chunk(task, "task")
-                state = ckpt.load(ckpt.task_dir(self.root, task) / ckpt.FILE_NAME)
-                ts = self.book.create(task)
-                if ts is None:
-                    raise RuntimeError(f"more task checkpoints than --max-tasks ({self.book.max_tasks})")
-                saved = state["planner"]
-                # Older checkpoints have no thresholds of their own: they keep the service-wide ones.
-                p = TaskPlanner(self.settings_for(task, int(saved["settings_goal_dim"]), saved.get("settings_distance_threshold"),
-                                                  saved.get("settings_rotation_threshold")))
-                p.load_state_dict(state["planner"])
-                ts.planner = p
-                ts.bounds = GoalBounds(p.s.goal_dim)
-                if "bounds" in state:  # older checkpoints learn them again
-                    ts.bounds.load(state["bounds"])
-                ts.tracker.load(state["tracker"])
-                ts.received = int(state["received"])
-                ts.duplicates = int(state["duplicates"])
-                ts.replayed = int(state.get("replayed", 0))  # older checkpoints did not count them
-                ts.rejected = Counter({k: int(v) for k, v in state["rejected"].items()})
-                ts.last_ckpt_step = p.train_steps
-                log.info("restored %s: buffer %d, train steps %d, qualified %d", task, p.filled, p.train_steps,
-                         p.qualified)
-            except Exception as e:  # a bad checkpoint must not stop the service
-                log.error("could not restore checkpoint of task %s: %s", task, e)
+                if task not in self.book.tasks and self.book.full_reason(task) is not None:
+                    log.error("checkpoint of task %s not restored: %s", task, self.book.full_reason(task))
+                    continue
+                ts = self._restore_task(task, path)
+            except Exception as e:  # whatever is wrong with the file: the service starts, the task fresh
+                self.book.tasks.pop(task, None)
+                try:
+                    aside = ckpt.set_aside(path).name
+                except OSError as move_error:
+                    aside = f"nowhere ({move_error})"
+                log.error("could not restore the checkpoint of task %s: %s. Moved to %s; the task starts fresh",
+                          task, e, aside)
+                continue
+            p = ts.planner
+            log.info("restored %s: buffer %d, train steps %d, qualified %d", task, p.filled, p.train_steps, p.qualified)
+
+    def _restore_task(self, task: str, path: Path) -> TaskState:
+        try:
+            state = ckpt.load(path)
+            saved = state["planner"]
+            goal_dim = int(saved["settings_goal_dim"])
+        except Exception as e:
+            raise UnusableCheckpoint(f"{path} is not a readable planner checkpoint "
+                                     f"({type(e).__name__}: {str(e)[:200]})") from None
+        want = self.goal_dim_for(task)
+        if want is not None and want != goal_dim:
+            raise UnusableCheckpoint(f"{path} has goal size {goal_dim}, but {task}'s goals have {want} (the known-env "
+                                     f"table or --task-settings): the task was squatted by a wrong first episode")
+        # Older checkpoints have no thresholds of their own: they keep the service-wide ones. A known task's come
+        # from the table (settings_for), whatever its checkpoint was made with.
+        radius, angle = saved.get("settings_distance_threshold"), saved.get("settings_rotation_threshold")
+        p = TaskPlanner(self.settings_for(task, goal_dim, radius, angle))
+        if radius is not None and (radius, angle) != (p.s.distance_threshold, p.s.rotation_threshold):
+            log.warning("checkpoint of %s was made with distance threshold %s, rotation threshold %s; it goes on "
+                        "with the task's own, %s and %s", task, radius, angle, p.s.distance_threshold,
+                        p.s.rotation_threshold)
+        try:
+            p.load_state_dict(saved)
+            bounds = GoalBounds(p.s.goal_dim)
+            if "bounds" in state:  # older checkpoints learn them again
+                bounds.load(state["bounds"])
+            tracker = SeqTracker()
+            tracker.load(state["tracker"])
+            counts = (int(state["received"]), int(state["duplicates"]), int(state.get("replayed", 0)),
+                      Counter({k: int(v) for k, v in state["rejected"].items()}))
+        except Exception as e:
+            raise UnusableCheckpoint(f"{path} does not fit {task}'s planner ({type(e).__name__}: "
+                                     f"{str(e)[:200]})") from None
+        ts = self.book.create(task)
+        ts.planner, ts.bounds, ts.tracker = p, bounds, tracker
+        ts.received, ts.duplicates, ts.replayed, ts.rejected = counts  # older checkpoints did not count `replayed`
+        ts.last_ckpt_step = p.train_steps
+        return ts
 
     def save(self, ts: TaskState) -> None:
         if not self.root or ts.planner is None:

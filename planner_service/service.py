@@ -27,7 +27,7 @@ from planner_service.ingest import Ingest
 from planner_service.planner import PlannerSettings, parse_task_settings
 from planner_service.queries import Queries
 from planner_service.recovery import Checkpoints, Repair
-from planner_service.tasks import TaskBook, TaskState
+from planner_service.tasks import TaskBook, TaskCatalog, TaskState
 from planner_service.trainer import TRAIN_CHUNK, TrainerProcess
 from protocol import keys
 from protocol.zenoh_config import listened_endpoints, make_zenoh_config
@@ -41,15 +41,17 @@ class PlannerService:
         self.prefix = keys.check_prefix(config.prefix)
         self.stop = threading.Event()
         self.train_wake = threading.Event()
-        self.book = TaskBook(config.max_tasks)
         self.task_settings = parse_task_settings(config.task_settings)  # ValueError names a bad spec
+        self.catalog = TaskCatalog(config.planner, self.task_settings)
+        self.book = TaskBook(config.max_tasks, config.max_unknown_tasks, self.catalog.declared)
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
                              on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid),
-                             max_queue_bytes=config.max_queue_bytes)
+                             max_queue_bytes=config.max_queue_bytes, goal_dim_for=self.catalog.goal_dim,
+                             goals_source=self.catalog.source)
         self.repair = Repair(self.prefix, self.book, self.ingest, config.repair_interval_s, config.max_payload_bytes,
                              self.stop)
         self.checkpoints = Checkpoints(config.checkpoint_dir, self.book, self.ingest.lock, config.keep_snapshots,
-                                       self._settings)
+                                       self._settings, self.catalog.goal_dim)
         self.queries = Queries(self.prefix, self.book, config.max_payload_bytes, self.repair.live_workers, self.stop,
                                config.max_pending_queries, config.max_query_wait_ms)
         self.trainer = (TrainerProcess(self.book, config.num_threads, config.log_level, config.trainer_priority)
@@ -64,8 +66,7 @@ class PlannerService:
 
     def _settings(self, task: str, goal_dim: int, distance_threshold: float | None = None,
                   rotation_threshold: float | None = None) -> PlannerSettings:
-        return PlannerSettings.for_task(self.cfg.planner, goal_dim, distance_threshold, rotation_threshold,
-                                        self.task_settings.get(task))
+        return self.catalog.settings(task, goal_dim, distance_threshold, rotation_threshold)
 
     def on_episode(self, sample: zenoh.Sample) -> None:
         try:

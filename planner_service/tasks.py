@@ -9,10 +9,12 @@ import math
 import threading
 import time
 from collections import Counter, OrderedDict
+from collections.abc import Callable
 from typing import Any
 
 from planner_service.plausible import GoalBounds
-from planner_service.planner import TaskPlanner
+from planner_service.known_tasks import KNOWN_TASKS, TaskGoals
+from planner_service.planner import PlannerHyperParams, PlannerSettings, TaskPlanner
 from planner_service.seqtrack import SeqTracker
 from protocol import keys
 
@@ -118,19 +120,58 @@ class TaskState:
         }
 
 
+class TaskCatalog:
+    """Where a task's settings come from. Its goal size: `--task-settings` goal_dim, else the known-env table
+    (known_tasks.py), else its first episode's (an unknown task). Its thresholds: `--task-settings`, else the
+    table, else what its first episode declared, else the service-wide ones. A task the operator named (in
+    the table or in `--task-settings`) is declared; the rest are unknown, and capped (TaskBook)."""
+
+    def __init__(self, params: PlannerHyperParams, task_settings: dict[str, dict[str, Any]] | None = None,
+                 known: dict[str, TaskGoals] = KNOWN_TASKS) -> None:
+        self.params = params
+        self.task_settings = task_settings or {}
+        self.known = known
+
+    def declared(self, task: str) -> bool:
+        return task in self.known or task in self.task_settings
+
+    def goal_dim(self, task: str) -> int | None:
+        """The task's goal size where the operator or the table fixes it; None: its first episode's."""
+        over = self.task_settings.get(task, {})
+        if "goal_dim" in over:
+            return int(over["goal_dim"])
+        known = self.known.get(task)
+        return known.goal_dim if known is not None else None
+
+    def source(self, task: str) -> str:
+        """Where the task's goals come from, for the log."""
+        if "goal_dim" in self.task_settings.get(task, {}):
+            return "--task-settings"
+        return "the known-env table" if task in self.known else "its first episode (unknown task)"
+
+    def settings(self, task: str, goal_dim: int, distance_threshold: float | None = None,
+                 rotation_threshold: float | None = None) -> PlannerSettings:
+        return PlannerSettings.for_task(self.params, goal_dim, distance_threshold, rotation_threshold,
+                                        self.task_settings.get(task), self.known.get(task))
+
+
 class TaskBook:
     """The tasks, and the counters of rejected messages that belong to no task.
 
-    A task is created only by a valid episode (or its checkpoint), and at most `max_tasks` of them:
-    junk, however much of it, cannot make tasks. Rejections are logged in full the first
+    A task is created only by a valid episode (or its checkpoint), and at most `max_tasks` of them, of which
+    at most `max_unknown_tasks` not `declared` (TaskCatalog): junk, however much of it, cannot make tasks, and
+    any credential can name at most that many tasks of its own. Rejections are logged in full the first
     `LOG_FIRST` times per code, then summed into one line every `LOG_EVERY_S` seconds."""
 
     LOG_FIRST = 5
     LOG_EVERY_S = 10.0
 
-    def __init__(self, max_tasks: int = 64) -> None:
+    def __init__(self, max_tasks: int = 64, max_unknown_tasks: int | None = None,
+                 declared: Callable[[str], bool] = lambda task: False) -> None:
         self.tasks: dict[str, TaskState] = {}
         self.max_tasks = max_tasks
+        self.max_unknown_tasks = max_unknown_tasks  # None: no cap of their own
+        self.declared = declared
         self._lock = threading.Lock()
         self.invalid: Counter = Counter()  # code -> rejected messages of no known task
         self._logged: Counter = Counter()  # code -> rejections logged in full
@@ -141,17 +182,30 @@ class TaskBook:
         return self.tasks.get(task)
 
     def create(self, task: str) -> TaskState | None:
-        """The task's state, made if it is new; None when the book is full (the caller rejects)."""
+        """The task's state, made if it is new; None when the book is full (the caller rejects: `full_reason`)."""
         st = self.tasks.get(task)
         if st is None:
             keys.check_chunk(task, "task")  # a task name becomes a checkpoint directory
             with self._lock:
                 st = self.tasks.get(task)
                 if st is None:
-                    if len(self.tasks) >= self.max_tasks:
+                    if self.full_reason(task) is not None:
                         return None
                     st = self.tasks[task] = TaskState(task)
         return st
+
+    def unknown_tasks(self) -> int:
+        return sum(not self.declared(t) for t in self.tasks)
+
+    def full_reason(self, task: str) -> str | None:
+        """Why a new task of this name cannot be made (None: it can)."""
+        if len(self.tasks) >= self.max_tasks:
+            return f"the planner serves {self.max_tasks} tasks already (--max-tasks)"
+        if self.max_unknown_tasks is not None and not self.declared(task) and \
+                self.unknown_tasks() >= self.max_unknown_tasks:
+            return (f"{task!r} is neither a known env nor in --task-settings, and the planner serves "
+                    f"{self.max_unknown_tasks} such tasks already (--max-unknown-tasks)")
+        return None
 
     def reject(self, task: str | None, code: str, message: str) -> None:
         """Counts a rejected message under its task if that task exists, else under `invalid`."""

@@ -202,3 +202,143 @@ def test_task_settings_are_parsed_strictly():
             parse_task_settings([bad])
     with pytest.raises(ValueError, match="given twice"):
         parse_task_settings(["T:k=2", "T:k=3"])
+
+
+# ---- where a task's goals come from: the known-env table, --task-settings, else its first episode (capped) ----
+def _ingest(catalog, max_unknown_tasks=4):
+    from planner_service.ingest import Ingest
+
+    book = TaskBook(max_unknown_tasks=max_unknown_tasks, declared=catalog.declared)
+    return book, Ingest(book, catalog.settings, 1 << 20, 1000, on_qualified=lambda: None, on_gap=lambda t, w: None,
+                        goal_dim_for=catalog.goal_dim, goals_source=catalog.source)
+
+
+def _episode(task, seq, d, **info):
+    import numpy as np
+
+    from protocol import codec
+    from protocol import messages as m
+
+    ag = np.linspace(np.zeros(d), np.ones(d), 11).astype(np.float32)
+    return codec.encode(m.EpisodeMsg(task, "w0", seq, ag, ag[-1], True, 10, info=info))
+
+
+def _catalog(task_settings=()):
+    from planner_service.planner import PlannerHyperParams, parse_task_settings
+    from planner_service.tasks import TaskCatalog
+
+    return TaskCatalog(PlannerHyperParams(), parse_task_settings(list(task_settings)))
+
+
+def test_a_wrong_first_episode_cannot_squat_a_known_task():
+    book, ingest = _ingest(_catalog())
+    ingest.submit_payload("FetchPush-v4", _episode("FetchPush-v4", 0, 5, distance_threshold=0.3))  # 5-D goals
+    ingest.apply(ingest.queue.get())
+    ts = book.find("FetchPush-v4")
+    assert ts.planner is None and dict(ts.rejected) == {"goal_size_mismatch": 1}
+    ingest.submit_payload("FetchPush-v4", _episode("FetchPush-v4", 1, 3, distance_threshold=0.3))  # a wrong radius
+    ingest.apply(ingest.queue.get())
+    s = ts.planner.s
+    assert (s.goal_dim, s.distance_threshold, s.rotation_threshold, s.k) == (3, 0.05, None, 4)  # the table's
+    assert ts.received == 1 and ts.threshold_mismatch == 1  # the episode is good, its radius counted, not taken
+
+
+def test_the_operator_fixes_an_unknown_envs_goals_with_task_settings():
+    book, ingest = _ingest(_catalog(["MyArm-v0:goal_dim=4,distance_threshold=0.02"]), max_unknown_tasks=0)
+    for seq, d in enumerate((2, 4)):
+        ingest.submit_payload("MyArm-v0", _episode("MyArm-v0", seq, d, distance_threshold=0.5))
+        ingest.apply(ingest.queue.get())
+    ts = book.find("MyArm-v0")  # named by the operator: no unknown task, even with a cap of 0
+    assert (ts.planner.s.goal_dim, ts.planner.s.distance_threshold) == (4, 0.02)
+    assert dict(ts.rejected) == {"goal_size_mismatch": 1} and ts.received == 1
+
+
+def test_unknown_tasks_are_capped_known_and_named_ones_are_not():
+    book, ingest = _ingest(_catalog(["Named-v0:k=2"]), max_unknown_tasks=2)
+    for task in ("A-v0", "B-v0", "C-v0", "FetchReach-v4", "PointMazeU-v3", "Named-v0"):
+        ingest.submit_payload(task, _episode(task, 0, 2 if "Maze" in task else 3))
+    assert set(book.tasks) == {"A-v0", "B-v0", "FetchReach-v4", "PointMazeU-v3", "Named-v0"}
+    assert dict(book.invalid) == {"too_many_tasks": 1} and "--max-unknown-tasks" in book.full_reason("C-v0")
+    # The first episode of an unknown task still decides its goals.
+    while not ingest.queue.empty():
+        ingest.apply(ingest.queue.get())
+    assert book.find("A-v0").planner.s.goal_dim == 3
+
+
+def test_the_known_env_table_holds_what_the_envs_say():
+    from agent_worker.envs import env_info, make_env
+    from planner_service.known_tasks import KNOWN_TASKS
+
+    for task, goals in KNOWN_TASKS.items():
+        env = make_env(task, seed=0)
+        info = env_info(env)
+        env.close()
+        assert (info.goal_dim, info.distance_threshold, info.rotation_threshold) == \
+            (goals.goal_dim, goals.distance_threshold, goals.rotation_threshold), task
+
+
+def _saved_task(root, task, goal_dim, distance_threshold):
+    """A task checkpoint as the service writes it, of the given goals."""
+    import threading
+
+    from planner_service.planner import PlannerHyperParams, PlannerSettings, TaskPlanner
+    from planner_service.plausible import GoalBounds
+    from planner_service.recovery import Checkpoints
+    from planner_service.tasks import TaskState
+
+    ts = TaskState(task)
+    ts.planner = TaskPlanner(PlannerSettings.for_task(PlannerHyperParams(), goal_dim, distance_threshold))
+    ts.bounds = GoalBounds(goal_dim)
+    ts.received = 7
+    Checkpoints(root, TaskBook(), threading.Lock(), False, lambda *a: None).save(ts)
+
+
+def _restore(root, catalog=None):
+    import threading
+
+    from planner_service.recovery import Checkpoints
+
+    catalog = catalog or _catalog()
+    book = TaskBook(declared=catalog.declared)
+    Checkpoints(root, book, threading.Lock(), False, catalog.settings, catalog.goal_dim).restore()
+    return book
+
+
+def test_a_checkpointed_squat_is_set_aside_and_wrong_thresholds_corrected_on_restore(tmp_path, caplog):
+    _saved_task(tmp_path, "FetchPush-v4", 5, 0.05)  # squatted: 5-D goals for a 3-D env
+    _saved_task(tmp_path, "FetchSlide-v4", 3, 0.3)  # the right size, a wrong radius
+    _saved_task(tmp_path, "Mine-v0", 5, 0.3)  # unknown: its checkpoint is its truth
+    with caplog.at_level(logging.WARNING, logger="hp.planner"):
+        book = _restore(tmp_path)
+    assert "FetchPush-v4" not in book.tasks
+    assert [p.name.split("-")[0] for p in (tmp_path / "FetchPush-v4").iterdir()] == ["planner.pt.unusable"]
+    assert any("has goal size 5, but FetchPush-v4's goals have 3" in r.getMessage() and "starts fresh" in r.getMessage()
+               for r in caplog.records), [r.getMessage() for r in caplog.records]
+    slide = book.find("FetchSlide-v4")
+    assert (slide.planner.s.distance_threshold, slide.received) == (0.05, 7)
+    assert (book.find("Mine-v0").planner.s.goal_dim, book.find("Mine-v0").planner.s.distance_threshold) == (5, 0.3)
+
+
+@pytest.mark.parametrize("damage", ["torn", "garbage", "empty", "wrong_content"])
+def test_a_corrupt_planner_checkpoint_gives_a_fresh_start_with_the_reason(tmp_path, caplog, damage):
+    import torch
+
+    _saved_task(tmp_path, "FetchPush-v4", 3, 0.05)
+    path = tmp_path / "FetchPush-v4" / "planner.pt"
+    data = path.read_bytes()
+    if damage == "torn":
+        path.write_bytes(data[: len(data) // 2])
+    elif damage == "garbage":
+        path.write_bytes(b"\x00\xffnot a checkpoint" * 100)
+    elif damage == "empty":
+        path.write_bytes(b"")
+    else:  # a readable file that is no planner's state
+        torch.save({"planner": {"settings_goal_dim": 3, "model": {}}}, path)
+    with caplog.at_level(logging.ERROR, logger="hp.planner"):
+        book = _restore(tmp_path)
+    assert book.tasks == {}
+    [line] = [r.getMessage() for r in caplog.records if "FetchPush-v4" in r.getMessage()]
+    assert str(path) in line and "starts fresh" in line
+    assert not path.exists() and len(list(path.parent.glob("planner.pt.unusable-*"))) == 1
+    _saved_task(tmp_path, "FetchPush-v4", 3, 0.05)  # the task's next save, then a restart: restored
+    assert _restore(tmp_path).find("FetchPush-v4").received == 7
