@@ -19,7 +19,7 @@ from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError
 from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, default_rendezvous_env, open_group
-from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id
+from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id, started_by_torchrun
 from agent_worker.metrics import MetricsWriter, set_aside_rows_from
 
 log = logging.getLogger("hp.worker")
@@ -105,8 +105,20 @@ def run(config: WorkerConfig) -> list[dict]:
             if ckpt_dir.is_dir():
                 checkpoint.finish_interrupted_save(ckpt_dir)
             if checkpoint.has_checkpoint(ckpt_dir):
-                worker.restore(ckpt_dir)
-                log.info("resumed from %s at epoch %d (%d episodes)", ckpt_dir, worker.epoch, worker.episodes)
+                try:
+                    worker.restore(ckpt_dir)
+                    log.info("resumed from %s at epoch %d (%d episodes)", ckpt_dir, worker.epoch, worker.episodes)
+                except checkpoint.CorruptCheckpoint as exc:
+                    if not started_by_torchrun():
+                        raise
+                    # Under torchrun (compose) an exit would only be retried, by torchrun and then by the
+                    # container's restart policy, with nobody to act in between: set it aside and start fresh,
+                    # which in a training group means from the state of the member furthest along (join_group).
+                    aside = checkpoint.set_aside(ckpt_dir)
+                    log.error("the checkpoint cannot be used: %s. Under torchrun this worker does not stop for it: "
+                              "the checkpoint is moved to %s and the worker starts fresh%s", exc, aside,
+                              " (it takes the group's state from the member furthest along)" if group.size > 1 else "")
+                    worker = Worker(config, planner=link, sink=link, group=group)
             worker.join_group()
             aside = set_aside_rows_from(run_dir / "metrics.jsonl", worker.epoch)
             if aside is not None:
@@ -232,15 +244,27 @@ def main(argv: list[str] | None = None) -> None:
         serve_rendezvous(rc.host, rc.port)
         return
     if argv[:1] == ["eval"]:
-        result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
+        try:
+            result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
+        except checkpoint.CorruptCheckpoint as exc:
+            print(f"hp-worker eval: the checkpoint cannot be used: {exc}", file=sys.stderr)
+            sys.exit(checkpoint.EXIT_CORRUPT_CHECKPOINT)
         print(json.dumps(result, indent=2))
         return
     config = parse_args(argv)
     try:
         run(config)
-    except (EnvSpecError, GroupMismatch, RunDirInUse) as exc:  # a user error, not a crash: one clear line, exit code 2
-        print(f"hp-worker: {exc}", file=sys.stderr)
+    except (EnvSpecError, GroupMismatch, RunDirInUse, checkpoint.CheckpointMismatch) as exc:  # a user error, not a
+        print(f"hp-worker: {exc}", file=sys.stderr)  # crash: one clear line, exit code 2
         sys.exit(2)
+    except checkpoint.CorruptCheckpoint as exc:
+        ckpt = exc.path.parent
+        log.error("the checkpoint cannot be used: %s", exc)
+        print(f"hp-worker: the checkpoint cannot be used: {exc}\nhp-worker: nothing was trained. Restarting will not "
+              f"help: move {ckpt} aside (or delete it) to start this worker fresh (in a training group it then "
+              f"takes the group's state from the member furthest along), or put back a good copy. "
+              f"Exit code {checkpoint.EXIT_CORRUPT_CHECKPOINT}.", file=sys.stderr)
+        sys.exit(checkpoint.EXIT_CORRUPT_CHECKPOINT)
     except PeerStopped as exc:
         log.warning("%s", exc)
         print(f"hp-worker: {exc}. Start the group again with the same flags and it resumes from there (torchrun and "

@@ -10,14 +10,20 @@ the journal a kill mid-save (a docker stop past its grace period, the OOM killer
 weights beside an old replay and meta, which resumes silently as neither run."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from hp_common.atomic import atomic_write, fsync_dir
+from hp_common.atomic import atomic_write, fsync_dir, remove_stale_temp_files
+
+# hp-worker's exit code when its checkpoint cannot be read: no restart can help (hp-run does not restart it).
+EXIT_CORRUPT_CHECKPOINT = 4
 
 POLICY_FILE = "policy.pt"
 TRAINING_FILE = "training.pt"
@@ -25,6 +31,37 @@ REPLAY_FILE = "replay.npz"
 META_FILE = "meta.json"
 COMMIT_FILE = "commit.json"
 STAGED_SUFFIX = ".next"
+
+
+class CorruptCheckpoint(Exception):
+    """A checkpoint file that cannot be read, or that does not hold what a checkpoint holds. `path` names it."""
+
+    def __init__(self, path: Path, reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path = path
+
+
+@contextlib.contextmanager
+def reading(path: Path) -> Iterator[None]:
+    """Any error inside (a torn zip, invalid JSON, a missing field, tensors of the wrong shape) becomes a
+    CorruptCheckpoint naming `path`."""
+    try:
+        yield
+    except CorruptCheckpoint:
+        raise
+    except Exception as e:
+        raise CorruptCheckpoint(path, f"{type(e).__name__}: {str(e)[:300]}") from e
+
+
+class CheckpointMismatch(ValueError):
+    """A readable checkpoint of another run (another env): a user error, not a corrupt file."""
+
+
+def set_aside(directory: Path) -> Path:
+    """Renames a checkpoint directory to `<name>.corrupt-<unix time>` beside it (kept for a look)."""
+    dest = directory.with_name(f"{directory.name}.corrupt-{int(time.time())}")
+    os.replace(directory, dest)
+    return dest
 
 
 def save_checkpoint(
@@ -60,6 +97,7 @@ def finish_interrupted_save(directory: Path) -> None:
     that never committed; a no-op after a clean save. Only the process that writes this checkpoint
     may call it, as it deletes staged files; readers (`load_*`) read the committed files wherever
     they are at that moment."""
+    remove_stale_temp_files(directory)  # of a save killed mid-write (SIGKILL): never renamed, never read
     commit = directory / COMMIT_FILE
     if commit.is_file():
         for name in json.loads(commit.read_text()):
@@ -116,7 +154,12 @@ def load_replay(directory: Path) -> dict[str, np.ndarray] | None:
 def _read_committed(directory: Path, name: str, read):
     """Reads the last committed save's `name`, also while (or after a crash while) that save is being
     renamed into place: a reader sees what the worker will resume from."""
-    try:
-        return read(_committed(directory, name))
-    except FileNotFoundError:  # the staged file was renamed into place meanwhile
+    path = _committed(directory, name)
+    with reading(path):
+        try:
+            return read(path)
+        except FileNotFoundError:
+            if path == directory / name:
+                raise
+    with reading(directory / name):  # the staged file was renamed into place meanwhile
         return read(directory / name)

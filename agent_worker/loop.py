@@ -347,22 +347,40 @@ class Worker:
         )
 
     def restore(self, directory: Path) -> None:
+        """Resumes from the checkpoint in `directory`. Raises checkpoint.CorruptCheckpoint, naming the file, where
+        one cannot be read or does not hold what it should (the worker may be half restored then: start anew
+        from a fresh Worker), CheckpointMismatch where it is another env's and GroupMismatch another group's."""
+        meta_file = directory / checkpoint.META_FILE
         meta = checkpoint.load_meta(directory)
-        if meta["env"] != self.config.env:
-            raise ValueError(f"checkpoint in {directory} is for {meta['env']}, not {self.config.env}")
-        if meta.get("group_size", 1) != self.group.size:
-            raise GroupMismatch(f"the checkpoint in {directory} was written by a training group of {meta.get('group_size', 1)}, "
+        with checkpoint.reading(meta_file):
+            env, group_size = meta["env"], meta.get("group_size", 1)
+        if env != self.config.env:
+            raise checkpoint.CheckpointMismatch(f"the checkpoint in {directory} is for {env}, not {self.config.env} "
+                                                f"(another --run-dir, or the same --env)")
+        if group_size != self.group.size:
+            raise GroupMismatch(f"the checkpoint in {directory} was written by a training group of {group_size}, "
                                 f"and this group has {self.group.size}: a group resumes with the size it had (or start "
                                 f"a new run directory)")
-        training = checkpoint.load_training(directory)
-        self.agent.load_state(training if training is not None else checkpoint.load_policy(directory))
-        if training is not None and "torch_rng" in training:
-            torch.set_rng_state(training["torch_rng"])
+        # The policy is read even where the training state (a superset) is what resumes: it is what `hp-worker
+        # eval` plays, and a broken one is better found now than at the end of the run.
+        policy, training = checkpoint.load_policy(directory), checkpoint.load_training(directory)
+        with checkpoint.reading(directory / checkpoint.POLICY_FILE):
+            self.agent.load_state(policy)
+        if training is not None:
+            with checkpoint.reading(directory / checkpoint.TRAINING_FILE):
+                self.agent.load_state(training)
+                if "torch_rng" in training:
+                    torch.set_rng_state(training["torch_rng"])
         replay = checkpoint.load_replay(directory)
         if replay is not None:
-            self.buffer.load_state_dict(replay)
-        self.epoch, self.episodes, self.env_steps = meta["epoch"], meta["episodes"], meta["env_steps"]
-        self.wall_time, self.published = meta["wall_time_s"], meta.get("published", 0)
+            with checkpoint.reading(directory / checkpoint.REPLAY_FILE):
+                self.buffer.load_state_dict(replay)
+        with checkpoint.reading(meta_file):
+            self._restore_position(meta, directory)
+
+    def _restore_position(self, meta: dict, directory: Path) -> None:
+        self.epoch, self.episodes, self.env_steps = int(meta["epoch"]), int(meta["episodes"]), int(meta["env_steps"])
+        self.wall_time, self.published = float(meta["wall_time_s"]), int(meta.get("published", 0))
         self.rng.bit_generator.state = meta["rng"]
         self.buffer.rng.bit_generator.state = meta["buffer_rng"]
         # Checkpoints from before mid-epoch resumption have no progress: they resume at a fresh epoch.

@@ -35,6 +35,7 @@ from typing import IO
 
 import tyro
 
+from agent_worker.checkpoint import EXIT_CORRUPT_CHECKPOINT
 from agent_worker.config import PlannerMode
 from agent_worker.envs import EnvSpecError, make_env
 from agent_worker.group import EXIT_GROUP_LOST
@@ -195,6 +196,8 @@ def describe_exit(code: int | None) -> str:
             return f"killed by signal {-code}"
     if code == EXIT_GROUP_LOST:
         return "stopped: its group lost a member"
+    if code == EXIT_CORRUPT_CHECKPOINT:
+        return "stopped: its checkpoint cannot be used"
     return f"exit code {code}"
 
 
@@ -340,9 +343,10 @@ class Supervisor:
         dead = [(w, code) for w, code in zip(self.workers, codes) if code not in (None, 0)]
         if not dead:
             return True
-        if any(code == 2 for _, code in dead):  # a user error (bad flag, env, mismatched group): no restart helps
-            w = next(w for w, code in dead if code == 2)
-            self.failed = f"{w.name} refused to run:\n  {w.tail()}"
+        # A user error (bad flag, env, mismatched group) or a checkpoint it cannot read: no restart helps.
+        refused = [w for w, code in dead if code in (2, EXIT_CORRUPT_CHECKPOINT)]
+        if refused:
+            self.failed = f"{refused[0].name} refused to run:\n  {refused[0].tail()}"
             return False
         if in_group(self.c):
             return self._restart_group(dead)
@@ -368,6 +372,10 @@ class Supervisor:
         while any(w.returncode is None for w in self.workers) and time.monotonic() < deadline:
             time.sleep(0.2)
         stop([w.proc for w in self.workers if w.proc is not None], c.stop_timeout_s)
+        refused = [w for w in self.workers if w.returncode in (2, EXIT_CORRUPT_CHECKPOINT)]
+        if refused:  # the member that refused exited after the one seen first
+            self.failed = f"{refused[0].name} refused to run:\n  {refused[0].tail()}"
+            return False
         epoch = min(_checkpoint_epoch(self.run_dir / w.name) for w in self.workers)
         if self.group_restarts >= c.max_restarts:
             self.failed = (f"the training group lost a member ({first or 'see the worker logs'}) again after "
@@ -410,9 +418,12 @@ class Supervisor:
 
 
 def _checkpoint_epoch(worker_dir: Path) -> int:
-    from agent_worker.checkpoint import checkpoint_epoch
+    from agent_worker.checkpoint import CorruptCheckpoint, checkpoint_epoch
 
-    return checkpoint_epoch(worker_dir / "checkpoint")
+    try:
+        return checkpoint_epoch(worker_dir / "checkpoint")
+    except CorruptCheckpoint:  # the worker itself says so, and exits EXIT_CORRUPT_CHECKPOINT: not restarted
+        return 0
 
 
 def epoch_line(m: dict) -> str:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from hp_common.atomic import atomic_write
+from hp_common.atomic import atomic_write, remove_stale_temp_files
 
 FILE_NAME = "planner.pt"
 
@@ -22,6 +22,7 @@ def task_dir(root: str | Path, task: str) -> Path:
 def save(root: str | Path, task: str, state: dict) -> Path:
     d = task_dir(root, task)
     d.mkdir(parents=True, exist_ok=True)
+    remove_stale_temp_files(d)  # of a planner killed mid-save
     return atomic_write(d / FILE_NAME, lambda tmp: torch.save(state, tmp))
 
 
