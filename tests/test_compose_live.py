@@ -4,10 +4,14 @@ fabric's certificate cannot connect, the agents get plans, a planner container k
 resumes from its volume and loses nothing the workers still hold, an agent container restarted
 resumes its own run directory, every agent finishes with exit code 0 and `down` exits 0.
 
-Needs a Docker engine with compose v2. Where none runs and ../shared/tools/docker-here.sh exists
-(these project machines), the test starts one with it and serves the CPU torch wheel to the build
-from its loopback wheel index; elsewhere it is skipped, with the reason. Marker: compose_live
-(`pytest -m compose_live` runs only it; `-m 'not compose_live'` leaves it out).
+Needs a Docker engine with compose v2. Where ../shared/tools/docker-here.sh exists (these project machines),
+the test asks it for an engine and for the images the compose file names (the router's at the version the
+file pins), and serves the CPU torch wheel to the build from its loopback wheel index. Where the environment
+cannot run the stack (no engine, no compose plugin, a base image neither local nor pullable) the test is
+skipped with the reason, except under CI (`CI=true`) with the helper present: there the stack is what is
+being tested, and the test fails with the reason (`environment_outcome`). Marker: compose_live
+(`pytest -m compose_live` runs only it; `-m 'not compose_live'` leaves it out; the unit tests of the decision
+at the end of this file carry no marker).
 """
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -27,12 +32,36 @@ from protocol.client import PlannerClient
 from protocol.zenoh_config import FabricSecurity, ZenohSettings, make_zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCKER_HERE = ROOT.parent / "shared" / "tools" / "docker-here.sh"
+# Beside the repository (a checkout in /work/<name>), or the project machines' shared tools.
+DOCKER_HERE_CANDIDATES = (ROOT.parent / "shared" / "tools" / "docker-here.sh", Path("/work/shared/tools/docker-here.sh"))
+DOCKER_HERE = next((p for p in DOCKER_HERE_CANDIDATES if p.exists()), DOCKER_HERE_CANDIDATES[0])
 WHEEL_INDEX_PORT = 8765  # fixed: the build argument is part of the layer cache's key
 TASK = "FetchReach-v4"
 EPOCHS = 6  # enough for both restarts to land mid-run (the agent restart lands at epoch 1-2)
 
-pytestmark = [pytest.mark.compose_live, pytest.mark.timeout(2400)]
+
+def environment_outcome(ci: str | None, helper_present: bool) -> str:
+    """"fail" or "skip": what an environment that cannot run the stack makes of this test. Under CI (`CI=true`,
+    as CI services set it) with docker-here.sh present, the stack is what CI is there to run: a skip would
+    leave it green without the stack having run."""
+    return "fail" if (ci or "").strip().lower() == "true" and helper_present else "skip"
+
+
+def environment_failure(reason: str) -> None:
+    """Skips the test, or under CI with the helper fails it (environment_outcome), with the reason."""
+    if environment_outcome(os.environ.get("CI"), DOCKER_HERE.exists()) == "fail":
+        pytest.fail(f"CI=true and {DOCKER_HERE} is here, yet the environment cannot run the compose stack: {reason}",
+                    pytrace=False)
+    pytest.skip(reason)
+
+
+def router_version(compose: dict) -> str:
+    """The Zenoh version of the router image docker-compose.yml names (`eclipse/zenoh:<version>`)."""
+    image = str(compose["services"]["router"]["image"])
+    name, _, version = image.rpartition(":")
+    if name != "eclipse/zenoh" or not version:
+        raise ValueError(f"the router image {image!r} is not eclipse/zenoh:<version>")
+    return version
 
 
 def _run(argv: list[str], timeout: float, env: dict | None = None, check: bool = True) -> subprocess.CompletedProcess:
@@ -54,21 +83,25 @@ def _engine_runs() -> bool:
 @pytest.fixture(scope="module")
 def engine():
     """A running engine with compose v2; yields the extra index URL the build gets torch from."""
-    started_here = False
-    if not _engine_runs():
-        if not DOCKER_HERE.exists():
-            pytest.skip("no Docker engine runs here (and no ../shared/tools/docker-here.sh to start one)")
-        up = _run(["bash", str(DOCKER_HERE), "up"], 1800, check=False)
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    running_before = _engine_runs()
+    if DOCKER_HERE.exists():
+        # Also with an engine running: the helper makes only what is missing, the router's stand-in image of the
+        # version the compose file pins (a bumped tag) included.
+        version = router_version(compose)
+        up = _run(["bash", str(DOCKER_HERE), "up", version], 1800, check=False)
         if up.returncode != 0 or not _engine_runs():
-            pytest.skip(f"docker-here.sh could not start an engine (exit {up.returncode}): {up.stderr[-500:]}")
-        started_here = True
+            environment_failure(f"`docker-here.sh up {version}` could not make an engine and the images "
+                                f"(exit {up.returncode}): {up.stderr[-800:]}")
+    elif not running_before:
+        environment_failure("no Docker engine runs here (and no docker-here.sh to start one)")
+    started_here = not running_before
     if _run(["docker", "compose", "version"], 30, check=False).returncode != 0:
-        pytest.skip("the docker CLI has no compose v2 plugin")
-    router_image = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]["router"]["image"]
-    for image in ("python:3.11-slim", router_image):  # the base images: local, or pullable
+        environment_failure("the docker CLI has no compose v2 plugin")
+    for image in ("python:3.11-slim", compose["services"]["router"]["image"]):  # the base images: local, or pullable
         if _run(["docker", "image", "inspect", image], 30, check=False).returncode != 0 and \
                 _run(["docker", "pull", image], 600, check=False).returncode != 0:
-            pytest.skip(f"{image} is neither on this engine nor pullable (no registry reachable?)")
+            environment_failure(f"{image} is neither on this engine nor pullable (no registry reachable?)")
     index = None
     if DOCKER_HERE.exists():  # no image registry nor PyTorch index here: the host's CPU wheel, served locally
         _run(["bash", str(DOCKER_HERE), "wheel-index", "up", str(WHEEL_INDEX_PORT), "torch==2.13.0"], 900)
@@ -124,6 +157,8 @@ def _wait(pred, timeout_s: float, what: str, stack: Stack, interval_s: float = 2
                          "\n".join(f"--- {s} ---\n{t}" for s, t in tails.items()))
 
 
+@pytest.mark.compose_live
+@pytest.mark.timeout(2400)
 def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine, tmp_path):
     stack = Stack(tmp_path, engine)
     if stack("build", timeout=1800, check=False).returncode != 0:
@@ -190,3 +225,35 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
         assert down.returncode == 0, down.stderr
     finally:
         stack("down", "-v", "--remove-orphans", "--timeout", "20", check=False, timeout=300)
+
+
+# ---- the decision above, without Docker ------------------------------------------------------------------------
+@pytest.mark.parametrize("ci, helper, outcome", [
+    ("true", True, "fail"), ("TRUE", True, "fail"), (" true\n", True, "fail"),
+    ("true", False, "skip"),  # CI elsewhere: no helper to make an engine, nothing to hold it to
+    (None, True, "skip"), ("", True, "skip"), ("false", True, "skip"), ("1", True, "skip"), (None, False, "skip"),
+])
+def test_an_environment_that_cannot_run_the_stack_fails_only_under_ci_with_the_helper(ci, helper, outcome):
+    assert environment_outcome(ci, helper) == outcome
+
+
+@pytest.mark.parametrize("ci, outcome", [("true", pytest.fail.Exception), (None, pytest.skip.Exception)])
+def test_environment_failure_fails_or_skips_with_the_reason(monkeypatch, tmp_path, ci, outcome):
+    helper = tmp_path / "docker-here.sh"
+    helper.write_text("#!/bin/sh\n")
+    monkeypatch.setattr(sys.modules[__name__], "DOCKER_HERE", helper)
+    if ci is None:
+        monkeypatch.delenv("CI", raising=False)
+    else:
+        monkeypatch.setenv("CI", ci)
+    with pytest.raises(outcome, match="the docker CLI has no compose v2 plugin"):
+        environment_failure("the docker CLI has no compose v2 plugin")
+
+
+def test_the_helper_is_asked_for_the_router_version_the_compose_file_pins():
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    assert router_version(compose) == compose["services"]["router"]["image"].split(":")[1]
+    assert router_version({"services": {"router": {"image": "eclipse/zenoh:1.10.7"}}}) == "1.10.7"
+    for image in ("eclipse/zenoh", "someone/zenoh:1.10.2", "eclipse/zenoh:"):
+        with pytest.raises(ValueError, match="is not eclipse/zenoh:<version>"):
+            router_version({"services": {"router": {"image": image}}})
