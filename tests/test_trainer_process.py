@@ -68,7 +68,10 @@ def test_the_trainer_process_trains_serves_and_accounts_for_every_update(port, c
 
 def test_one_trainer_process_trains_every_task_by_its_own_settings(port, client_session_factory):
     maze = "PointMazeU-v3"
-    with PlannerService(process_config(port, task_settings=[f"{maze}:k=2,updates_per_episode=3"])) as svc:
+    # These maze episodes move 0.3-0.7: they qualify at Fetch's radius, not at the maze's own 0.45 (the known-env
+    # table's), so the test gives the maze that radius.
+    with PlannerService(process_config(port, task_settings=[f"{maze}:k=2,updates_per_episode=3,"
+                                                            f"distance_threshold=0.05"])) as svc:
         session = client_session_factory(port)
         fetch_w = PlannerClient(session, TASK, worker_id="fetch", timeout_s=1.0)
         maze_w = PlannerClient(session, maze, worker_id="maze", timeout_s=1.0)
