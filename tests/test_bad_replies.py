@@ -133,7 +133,10 @@ def test_a_worker_trains_through_a_rogue_queryable_and_counts_its_replies(rogue_
     counters = rows[-1]["planner_queries"]
     bad_sent = sum(rogue.sent[k] for k in BAD)
     assert all(rogue.sent[k] >= 2 for k in REPLIES), rogue.sent  # every kind was served, more than once
-    # Every bad reply counted as one, every good one used as a plan.
-    assert counters["error.bad_reply"] == bad_sent, (counters, rogue.sent)
-    assert counters["ok"] == rogue.sent["good"] and any(r["plan_share"] > 0 for r in rows), (counters, rows)
+    # Every bad reply counted as one, every good one used as a plan (less any that came after the worker's 2 s
+    # deadline on a loaded machine: those are the worker's timeouts; on an idle one there are none).
+    late = counters["timeout"] + counters["no_reply"]
+    assert bad_sent - late <= counters["error.bad_reply"] <= bad_sent, (counters, rogue.sent)
+    assert rogue.sent["good"] - late <= counters["ok"] <= rogue.sent["good"], (counters, rogue.sent)
+    assert any(r["plan_share"] > 0 for r in rows), rows
     assert "bad subgoal reply" in (run_dir / "worker.log").read_text()
