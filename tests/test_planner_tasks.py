@@ -197,7 +197,8 @@ def test_task_settings_are_parsed_strictly():
     over = PlannerSettings.for_task(PlannerHyperParams(), 2, 0.3, None, got["PointMazeU-v3"])
     assert over.distance_threshold == 0.45  # the operator's setting wins over what the worker declared
     for bad, why in (("T", "expected TASK:field=value"), ("T:lr=0.1", "is not field=value"), ("T:k=two", "k='two'"),
-                     ("T:k=0", "k must be >= 1"), ("T:strategy=zigzag", "strategy='zigzag'")):
+                     ("T:k=0", "k must be >= 1"), ("T:strategy=zigzag", "strategy='zigzag'"),
+                     ("T:goal_dim=0", "goal_dim must be in 1..64"), ("T:goal_dim=65", "goal_dim must be in 1..64")):
         with pytest.raises(ValueError, match=why):
             parse_task_settings([bad])
     with pytest.raises(ValueError, match="given twice"):
