@@ -338,7 +338,7 @@ def test_a_corrupt_planner_checkpoint_gives_a_fresh_start_with_the_reason(tmp_pa
     with caplog.at_level(logging.ERROR, logger="hp.planner"):
         book = _restore(tmp_path)
     assert book.tasks == {}
-    [line] = [r.getMessage() for r in caplog.records if "FetchPush-v4" in r.getMessage()]
+    [line] = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR and "FetchPush-v4" in r.getMessage()]
     assert str(path) in line and "starts fresh" in line
     assert not path.exists() and len(list(path.parent.glob("planner.pt.unusable-*"))) == 1
     _saved_task(tmp_path, "FetchPush-v4", 3, 0.05)  # the task's next save, then a restart: restored
