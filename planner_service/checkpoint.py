@@ -3,12 +3,14 @@ torch.save of tensors/primitive containers, loaded with ``weights_only=True``; w
 
 from __future__ import annotations
 
+import os
 import shutil
+import time
 from pathlib import Path
 
 import torch
 
-from hp_common.atomic import atomic_write
+from hp_common.atomic import atomic_write, remove_stale_temp_files
 
 FILE_NAME = "planner.pt"
 
@@ -20,11 +22,20 @@ def task_dir(root: str | Path, task: str) -> Path:
 def save(root: str | Path, task: str, state: dict) -> Path:
     d = task_dir(root, task)
     d.mkdir(parents=True, exist_ok=True)
+    remove_stale_temp_files(d)  # of a planner killed mid-save
     return atomic_write(d / FILE_NAME, lambda tmp: torch.save(state, tmp))
 
 
 def load(path: str | Path) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def set_aside(path: Path) -> Path:
+    """Renames an unusable checkpoint to `<name>.unusable-<unix time>` beside it: kept for a look, no longer
+    restored, and not overwritten by the task's next save."""
+    dest = path.with_name(f"{path.name}.unusable-{int(time.time())}")
+    os.replace(path, dest)
+    return dest
 
 
 def list_tasks(root: str | Path) -> list[str]:
