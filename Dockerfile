@@ -25,6 +25,7 @@ COPY hp_common ./hp_common
 COPY planner_service ./planner_service
 COPY agent_worker ./agent_worker
 COPY launcher ./launcher
+COPY presets ./presets
 RUN pip install --no-deps . && hp-worker --help > /dev/null && hp-planner --help > /dev/null
 
 # Non-root, with the data volumes writable (/pki: the fabric's certificates, see docker-compose.yml).

@@ -21,6 +21,7 @@ from agent_worker.envs import EnvSpecError
 from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, default_rendezvous_env, open_group
 from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id
 from agent_worker.metrics import MetricsWriter, set_aside_rows_from
+from hp_common import settings
 
 log = logging.getLogger("hp.worker")
 
@@ -66,9 +67,12 @@ def _lock_run_dir(run_dir: Path):
     return f
 
 
-def run(config: WorkerConfig) -> list[dict]:
+def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list[dict]:
     """Train as configured; returns every epoch's metrics (also in run_dir/metrics.jsonl). Raises
-    GroupLost when a member of its training group is lost; the last checkpoint is then left as it was."""
+    GroupLost when a member of its training group is lost; the last checkpoint is then left as it was.
+    `resolved`: where each setting came from (the CLI's resolution), recorded in the run dir; raises
+    settings.ConfigError when the run dir's checkpoint was trained with other training-shaping settings
+    (unless config.override)."""
     torch.set_num_threads(config.num_threads)
     torch.set_flush_denormal(config.flush_denormal)  # bench/update_denormals.py measures why
     if config.group_rendezvous is None and config.group_size == 1 and default_rendezvous_env():
@@ -81,6 +85,16 @@ def run(config: WorkerConfig) -> list[dict]:
     config.run_dir = run_dir
     lock = _lock_run_dir(run_dir)  # held until run() returns (or the process dies)
     _setup_logging(run_dir)
+    resolved = resolved if resolved is not None and resolved.config is config else settings.Resolved(
+        config, {k: "python" for k in settings.keys_of(WorkerConfig)})
+    if checkpoint.has_checkpoint(run_dir / "checkpoint"):
+        try:
+            settings.refuse_changed_resume(run_dir, {"worker": resolved}, {"worker": COSMETIC}, config.override,
+                                           "hp-worker")
+        except settings.ConfigError:
+            lock.close()
+            raise
+    settings.write_record(run_dir, settings.run_record("hp-worker", {"worker": resolved}))
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
 
     stop = {"requested": False}
@@ -215,10 +229,44 @@ class RendezvousConfig:
     """TCP port; the members' torchrun gets --rdzv-endpoint <this host>:<port> --rdzv-conf is_host=false."""
 
 
+DESCRIPTION = ("Train a DDPG+HER agent worker. Settings: built-in default < the env's preset (presets/*.toml) < "
+               "--config FILE < flags (docs/presets.md). `hp-worker eval --help` evaluates a checkpoint; "
+               "`hp-worker rendezvous --help` hosts the meeting point of a training group's torchrun.")
+
+# Settings that may differ when a run dir is resumed: how it is shown, logged, connected and how long it runs.
+COSMETIC = frozenset({"progress", "tensorboard", "epochs", "run_dir", "worker_id", "checkpoint_every", "save_replay",
+                      "connect", "prefix", "tls_ca", "tls_cert", "tls_key", "user", "password_file", "users_file",
+                      "access_control", "num_threads", "group_timeout_s", "group_rendezvous", "group_id",
+                      "plan_timeout_s"})
+
+
+def env_is_registered(env_id: str) -> bool:
+    import gymnasium as gym
+
+    from agent_worker.envs import register_envs
+
+    register_envs()
+    return env_id in gym.registry
+
+
+def _tyro_parse(argv: list[str], default: WorkerConfig) -> WorkerConfig:
+    return tyro.cli(WorkerConfig, args=argv, default=default, prog="hp-worker", config=CLI_STYLE,
+                    description=DESCRIPTION)
+
+
+def resolve_args(argv: list[str], file_data: dict | None = None, config_file: Path | None = None) -> settings.Resolved:
+    """The worker's settings from a command line: built-in default < the env's preset < --config < flags. Raises
+    settings.ConfigError (a bad file, key, type or preset). `file_data`/`config_file`: a config file hp-run read."""
+    if config_file is None and (path := settings.scan_flag(argv, "--config")) is not None:
+        config_file = Path(path)
+        file_data = settings.read_config_file(config_file)
+    env = settings.scan_flag(argv, "--env") or (file_data or {}).get("worker", {}).get("env") or WorkerConfig.env
+    presets = settings.load_presets(env_is_registered, {"worker": WorkerConfig})
+    return settings.resolve(WorkerConfig, "worker", argv, _tyro_parse, presets.get(env), config_file, file_data)
+
+
 def parse_args(argv: list[str]) -> WorkerConfig:
-    return tyro.cli(WorkerConfig, args=argv, prog="hp-worker", config=CLI_STYLE,
-                    description="Train a DDPG+HER agent worker. `hp-worker eval --help` evaluates a checkpoint; "
-                                        "`hp-worker rendezvous --help` hosts the meeting point of a training group's torchrun.")
+    return resolve_args(argv).config
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -235,10 +283,18 @@ def main(argv: list[str] | None = None) -> None:
         result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
         print(json.dumps(result, indent=2))
         return
-    config = parse_args(argv)
     try:
-        run(config)
-    except (EnvSpecError, GroupMismatch, RunDirInUse) as exc:  # a user error, not a crash: one clear line, exit code 2
+        resolved = resolve_args(argv)
+    except settings.ConfigError as exc:
+        print(f"hp-worker: {exc}", file=sys.stderr)
+        sys.exit(2)
+    config = resolved.config
+    if config.print_config:
+        print(settings.format_config({"worker": resolved}, f"# hp-worker {' '.join(argv)}"))
+        return
+    try:
+        run(config, resolved)
+    except (EnvSpecError, GroupMismatch, RunDirInUse, settings.ConfigError) as exc:  # a user error, not a crash: one clear line, exit code 2
         print(f"hp-worker: {exc}", file=sys.stderr)
         sys.exit(2)
     except PeerStopped as exc:

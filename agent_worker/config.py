@@ -1,4 +1,5 @@
-"""The worker's one config dataclass. Field docstrings are the `hp-worker --help` text."""
+"""The worker's one config dataclass. Field docstrings are the `hp-worker --help` text: what a flag does, in a line
+or two; what was measured is in docs/results.md, and the presets (presets/*.toml) say which section."""
 from __future__ import annotations
 
 import enum
@@ -27,18 +28,13 @@ class StoredGoal(str, enum.Enum):
 @dataclass
 class WorkerConfig:
     # --- task and run -------------------------------------------------------------------
-    env: str = "FetchReach-v4"
-    """gymnasium-robotics goal-conditioned env id (FetchReach-v4, FetchPush-v4, FetchSlide-v4,
-    FetchPickAndPlace-v4, Hand* ids) or one of ours: RestrictedFetchPush-v4, RestrictedFetchPushStraight-v4,
-    AntMazeU-v5, AntMazeG-v5, PointMazeU-v3, PointMazeG-v3."""
+    env: str = "FetchPush-v4"
+    """Goal-conditioned env id: gymnasium-robotics' (Fetch*, HandManipulate*) or ours (RestrictedFetchPush*-v4,
+    AntMaze{U,G}-v5, PointMaze{U,G}-v3); its preset (presets/*.toml) sets what no file or flag does."""
     end_on_flip: bool = False
-    """Ant mazes only: an episode ends, as a terminal state (no reward or value after it), once the ant lies on
-    its back. Off by default: the env's own semantics run every episode to its time limit, where the ant ends
-    91-100 % of episodes on its back (docs/results.md, section 7)."""
+    """Ant mazes only: end an episode, as a terminal state, once the ant lies on its back."""
     ant_gear: float | None = None
-    """Ant mazes only: the torque of each of the ant's 8 motors per unit of action (None: gymnasium's 150). A
-    gentler ant flips less: random actions end 10 of 10 episodes with it on its back at 150, 1 of 10 at 60
-    (docs/results.md, section 7)."""
+    """Ant mazes only: torque of each of the ant's 8 motors per unit of action (None: gymnasium's 150)."""
     seed: int = 0
     """Seed for networks, exploration, replay sampling and the envs (env i gets seed + i);
     -1 derives one from the worker id (for replicas started with identical flags)."""
@@ -51,10 +47,8 @@ class WorkerConfig:
     updates: int = 40
     """DDPG updates (gradient steps) per cycle."""
     target_every: int | None = None
-    """Polyak-update the target networks after every this many DDPG updates; 0: once per cycle, after its
-    last update (the reference's schedule). Default: 1 on the mazes, whose values must travel back over
-    hundreds of steps (PointMaze U, HER, 3 seeds: 0.6-0.8 mean test success over episodes 100-300, against
-    <= 0.03 once per cycle; docs/results.md section 7), 0 elsewhere."""
+    """Polyak-update the target networks every this many DDPG updates; 0: once per cycle (the reference's).
+    Default: 1 on the mazes, 0 elsewhere (docs/results.md, section 7)."""
     batch_size: int = 256
     """Transitions per DDPG update."""
     test_episodes: int = 10
@@ -73,9 +67,7 @@ class WorkerConfig:
     num_threads: int = 1
     """torch threads; 1 by default because workers and the planner share the cores."""
     flush_denormal: bool = True
-    """Flush float32 denormals to zero. Adam's moments of dead ReLU units decay into the denormal range
-    (a third of them late in a FetchPush run) and every update then runs ~35 % slower on x86 CPUs;
-    flushed, they are 0, which changes no update (they sit 30 orders of magnitude under Adam's eps).
+    """Flush float32 denormals to zero, which keeps late updates fast (docs/results.md, section 1);
     --no-flush-denormal keeps IEEE gradual underflow."""
 
     # --- training group: N workers, one policy (torch.distributed, gloo) -------------------
@@ -90,8 +82,8 @@ class WorkerConfig:
     """Name of the training group, sent with every episode so the planner's status lists the group and its
     members. Empty: torchrun's --rdzv-id under torchrun, else rank 0's worker id."""
     group_timeout_s: float = 300.0
-    """A member that neither answers nor closes its connection for this long counts as lost (a killed one is
-    noticed at once); also how long the group waits for every member to arrive."""
+    """A member silent this long counts as lost (a killed one is noticed at once); also how long the group
+    waits for every member to arrive."""
 
     # --- DDPG + HER (defaults of Plappert et al. 2018) ---------------------------------------
     buffer_size: int = 1_000_000
@@ -134,3 +126,11 @@ class WorkerConfig:
     """A subgoal counts as reached within this many distance thresholds (paper: 2 x delta)."""
     stored_goal: StoredGoal = StoredGoal.FINAL
     """Goal the transitions are stored with before HER relabelling."""
+
+    # --- where the settings come from (docs/presets.md) ------------------------------------
+    config: Path | None = None
+    """TOML file whose [worker] table overrides the env's preset (flags override both)."""
+    print_config: bool = False
+    """Print every resolved setting with its source (default, preset, config, flag) and exit."""
+    override: bool = False
+    """Resume a run dir whose recorded training-shaping settings differ from these."""

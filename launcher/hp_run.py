@@ -28,64 +28,192 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import IO
 
 import tyro
 
-from agent_worker.config import PlannerMode
+from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.envs import EnvSpecError, make_env
 from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
 from agent_worker.plots import plot_learning_curves
-from planner_service.planner import Strategy  # the planner's own enum: one list of waypoint strategies
+from hp_common import settings
+from planner_service.config import PlannerServiceConfig
 from protocol.zenoh_config import FabricSecurity
 
 
 @dataclass
-class RunConfig:
-    env: str = "FetchPush-v4"
-    """Env id every worker trains on."""
+class LauncherConfig:
+    """hp-run's own settings (the [launcher] table of a preset or config file); the workers' and the planner's are
+    their programs' own config dataclasses."""
     workers: int = 2
     """Agent worker processes: one training group (one policy) unless --independent."""
     independent: bool = False
     """Run the workers as separate learners, one policy each, instead of one training group."""
-    epochs: int = 50
-    """Epochs per worker."""
-    cycles: int = 50
-    """Cycles per epoch of every worker."""
     seed: int = 0
     """Worker i gets seed + i (its envs, exploration and replay sampling); the planner gets seed."""
-    planner: PlannerMode = PlannerMode.ON
-    """off: the same workers run vanilla HER and no planner is started."""
-    k: int | None = None
-    """Subgoals per plan; default: the planner's per-task default, the paper's 2 for the Hand tasks and 4 for the
-    others."""
-    strategy: Strategy = Strategy.time
-    """Waypoint strategy the planner learns from: time-sample or route-sample."""
-    warmup_episodes: int = 500
-    """Qualified episodes the planner needs before it answers with subgoals."""
     port: int = 7447
     """TCP port on 127.0.0.1 where the planner listens as the Zenoh router (0: pick a free one)."""
     run_dir: Path | None = None
-    """Run directory (default runs/hp-<env>-<time>)."""
+    """Run directory (default runs/hp-<env>-<time>); a run dir with checkpoints resumes."""
     worker_args: str = ""
-    """Extra flags for every hp-worker, one string: --worker-args="--test-episodes 20 --updates 40" (given
-    twice, the strings are joined)."""
+    """Escape hatch: extra hp-worker flags in one string (checked before anything starts; --worker.FLAG is the
+    same)."""
     planner_args: str = ""
-    """Extra flags for hp-planner, one string: --planner-args="--qualify-factor 1.0" (given twice, joined)."""
+    """Escape hatch: extra hp-planner flags in one string (checked before anything starts; --planner.FLAG is the
+    same)."""
     max_restarts: int = 3
     """Restarts of a dead planner, and of a dead worker's group (or of an independent worker), before giving up."""
-    group_timeout_s: float = 120.0
-    """A group member that neither answers nor closes its connection for this long counts as lost."""
     stop_timeout_s: float = 60.0
     """How long to wait for processes to checkpoint and exit before killing them."""
     secure: bool = False
-    """Secure fabric: make a throw-away CA, certificates and passwords for this run (<run_dir>/pki) and run
-    Zenoh with mutual TLS on tls/localhost:<port>, user/password authentication, and the planner's access
-    control (only workers put episodes; only the planner serves plans)."""
+    """Secure fabric: a throw-away CA and passwords for this run (<run_dir>/pki), mutual TLS and the planner's
+    access control."""
+    config: Path | None = None
+    """TOML file with [launcher], [worker] and [planner] tables over the env's preset (flags override it)."""
+    print_config: bool = False
+    """Print every resolved setting of the three sections with its source, and exit."""
+    override: bool = False
+    """Resume a run dir whose recorded training-shaping settings differ from these."""
+
+
+# hp-run's short flags for the settings a user sets most, and the section flag each one is.
+SHORT_FLAGS = {"--env": "--worker.env", "--epochs": "--worker.epochs", "--cycles": "--worker.cycles",
+               "--planner": "--worker.planner", "--group-timeout-s": "--worker.group-timeout-s",
+               "--k": "--planner.k", "--strategy": "--planner.strategy", "--warmup-episodes": "--planner.warmup-episodes"}
+# Settings hp-run gives each child itself (per worker, or from --seed, --port, --secure, --run-dir).
+WORKER_OWNED = frozenset({"seed", "connect", "worker_id", "run_dir", "progress", "group_size", "group_rank",
+                          "group_rendezvous", "group_id", "tls_ca", "tls_cert", "tls_key", "user", "password_file",
+                          "users_file", "access_control"})
+PLANNER_OWNED = frozenset({"mode", "listen", "connect", "checkpoint_dir", "seed", "tls_ca", "tls_cert", "tls_key",
+                           "user", "password_file", "users_file", "access_control"})
+# What may differ when a run dir is resumed (besides the workers' and planner's own cosmetic settings).
+LAUNCHER_COSMETIC = frozenset({"port", "run_dir", "worker_args", "planner_args", "max_restarts", "stop_timeout_s",
+                               "secure"})
+HP_RUN = "hp-run"  # the source of a value hp-run sets for its children
+
+
+@dataclass
+class RunConfig:
+    """hp-run's resolved settings: its own, and the workers' and the planner's own config dataclasses, each with
+    where every value came from."""
+    launcher: settings.Resolved
+    worker: settings.Resolved
+    planner: settings.Resolved
+
+    @property
+    def sections(self) -> dict[str, settings.Resolved]:
+        return {"launcher": self.launcher, "worker": self.worker, "planner": self.planner}
+
+    @property
+    def run(self) -> LauncherConfig:
+        return self.launcher.config
+
+    @property
+    def env(self) -> str:
+        return self.worker.config.env
+
+    @property
+    def planner_on(self) -> bool:
+        return self.worker.config.planner is PlannerMode.ON
+
+
+def split_sections(argv: list[str]) -> tuple[list[str], list[str], list[str]]:
+    """hp-run's argv as (launcher, worker, planner) flags: `--worker.X` and `--planner.X` lose their prefix, the
+    short flags (SHORT_FLAGS) go to their section, and each flag takes the values that follow it."""
+    out: dict[str, list[str]] = {"launcher": [], "worker": [], "planner": []}
+    target = out["launcher"]
+    for arg in argv:
+        if arg.startswith("--"):
+            name, eq, value = arg.partition("=")
+            name = SHORT_FLAGS.get(name, name)
+            section, dot, rest = name[2:].partition(".")
+            if dot and section in ("worker", "planner"):
+                target = out[section]
+                target.append(f"--{rest}{eq}{value}")
+                continue
+            target = out["launcher"]
+            target.append(f"{name}{eq}{value}")
+        else:
+            target.append(arg)
+    return out["launcher"], out["worker"], out["planner"]
+
+
+def _check_not_owned(resolved: settings.Resolved, owned: frozenset[str], section: str) -> None:
+    for key in sorted(owned):
+        source = resolved.sources.get(key, settings.DEFAULT)
+        if source.split(" ")[0] not in (settings.DEFAULT, settings.PRESET):
+            raise settings.ConfigError(f"[{section}] {key} ({source}): hp-run sets it for each process itself "
+                                       f"(--seed, --port, --run-dir, --secure); leave it out")
+
+
+def resolve_run(argv: list[str]) -> RunConfig:
+    """hp-run's settings from its command line: for each section, built-in default < the env's preset < --config <
+    flags, each section checked by its own program's parser before anything starts. Raises settings.ConfigError."""
+    from agent_worker.__main__ import env_is_registered
+    from agent_worker.__main__ import resolve_args as resolve_worker
+    from planner_service.__main__ import resolve_args as resolve_planner
+
+    launcher_argv, worker_argv, planner_argv = split_sections(join_repeated_flags(argv))
+    config_file = settings.scan_flag(launcher_argv, "--config")
+    file_data = settings.read_config_file(Path(config_file)) if config_file else None
+    config_path = Path(config_file) if config_file else None
+    env = (settings.scan_flag(worker_argv, "--env") or (file_data or {}).get("worker", {}).get("env")
+           or WorkerConfig.env)
+    presets = settings.load_presets(env_is_registered, {"launcher": LauncherConfig, "worker": WorkerConfig,
+                                                        "planner": PlannerServiceConfig})
+
+    def parse_launcher(args: list[str], default: LauncherConfig) -> LauncherConfig:
+        return tyro.cli(LauncherConfig, prog="hp-run", args=args, default=default, description=DESCRIPTION,
+                        config=(tyro.conf.EnumChoicesFromValues,))
+
+    launcher = settings.resolve(LauncherConfig, "launcher", launcher_argv, parse_launcher, presets.get(env),
+                                config_path, file_data)
+    # The escape hatches are flags of the sections like any other, after them (so they win), and checked the same.
+    worker_argv += shlex.split(launcher.config.worker_args)
+    planner_argv += shlex.split(launcher.config.planner_args)
+    worker = resolve_worker(worker_argv, file_data, config_path)
+    planner = resolve_planner(planner_argv, file_data, config_path, env=env)
+    _check_not_owned(worker, WORKER_OWNED, "worker")
+    _check_not_owned(planner, PLANNER_OWNED, "planner")
+    # hp-run's own choices for its children, where neither a preset, a file nor a flag made one.
+    if worker.sources["planner"] == settings.DEFAULT:
+        worker.config.planner, worker.sources["planner"] = PlannerMode.ON, HP_RUN
+    worker.config.progress, worker.sources["progress"] = False, HP_RUN
+    if planner.sources["trainer_priority"] == settings.DEFAULT:
+        # The workers share this machine: at idle priority the planner's training would get no CPU while they train.
+        planner.config.trainer_priority, planner.sources["trainer_priority"] = "normal", HP_RUN
+    worker.config.seed, worker.sources["seed"] = launcher.config.seed, HP_RUN + " (--seed; worker i: + i)"
+    planner.config.planner.seed, planner.sources["seed"] = launcher.config.seed, HP_RUN + " (--seed)"
+    return RunConfig(launcher, worker, planner)
+
+
+def to_flags(resolved: settings.Resolved, keys: list[str]) -> list[str]:
+    """The flags that set `keys` of a resolved config to their values, as the program's parser reads them."""
+    table = settings.keys_of(type(resolved.config))
+    out: list[str] = []
+    for key in keys:
+        value = settings.get_path(resolved.config, table[key].path)
+        flag = "--" + key.replace("_", "-")
+        if isinstance(value, bool):
+            out.append(flag if value else f"--no-{key.replace('_', '-')}")
+        elif value is None:
+            out += [flag, "None"]
+        elif isinstance(value, list):
+            out += [flag, *(str(settings.plain(v)) for v in value)]
+        else:
+            out += [flag, str(settings.plain(value))]
+    return out
+
+
+def _given(resolved: settings.Resolved, owned: frozenset[str]) -> list[str]:
+    """The keys a child must be told: set by a file, a flag or hp-run (a preset or default it finds itself)."""
+    return [k for k in settings.keys_of(type(resolved.config)) if k not in owned and k not in settings.CONTROL_KEYS
+            and k != "env"
+            and resolved.sources.get(k, settings.DEFAULT).split(" ")[0] not in (settings.DEFAULT, settings.PRESET)]
 
 
 @dataclass(frozen=True)
@@ -99,7 +227,7 @@ class Fabric:
 
 
 def make_fabric(c: RunConfig, run_dir: Path, port: int) -> Fabric:
-    if not c.secure:
+    if not c.run.secure:
         return Fabric(f"tcp/127.0.0.1:{port}")
     from launcher.certs import make_run_pki
 
@@ -131,33 +259,26 @@ def port_is_free(port: int) -> bool:
 
 
 def in_group(c: RunConfig) -> bool:
-    return not c.independent and c.workers > 1
+    return not c.run.independent and c.run.workers > 1
 
 
 def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: tuple[str, ...] = ()) -> list[str]:
     return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", endpoint,
-            # Without --k the planner gives each task the paper's k by its goals (2 for the Hand's, else 4).
-            *(["--k", str(c.k)] if c.k is not None else []),
-            "--strategy", c.strategy.value, "--warmup-episodes", str(c.warmup_episodes),
-            "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *security_flags,
-            # The workers share this machine: the planner's training keeps its share of the CPU beside them (at
-            # idle priority it would get none while they train); --planner-args can say otherwise.
-            "--trainer-priority", "normal", *shlex.split(c.planner_args)]
+            *to_flags(c.planner, _given(c.planner, PLANNER_OWNED)), "--seed", str(c.run.seed),
+            "--checkpoint-dir", str(run_dir / "planner"), *security_flags, *(["--override"] if c.run.override else [])]
 
 
 def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvous_port: int | None = None,
                    security_flags: tuple[str, ...] = ()) -> list[str]:
-    cmd = [sys.executable, "-m", "agent_worker", "--env", c.env, "--seed", str(c.seed + i),
-           "--epochs", str(c.epochs), "--cycles", str(c.cycles), "--planner", c.planner.value,
-           "--connect", endpoint, "--worker-id", f"worker-{i}", "--run-dir", str(run_dir / f"worker-{i}"),
-           "--no-progress"]
+    cmd = [sys.executable, "-m", "agent_worker", "--env", c.env, *to_flags(c.worker, _given(c.worker, WORKER_OWNED)),
+           "--seed", str(c.run.seed + i), "--connect", endpoint, "--worker-id", f"worker-{i}",
+           "--run-dir", str(run_dir / f"worker-{i}"), "--no-progress", *(["--override"] if c.run.override else [])]
     if in_group(c):
         if rendezvous_port is None:
             raise ValueError("a training group needs a rendezvous port")
-        cmd += ["--group-size", str(c.workers), "--group-rank", str(i),
-                "--group-rendezvous", f"tcp://127.0.0.1:{rendezvous_port}", "--group-timeout-s", str(c.group_timeout_s),
-                "--group-id", run_dir.name]
-    return cmd + list(security_flags) + shlex.split(c.worker_args)
+        cmd += ["--group-size", str(c.run.workers), "--group-rank", str(i),
+                "--group-rendezvous", f"tcp://127.0.0.1:{rendezvous_port}", "--group-id", run_dir.name]
+    return cmd + list(security_flags)
 
 
 def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
@@ -305,7 +426,7 @@ class Supervisor:
             return
         now = time.monotonic()
         if self.planner_restart_at is None:
-            if p.restarts >= self.c.max_restarts:
+            if p.restarts >= self.c.run.max_restarts:
                 say(f"the planner exited ({describe_exit(p.returncode)}) after {p.restarts} restarts; giving up on it: "
                     f"the workers go on without plans. Its log: {p.log_path}")
                 p.close()
@@ -313,7 +434,7 @@ class Supervisor:
                 return
             backoff = min(30.0, 2.0 ** p.restarts)
             say(f"the planner exited ({describe_exit(p.returncode)}); restarting it from its checkpoint in "
-                f"{backoff:.0f} s (restart {p.restarts + 1} of {self.c.max_restarts}); the workers keep training "
+                f"{backoff:.0f} s (restart {p.restarts + 1} of {self.c.run.max_restarts}); the workers keep training "
                 f"on their goals meanwhile, and it asks them for the episodes it missed")
             self.planner_restart_at = now + backoff
         elif now >= self.planner_restart_at:
@@ -327,7 +448,7 @@ class Supervisor:
         c = self.c
         rendezvous = free_port() if in_group(c) else None
         if not self.workers:
-            self.workers = [Child(f"worker-{i}", [], self.run_dir / f"worker-{i}" / "stdout.log") for i in range(c.workers)]
+            self.workers = [Child(f"worker-{i}", [], self.run_dir / f"worker-{i}" / "stdout.log") for i in range(c.run.workers)]
         for i, w in enumerate(self.workers):
             w.command = worker_command(c, i, self.endpoint, self.run_dir, rendezvous, self.fabric.worker_flags)
             w.start()
@@ -347,14 +468,14 @@ class Supervisor:
         if in_group(self.c):
             return self._restart_group(dead)
         for w, code in dead:
-            if w.restarts >= self.c.max_restarts:
+            if w.restarts >= self.c.run.max_restarts:
                 self.failed = f"{w.name} died ({describe_exit(code)}) after {w.restarts} restarts:\n  {w.tail()}"
                 return False
             w.restarts += 1
             i = self.workers.index(w)
             epoch = _checkpoint_epoch(self.run_dir / w.name)
             say(f"{w.name} died ({describe_exit(code)}); restarting it from its checkpoint (epoch {epoch}; "
-                f"restart {w.restarts} of {self.c.max_restarts})")
+                f"restart {w.restarts} of {self.c.run.max_restarts})")
             self.printed[i] = min(self.printed.get(i, -1), epoch - 1)
             w.start()
         return True
@@ -364,19 +485,19 @@ class Supervisor:
         first = ", ".join(f"{w.name} {describe_exit(code)}" for w, code in dead if code != EXIT_GROUP_LOST)
         # The others notice the lost member at their next collective (at once for a dead process,
         # within --group-timeout-s for a hung one) and stop without touching their checkpoints.
-        deadline = time.monotonic() + c.group_timeout_s + c.stop_timeout_s
+        deadline = time.monotonic() + c.worker.config.group_timeout_s + c.run.stop_timeout_s
         while any(w.returncode is None for w in self.workers) and time.monotonic() < deadline:
             time.sleep(0.2)
-        stop([w.proc for w in self.workers if w.proc is not None], c.stop_timeout_s)
+        stop([w.proc for w in self.workers if w.proc is not None], c.run.stop_timeout_s)
         epoch = min(_checkpoint_epoch(self.run_dir / w.name) for w in self.workers)
-        if self.group_restarts >= c.max_restarts:
+        if self.group_restarts >= c.run.max_restarts:
             self.failed = (f"the training group lost a member ({first or 'see the worker logs'}) again after "
                            f"{self.group_restarts} restarts; its checkpoints (epoch {epoch}) are intact")
             return False
         self.group_restarts += 1
         say(f"the training group lost a member ({first or 'see the worker logs'}); every member stopped, "
             f"checkpoints intact; restarting the group from epoch {epoch} "
-            f"(restart {self.group_restarts} of {c.max_restarts})")
+            f"(restart {self.group_restarts} of {c.run.max_restarts})")
         for w in self.workers:
             w.restarts += 1
         # The epochs after the checkpoint are trained (and printed) again.
@@ -387,24 +508,24 @@ class Supervisor:
     # ---- output -----------------------------------------------------------------------
     def print_new_epochs(self) -> None:
         c = self.c
-        shown = range(1) if in_group(c) else range(c.workers)  # in a group every row carries the group's figures
+        shown = range(1) if in_group(c) else range(c.run.workers)  # in a group every row carries the group's figures
         for i in shown:
             for row in read_metrics(self.run_dir / f"worker-{i}" / "metrics.jsonl"):
                 if row["epoch"] <= self.printed.get(i, -1) or row.get("time", 0.0) < self.started_at:
                     continue
                 self.printed[i] = row["epoch"]
-                prefix = f"group of {c.workers}" if in_group(c) else f"worker-{i}"
+                prefix = f"group of {c.run.workers}" if in_group(c) else f"worker-{i}"
                 line = f"{prefix} " + epoch_line(row)
                 if self.watch is not None:
-                    line += " | " + self.watch.line(c.warmup_episodes)
+                    line += " | " + self.watch.line(c.planner.config.planner.warmup_episodes)
                 print(line, flush=True)
 
     def stop_all(self) -> None:
-        stop([w.proc for w in self.workers if w.proc is not None and w.returncode is None], self.c.stop_timeout_s)
+        stop([w.proc for w in self.workers if w.proc is not None and w.returncode is None], self.c.run.stop_timeout_s)
         if self.watch is not None:
             self.watch.close()
         if self.planner is not None and self.planner.proc is not None:
-            stop([self.planner.proc], self.c.stop_timeout_s)
+            stop([self.planner.proc], self.c.run.stop_timeout_s)
         for child in [*self.workers, *([self.planner] if self.planner else [])]:
             child.close()
 
@@ -433,25 +554,42 @@ def epoch_line(m: dict) -> str:
 
 def resume_command(c: RunConfig, run_dir: Path) -> str:
     return " ".join(shlex.quote(a) for a in ["hp-run", *sys.argv[1:]]) + (
-        "" if c.run_dir is not None else f" --run-dir {shlex.quote(str(run_dir))}")
+        "" if c.run.run_dir is not None else f" --run-dir {shlex.quote(str(run_dir))}")
+
+
+def run_cosmetic() -> dict[str, frozenset[str]]:
+    from agent_worker.__main__ import COSMETIC as WORKER_COSMETIC
+    from planner_service.__main__ import COSMETIC as PLANNER_COSMETIC
+
+    return {"launcher": LAUNCHER_COSMETIC, "worker": WORKER_COSMETIC, "planner": PLANNER_COSMETIC}
 
 
 def main(c: RunConfig) -> int:
-    try:  # fail before starting anything if the env id is wrong
-        make_env(c.env).close()
+    w = c.worker.config
+    try:  # fail before starting anything if the env id (or an option it does not take) is wrong
+        make_env(c.env, end_on_flip=w.end_on_flip, ant_gear=w.ant_gear).close()
     except EnvSpecError as exc:
         print(f"hp-run: {exc}", file=sys.stderr)
         return 2
-    if c.planner is PlannerMode.ON and c.port and not port_is_free(c.port):
-        print(f"hp-run: port {c.port} on 127.0.0.1 is taken (another hp-run or hp-planner?), so the planner cannot "
+    port = c.run.port
+    if c.planner_on and port and not port_is_free(port):
+        print(f"hp-run: port {port} on 127.0.0.1 is taken (another hp-run or hp-planner?), so the planner cannot "
               f"listen there. Pass --port N for another port, or --port 0 to pick a free one.", file=sys.stderr)
         return 2
-    run_dir = c.run_dir or Path("runs") / f"hp-{c.env}-{datetime.now():%Y%m%d-%H%M%S}"
+    run_dir = c.run.run_dir or Path("runs") / f"hp-{c.env}-{datetime.now():%Y%m%d-%H%M%S}"
+    from agent_worker.checkpoint import has_checkpoint
+
+    try:  # a run dir trained with other settings is not resumed with these (unless --override)
+        if any(has_checkpoint(run_dir / f"worker-{i}" / "checkpoint") for i in range(c.run.workers)):
+            settings.refuse_changed_resume(run_dir, c.sections, run_cosmetic(), c.run.override, "hp-run")
+    except settings.ConfigError as exc:
+        print(f"hp-run: {exc}", file=sys.stderr)
+        return 2
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "run_config.json").write_text(json.dumps(asdict(c), indent=2, default=str))
-    fabric = make_fabric(c, run_dir, c.port or free_port())
-    shape = f"one training group of {c.workers}" if in_group(c) else f"{c.workers} independent worker(s)"
-    say(f"{shape} on {c.env}, planner {c.planner.value}, run dir {run_dir}")
+    settings.write_record(run_dir, settings.run_record("hp-run", c.sections))
+    fabric = make_fabric(c, run_dir, port or free_port())
+    shape = f"one training group of {c.run.workers}" if in_group(c) else f"{c.run.workers} independent worker(s)"
+    say(f"{shape} on {c.env}, planner {w.planner.value}, run dir {run_dir}")
 
     stopping = {"now": False}
 
@@ -462,11 +600,11 @@ def main(c: RunConfig) -> int:
         signal.signal(s, on_signal)
 
     sup = Supervisor(c, run_dir, fabric)
-    resume_at = min(_checkpoint_epoch(run_dir / f"worker-{i}") for i in range(c.workers))
+    resume_at = min(_checkpoint_epoch(run_dir / f"worker-{i}") for i in range(c.run.workers))
     if resume_at > 0:
         say(f"resuming from the workers' checkpoints: epoch {resume_at} on")
     try:
-        if c.planner is PlannerMode.ON:
+        if c.planner_on:
             sup.start_planner()
         sup.start_workers()
         while not stopping["now"]:
@@ -481,7 +619,7 @@ def main(c: RunConfig) -> int:
     finally:
         sup.stop_all()
     files = {w.name: run_dir / w.name / "metrics.jsonl" for w in sup.workers}
-    plot_learning_curves(files, run_dir / "learning_curves.png", f"{c.env}: HP {c.planner.value}, {shape}")
+    plot_learning_curves(files, run_dir / "learning_curves.png", f"{c.env}: HP {w.planner.value}, {shape}")
     summary: dict = {name: (read_metrics(f) or [{}])[-1] for name, f in files.items()}
     summary["exit_codes"] = {w.name: w.returncode for w in sup.workers}
     summary["restarts"] = {w.name: w.restarts for w in sup.workers}
@@ -524,12 +662,28 @@ def join_repeated_flags(argv: list[str], names: tuple[str, ...] = PASS_THROUGH_F
     return rest + [f"{name}={' '.join(v for v in vs if v)}" for name, vs in values.items()]
 
 
+DESCRIPTION = ("Run the planner and a training group of workers on one machine. Settings, per section ([launcher]: "
+               "the flags below; [worker]: every hp-worker flag as --worker.FLAG; [planner]: every hp-planner flag as "
+               "--planner.FLAG): built-in default < the env's preset (presets/*.toml) < --config FILE < flags "
+               "(docs/presets.md). Short forms: " + ", ".join(f"{k} = {v}" for k, v in SHORT_FLAGS.items()) +
+               ". `hp-run --worker.help` and `--planner.help` list those flags.")
+
+
 def parse_args(argv: list[str]) -> RunConfig:
-    return tyro.cli(RunConfig, prog="hp-run", args=join_repeated_flags(argv), config=(tyro.conf.EnumChoicesFromValues,))
+    return resolve_run(argv)
 
 
-def cli() -> None:
-    sys.exit(main(parse_args(sys.argv[1:])))
+def cli(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        c = resolve_run(argv)
+    except settings.ConfigError as exc:
+        print(f"hp-run: {exc}", file=sys.stderr)
+        sys.exit(2)
+    if c.run.print_config:
+        print(settings.format_config(c.sections, f"# hp-run {' '.join(argv)}"))
+        sys.exit(0)
+    sys.exit(main(c))
 
 
 if __name__ == "__main__":

@@ -1,9 +1,11 @@
-"""The planner service's configuration (its field docstrings are the --help of hp-planner)."""
+"""The planner service's configuration (its field docstrings are the --help of hp-planner: what a flag does; what was
+measured is in docs/results.md)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated, Literal
+from pathlib import Path
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -39,10 +41,8 @@ class PlannerServiceConfig:
     """Where the planners train: a child process of the service (queries and ingest never wait for training,
     and training gets a core of its own), or a thread of this process (one interpreter for everything)."""
     trainer_priority: Literal["idle", "normal"] = "idle"
-    """The trainer process's CPU priority. idle (Linux SCHED_IDLE): it trains on CPU time nothing else wants, so
-    queries, ingest and the workers on the same machine never wait for it, and it takes every idle core; on a
-    machine the workers keep busy it trains less (status says how much: training.updates_per_episode_made).
-    normal: it competes like any process."""
+    """The trainer process's CPU priority: idle (Linux SCHED_IDLE, only CPU time nothing else wants) or normal
+    (competes like any process; hp-run and compose pass it, their workers share the machine)."""
     num_threads: int = 1
     """torch intra-op threads in this process (and in the trainer process)."""
     log_level: str = "INFO"
@@ -69,3 +69,13 @@ class PlannerServiceConfig:
     """Tasks this planner serves at most; episodes of a further task are refused (code too_many_tasks)."""
     repair_interval_s: float = 1.0
     """Seconds between replay sweeps that ask live workers for episodes the service has not seen."""
+
+    # --- where the settings come from (docs/presets.md) ------------------------------------
+    config: Path | None = None
+    """TOML file whose [planner] table overrides the built-in defaults (flags override it)."""
+    print_config: bool = False
+    """Print every resolved setting with its source, and each task's preset, and exit."""
+    override: bool = False
+    """Start from a checkpoint dir whose recorded training-shaping settings differ from these."""
+    task_presets: Annotated[dict[str, dict[str, Any]], tyro.conf.Suppress] = field(default_factory=dict)
+    """Per task: its preset's planner settings (presets/*.toml) that no file or flag set (filled by the CLI)."""

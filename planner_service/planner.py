@@ -46,10 +46,11 @@ class PlannerHyperParams:
     strategy: Strategy = Strategy.time
     """Hindsight waypoint strategy: time (equal time intervals) or route (equal path-length intervals)."""
     warmup_episodes: int = 500
-    """Qualified episodes a task's planner needs before it answers with subgoals (the reference's 500)."""
+    """Qualified episodes a task's planner needs before it answers with subgoals (the reference's 500; the
+    presets' 20-50)."""
     min_train_steps: int = 1000
-    """Train steps a task's planner needs (besides the warm-up episodes) before it answers: plans after 1 step
-    were 0.75 x the start-goal distance off the line in one measured case, after 2,000 steps 0.02."""
+    """Train steps a task's planner needs (besides the warm-up episodes) before it answers (docs/results.md,
+    section 6)."""
     updates_per_episode: int = 20
     """Planner updates per ingested qualified episode (the reference: 40 updates per 2 episodes)."""
     max_backlog: int = 20_000

@@ -42,7 +42,10 @@ class PlannerService:
         self.stop = threading.Event()
         self.train_wake = threading.Event()
         self.book = TaskBook(config.max_tasks)
-        self.task_settings = parse_task_settings(config.task_settings)  # ValueError names a bad spec
+        # Per task: its preset's settings, then --task-settings over them. ValueError names a bad spec.
+        explicit = parse_task_settings(config.task_settings)
+        self.task_settings = {task: {**config.task_presets.get(task, {}), **explicit.get(task, {})}
+                              for task in {*config.task_presets, *explicit}}
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
                              on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid),
                              max_queue_bytes=config.max_queue_bytes)
