@@ -4,13 +4,13 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-# Main job on the embedded default: the planner acts as the Zenoh router, workers connect to it.
+# Main job on the embedded default: the planner acts as the Zenoh router, workers connect to it. Every other
+# setting comes from ENV's preset (presets/*.toml, docs/presets.md); WORKERS=, EPOCHS= and WARMUP= (the
+# planner's warm-up in qualified episodes) override it only when given.
 ENV      ?= FetchPush-v4
-WORKERS  ?= 2
-EPOCHS   ?= 50
-# Plans from the 50th qualified episode (hp-run's default is the reference's 500, which starts them when HER alone
-# is at 0.3-0.6): the warm-up that reached 0.9 fastest, measured (docs/results.md, section 5).
-WARMUP   ?= 50
+WORKERS  ?=
+EPOCHS   ?=
+WARMUP   ?=
 RUN_ARGS ?=
 # Tests run in this many processes (pytest-xdist). Each test has its own ports and tmp dirs; many spend
 # their time waiting on child processes and fault timeouts, which two runners can overlap.
@@ -29,7 +29,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/hp-run --env $(ENV) --workers $(WORKERS) --epochs $(EPOCHS) --warmup-episodes $(WARMUP) $(RUN_ARGS)
+	$(BIN)/hp-run --env $(ENV) $(if $(WORKERS),--workers $(WORKERS)) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(WARMUP),--warmup-episodes $(WARMUP)) $(RUN_ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n $(TEST_JOBS)

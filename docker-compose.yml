@@ -11,7 +11,9 @@
 # (restart: on-failure), then all resume from their checkpoints. A new size needs a new HP_GROUP_ID.
 #
 # Every setting is an environment variable with a default (HP_ENV=FetchPickAndPlace-v4
-# docker compose up ...), and each one maps onto a flag of hp-planner / hp-worker / torchrun.
+# docker compose up ...), and each one maps onto a flag of hp-planner / hp-worker / torchrun. The HP_*
+# defaults are HP_ENV's preset (presets/fetch.toml for FetchPush-v4; tests/test_presets.py checks they agree);
+# for another HP_ENV, `hp-run --env ID --print-config` shows its preset's values to set them to.
 name: hindsight-planner
 
 x-hp-image: &hp-image
@@ -79,9 +81,9 @@ services:
       - --k
       - "${HP_K:-None}"
       - --strategy
-      - ${HP_STRATEGY:-time}
+      - ${HP_STRATEGY:-route}
       - --warmup-episodes
-      - "${HP_WARMUP_EPISODES:-500}"
+      - "${HP_WARMUP_EPISODES:-50}"
       - --min-train-steps
       - "${HP_MIN_TRAIN_STEPS:-1000}"
       - --checkpoint-dir

@@ -126,8 +126,8 @@ def _resolve_or_exit(argv: list[str]) -> settings.Resolved:
         raise SystemExit(2) from None
 
 
-def main() -> None:
-    argv = sys.argv[1:]
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
     resolved = _resolve_or_exit(argv)
     if resolved.config.print_config:
         print(format_planner_config(resolved, f"# hp-planner {' '.join(argv)}"))

@@ -309,10 +309,11 @@ def test_a_planned_group_run_keeps_planner_snapshots_beside_the_users_planner_fl
     cmd = bench_group.run_command(args, 2, 0, tmp_path / "g2-s0")
     assert cmd[:3] == [sys.executable, "-m", "launcher"]
     c = parse_args(cmd[3:])
-    assert c.planner_args == "--keep-snapshots --checkpoint-every 2000 --rho-weighting"
-    assert (c.epochs, c.workers, c.strategy.value, c.worker_args) == (2, 2, "route", "--test-episodes 25 --no-tensorboard")
+    assert c.run.planner_args == "--keep-snapshots --checkpoint-every 2000 --rho-weighting"
+    assert (c.worker.config.epochs, c.run.workers, c.planner.config.planner.strategy.value, c.run.worker_args) == (
+        2, 2, "route", "--test-episodes 25 --no-tensorboard")
     her = parse_args(bench_group.run_command(dataclasses.replace(args, planner="off", run_args=[]), 2, 0, tmp_path)[3:])
-    assert her.planner_args == ""
+    assert her.run.planner_args == ""
 
 
 def test_a_seed_run_on_its_own_leaves_the_report_covering_the_seeds_named_for_it(tmp_path):

@@ -54,7 +54,7 @@ def test_test_episodes_reach_the_workers_beside_the_methods_own_worker_flags():
 
     def worker_args(run, args):
         cmd = run_command(args, run.task, 0, list(run.flags), run.run_dir)  # [python, -m, launcher, flags...]
-        return parse_args(cmd[3:]).worker_args.split()
+        return parse_args(cmd[3:]).run.worker_args.split()
 
     assert worker_args(ebp, Args(test_episodes=20)) == ["--prioritize", "energy", "--test-episodes", "20"]
     assert worker_args(hp, Args(test_episodes=20)) == ["--test-episodes", "20"]
@@ -66,7 +66,7 @@ def test_a_set_gamma_reaches_every_methods_workers_and_needs_a_folder_of_its_own
                 gamma=0.98, out=tmp_path / "g")
     for run in runs_for(args):
         cmd = run_command(args, run.task, 1, list(run.flags), run.run_dir)
-        worker_args = parse_args(cmd[3:]).worker_args.split()
+        worker_args = parse_args(cmd[3:]).run.worker_args.split()
         assert worker_args[-4:] == ["--test-episodes", "20", "--gamma", "0.98"], run.label
     with pytest.raises(SystemExit, match="folder of their own"):
         main(Args(tasks=["PointMazeG-v3"], seeds=[1], gamma=0.98, aggregate_only=True))
@@ -80,7 +80,7 @@ def test_a_set_ant_gear_reaches_every_methods_workers_on_the_ant_mazes_alone_in_
                 ant_gear=60.0, out=tmp_path / "g")
     for run in runs_for(args):
         cmd = run_command(args, run.task, 0, list(run.flags), run.run_dir)
-        worker_args = parse_args(cmd[3:]).worker_args.split()
+        worker_args = parse_args(cmd[3:]).run.worker_args.split()
         assert worker_args[-6:] == ["--test-episodes", "20", "--gamma", "0.98", "--ant-gear", "60"], run.label
     with pytest.raises(SystemExit, match="experiments-gamma0.98-ant-gear60"):
         main(Args(tasks=["AntMazeU-v5"], seeds=[0], gamma=0.98, ant_gear=60.0, aggregate_only=True))

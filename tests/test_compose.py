@@ -150,7 +150,7 @@ def test_agents_scale_without_colliding():
 
 def test_dockerfile_installs_the_project_and_copies_every_package():
     text = (ROOT / "Dockerfile").read_text()
-    for package in ("protocol", "hp_common", "planner_service", "agent_worker", "launcher"):
+    for package in ("protocol", "hp_common", "planner_service", "agent_worker", "launcher", "presets"):
         assert f"COPY {package} ./{package}" in text
     assert "pip install torch==2.13.0" in text and "pip install --no-deps ." in text
     # the CPU wheel by default: PyPI's torch is the CUDA build, a 5.9 GB image

@@ -10,7 +10,7 @@ import time
 import pytest
 import zenoh
 
-from launcher.hp_run import RunConfig, planner_command, wait_for_port, worker_command
+from launcher.hp_run import parse_args, planner_command, wait_for_port, worker_command
 from agent_worker.metrics import read_metrics
 from protocol.client import PlannerClient
 from protocol.zenoh_config import ZenohSettings, make_zenoh_config
@@ -30,10 +30,11 @@ def start(cmd, log_path, processes):
 def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = RunConfig(env=TASK, workers=2, epochs=EPOCHS, cycles=4, warmup_episodes=6, port=port, run_dir=tmp_path,
-                    worker_args="--updates 4 --batch-size 64 --hidden 64 --test-episodes 2",
-                    planner_args="--qualify-factor 0.5 --updates-per-episode 4 --checkpoint-every 1000000 "
-                                 "--min-train-steps 20")
+    cfg = parse_args(["--env", TASK, "--workers", "2", "--epochs", str(EPOCHS), "--cycles", "4", "--warmup-episodes", "6",
+                      "--port", str(port), "--run-dir", str(tmp_path),
+                      "--worker-args=--updates 4 --batch-size 64 --hidden 64 --test-episodes 2",
+                      "--planner-args=--qualify-factor 0.5 --updates-per-episode 4 --checkpoint-every 1000000 "
+                      "--min-train-steps 20"])
     (tmp_path / "planner").mkdir()
     planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log", processes)
     wait_for_port(port, 60, planner)

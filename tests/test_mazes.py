@@ -272,9 +272,10 @@ def test_point_maze_u_learns_through_hp_run_with_plans_on_the_zero_one_path(tmp_
     from agent_worker.metrics import read_metrics
 
     proc = subprocess.run(
+        # The settings its floor was measured with (time-sample), not the preset's route-sample.
         [sys.executable, "-m", "launcher", "--env", "PointMazeU-v3", "--workers", "1", "--planner", "on",
-         "--epochs", "7", "--cycles", "10", "--warmup-episodes", "20", "--port", "0", "--run-dir", str(tmp_path),
-         "--worker-args=--test-episodes 10 --no-tensorboard"],
+         "--epochs", "7", "--cycles", "10", "--warmup-episodes", "20", "--strategy", "time", "--port", "0",
+         "--run-dir", str(tmp_path), "--worker-args=--test-episodes 10 --no-tensorboard"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=840)
     assert proc.returncode == 0, proc.stdout[-3000:]
     planner_log = (tmp_path / "planner" / "planner.log").read_text()

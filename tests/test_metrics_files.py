@@ -59,9 +59,10 @@ def test_hp_run_prints_only_the_epochs_its_own_workers_wrote(tmp_path, capsys):
     last old one."""
     import time
 
-    from launcher.hp_run import Fabric, RunConfig, Supervisor
+    from launcher.hp_run import Fabric, Supervisor, parse_args
 
-    sup = Supervisor(RunConfig(workers=1, independent=True, run_dir=tmp_path), tmp_path, Fabric("tcp/127.0.0.1:1"))
+    sup = Supervisor(parse_args(["--workers", "1", "--independent", "--run-dir", str(tmp_path)]), tmp_path,
+                     Fabric("tcp/127.0.0.1:1"))
     worker_dir = tmp_path / "worker-0"
     worker_dir.mkdir()
     old = sup.started_at - 3600.0

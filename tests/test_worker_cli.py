@@ -101,11 +101,12 @@ def test_hp_run_without_planner_is_the_lone_worker(tmp_path):
     worker started by `hp-run --planner off` learns exactly like a lone `hp-worker` with the same seed."""
     from agent_worker.__main__ import parse_args
     from agent_worker.config import PlannerMode
-    from launcher.hp_run import RunConfig, free_port, worker_command
+    from launcher.hp_run import free_port, worker_command
+    from launcher.hp_run import parse_args as parse_run_args
 
     tiny = "--cycles 2 --updates 5 --batch-size 32 --test-episodes 2 --hidden 32 --buffer-size 10000 --no-tensorboard"
-    hp_run = RunConfig(env="FetchReach-v4", workers=1, epochs=1, cycles=2, seed=3, planner=PlannerMode.OFF,
-                       worker_args=tiny)
+    hp_run = parse_run_args(["--env", "FetchReach-v4", "--workers", "1", "--epochs", "1", "--cycles", "2", "--seed", "3",
+                             "--planner", PlannerMode.OFF.value, f"--worker-args={tiny}"])
     argv = worker_command(hp_run, 0, f"tcp/127.0.0.1:{free_port()}", tmp_path / "hp-run")
     assert argv[1:3] == ["-m", "agent_worker"]
     lone = parse_args(["--env", "FetchReach-v4", "--seed", "3", "--epochs", "1", "--run-dir", str(tmp_path / "lone"),
@@ -192,9 +193,12 @@ def test_hp_run_joins_a_pass_through_flag_given_twice(tmp_path):
     only the last one and drop the rest without a word."""
     from launcher.hp_run import join_repeated_flags, parse_args, worker_command
 
+    from agent_worker.__main__ import parse_args as parse_worker_args
+
     c = parse_args(["--env", "FetchPush-v4", "--worker-args=--test-episodes 25 --no-tensorboard", "--workers", "2",
                     "--worker-args", "--prioritize energy", "--planner-args=--keep-snapshots"])
-    assert c.workers == 2 and c.planner_args == "--keep-snapshots"
+    assert c.run.workers == 2 and c.run.planner_args == "--keep-snapshots" and c.planner.config.keep_snapshots
     argv = worker_command(c, 0, "tcp/127.0.0.1:1", tmp_path, rendezvous_port=2)
-    assert argv[-5:] == ["--test-episodes", "25", "--no-tensorboard", "--prioritize", "energy"]
+    worker = parse_worker_args(argv[3:])  # the flags of both strings reach the worker
+    assert (worker.test_episodes, worker.tensorboard, worker.prioritize.value) == (25, False, "energy")
     assert join_repeated_flags(["--env", "X", "--worker-args="]) == ["--env", "X", "--worker-args="]
