@@ -27,7 +27,7 @@ class DDPGHyperParams:
 
     gamma: float | None = None
     """Discount factor; default 1 - 1/T from the env's episode length T (the reference's rule: 0.98 for
-    Fetch, 0.99 for Hand, 0.9986 for the 700-step AntMaze U)."""
+    Fetch, 0.99 for Hand); the maze presets set 0.98 where it was measured."""
     polyak: float = 0.95
     """Target networks: target <- polyak * target + (1 - polyak) * online, once per cycle (or every
     `--target-every` updates)."""

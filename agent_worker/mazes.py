@@ -84,10 +84,8 @@ GYMNASIUM_ANT_GEAR = 150.0  # gymnasium's ant.xml: every motor gives 150 x its a
 
 def set_ant_gear(env: gym.Env, gear: float) -> None:
     """Sets the torque per unit of action of an ant maze's 8 motors (gymnasium's ant: 150); the action space
-    stays [-1, 1]. Why: at 150, uniformly random actions end 10 of 10 episodes with the ant on its back, at 60
-    1 of 10, at 30 none (bench/ant_flips.py --exploration 1.0 0.2 --ant-gear G); a HER run at 60 ended 6-27 %
-    of its episodes there against 91-100 % at 150, and 0-1 % with gamma 0.98 as well (docs/results.md, section
-    7; those runs' policy did not see the ant's position yet, AntPositionInObservation)."""
+    stays [-1, 1]. Why: a gentler ant flips less (bench/ant_flips.py; docs/results.md, section 7, and the
+    AntMaze preset, presets/ant_maze.toml)."""
     model = env.unwrapped.ant_env.model
     model.actuator_gear[:, 0] = gear
 
@@ -97,10 +95,9 @@ class AntPositionInObservation(gym.ObservationWrapper):
 
     gymnasium-robotics' AntMaze leaves the torso's x, y out of `observation` and reports them only as
     `achieved_goal`, and the policy and critic see (observation, desired goal): without this the agent
-    cannot tell where it is, only where the goal is, so no goal can be learnt but by chance (its deterministic
-    policy stood still on goals 1 m away, bench/maze_reach.py, docs/results.md section 7). PointMaze and Fetch
-    keep the position in their observations already. Appended, not prepended, so the torso's height and
-    quaternion keep their indices (ANT_TORSO_QUATERNION)."""
+    cannot tell where it is, only where the goal is, so no goal can be learnt but by chance (docs/results.md,
+    section 7). PointMaze and Fetch keep the position in their observations already. Appended, not prepended,
+    so the torso's height and quaternion keep their indices (ANT_TORSO_QUATERNION)."""
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
@@ -120,10 +117,9 @@ class EndOnFlip(gym.Wrapper):
     """Ends an ant maze's episode, as a terminal state, once the ant lies on its back.
 
     AntMaze never ends an episode early, and an ant that flips stays flipped: the rest of the attempt is spent
-    crawling on its back, where (as we read the runs of docs/results.md, section 7) the goals HER takes from its
-    own trajectory are met for free. Ending the episode there, with no reward after it and no bootstrapped value
-    (the worker stores the terminal flag), makes flipping cost the whole future return instead; at 1,600
-    episodes it did not keep the ant upright (same section)."""
+    crawling on its back, where the goals HER takes from its own trajectory are met for free. Ending the episode
+    there, with no reward after it and no bootstrapped value (the worker stores the terminal flag), makes flipping
+    cost the whole future return instead; what that did is in docs/results.md, section 7."""
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)

@@ -21,6 +21,7 @@ with the planner on keeps its planner's snapshots every 2,000 train steps, for b
 from __future__ import annotations
 
 import json
+import os
 import signal
 import shlex
 import subprocess
@@ -132,7 +133,8 @@ def run_one(args: Args, group: int, seed: int, run_dir: Path) -> None:
     print("running:", " ".join(cmd), flush=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "hp-run.out", "a") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        # No presets: the command names every setting it varies, as docs/results.md records it.
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "HP_PRESETS": "off"})
         try:
             while proc.poll() is None:
                 time.sleep(5)

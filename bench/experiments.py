@@ -26,6 +26,7 @@ import contextlib
 import enum
 import fcntl
 import json
+import os
 import re
 import signal
 import subprocess
@@ -255,8 +256,9 @@ class RunPool:
             # hp-run prints every worker's epochs; with several runs at once that is noise, and each
             # run keeps its own logs in its run directory anyway. Its own session: a Ctrl-C in the
             # terminal reaches this script only, which stops the runs in order.
+            # No presets: the command names every setting it varies, as docs/results.md records it.
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL if args.parallel > 1 else None,
-                                    start_new_session=True)
+                                    start_new_session=True, env={**os.environ, "HP_PRESETS": "off"})
             self.procs.add(proc)
         try:
             while proc.poll() is None:

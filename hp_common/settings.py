@@ -36,6 +36,9 @@ DEFAULT, PRESET, CONFIG, FLAG = "default", "preset", "config", "flag"
 CONTROL_KEYS = frozenset({"config", "print_config", "override"})
 RECORD_FILE = "resolved_config.json"
 PRESETS_ENV = "HP_PRESETS_DIR"  # another presets folder (tests; a site's own presets)
+# HP_PRESETS=off: no presets at all (built-in default < --config < flags), for the benchmark scripts, whose
+# recorded commands in docs/results.md spell out every setting they ran with.
+PRESETS_SWITCH = "HP_PRESETS"
 
 
 class ConfigError(ValueError):
@@ -263,6 +266,8 @@ def load_presets(is_registered: Callable[[str], bool] | None = None,
     """Every preset, by env id. `is_registered`: an env id test (the worker's env registry); a preset for an id it
     refuses is a ConfigError. `checks`: section -> config dataclass, whose keys and types the presets' values are
     checked against."""
+    if os.environ.get(PRESETS_SWITCH, "").lower() == "off":
+        return {}
     presets = _load_presets(str(presets_dir()))
     for preset in presets.values():
         where = preset.origins and next(iter(next(iter(preset.origins.values())).values()), "presets")

@@ -6,6 +6,8 @@ together (torch.distributed, gloo, rendezvous on 127.0.0.1), so more workers lea
 `--independent` starts N separate learners instead (one policy each, as the seed studies did).
 It shows one line per epoch of the group, and leaves everything in one run directory:
 
+    <run_dir>/resolved_config.json  every setting of the three sections with its source, the git commit,
+                                  library versions and CPU model (each worker-<i>/ and planner/ has its own)
     <run_dir>/planner/            planner log and per-task checkpoints
     <run_dir>/worker-<i>/         metrics.jsonl/.csv, worker.log, stdout.log, checkpoint (and
                                   metrics.superseded-<n>.jsonl: rows a restart wrote again)
@@ -18,6 +20,12 @@ without touching their checkpoints); hp-run then restarts the whole group, which
 the last checkpoint. An independent worker that dies is restarted alone. After `--max-restarts`
 of either, hp-run stops and says what to run to resume. Ctrl-C or SIGTERM stops every process
 cleanly: the workers agree on a cycle, finish it and checkpoint, then the planner checkpoints.
+
+Its settings are three sections, each resolved as hp_common/settings.py says (built-in default < the env's
+preset < --config < flags): [launcher] (LauncherConfig, below), [worker] (the worker's own WorkerConfig,
+flags --worker.FLAG) and [planner] (the planner's own PlannerServiceConfig, --planner.FLAG). Each child is
+told what a file or flag set; the presets it finds itself. A run dir resumed with other training-shaping
+settings is refused unless --override.
 """
 from __future__ import annotations
 

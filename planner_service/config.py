@@ -27,10 +27,8 @@ class PlannerServiceConfig:
     planner: Annotated[PlannerHyperParams, tyro.conf.OmitArgPrefixes] = field(default_factory=PlannerHyperParams)
     """Every task's planner: model, waypoints, warm-up and training."""
     task_settings: list[str] = field(default_factory=list)
-    """Per-task settings over the ones above, TASK:field=value[,field=value...], one per task, e.g.
-    HandManipulateBlockRotateZ-v1:k=2,warmup_episodes=100. Fields: k, strategy, warmup_episodes,
-    min_train_steps, updates_per_episode, qualify_factor, distance_threshold, rotation_threshold (the last
-    two win over what the task's workers declare)."""
+    """Per-task settings over the others and the task's preset, TASK:field=value[,...] (fields: k, strategy,
+    warmup_episodes, min_train_steps, updates_per_episode, qualify_factor, distance/rotation_threshold)."""
     checkpoint_dir: str | None = None
     """Directory for per-task checkpoints (restored at start); none = no checkpoints."""
     keep_snapshots: bool = False
@@ -62,9 +60,8 @@ class PlannerServiceConfig:
     max_pending_queries: int = 2048
     """Subgoal queries waiting for the query thread before new ones are refused at once (code overloaded)."""
     max_query_wait_ms: float = 25.0
-    """A subgoal query that waited longer than half the deadline its request states (`deadline_ms`), or than this
-    if it states none, in the planner's queue is refused (code overloaded) instead of answered late: 25 ms is
-    half the worker's 50 ms deadline."""
+    """A query queued longer than half its `deadline_ms`, or than this if it states none, is refused (code
+    overloaded) instead of answered late (25 ms: half the worker's 50 ms)."""
     max_tasks: int = 64
     """Tasks this planner serves at most; episodes of a further task are refused (code too_many_tasks)."""
     repair_interval_s: float = 1.0

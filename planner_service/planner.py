@@ -74,9 +74,8 @@ class PlannerHyperParams:
     """The environment's success distance threshold delta (0.05 for Fetch), for tasks whose workers do not
     declare their own (episode info `distance_threshold`; ours do: 0.45 for the mazes)."""
     rotation_threshold: float | None = None
-    """The orientation success angle in radians for 7-D position + quaternion goals (the Hand's 0.1), for tasks
-    whose workers do not declare their own (episode info `rotation_threshold`; ours do). None: such goals
-    qualify by their position alone."""
+    """Orientation success angle (rad) of 7-D position + quaternion goals, for tasks whose workers declare none
+    (ours do: the Hand's 0.1). None: such goals qualify by their position alone."""
     clip: float = 5.0
     """Normalised goals are clipped to +-clip."""
     publish_every: int = 10

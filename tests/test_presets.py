@@ -89,19 +89,22 @@ def test_each_family_gets_its_measured_planner_settings():
 def test_every_preset_value_names_the_section_of_docs_results_that_measured_it():
     sections = set(re.findall(r"^## (\d+)\. ", (ROOT / "docs" / "results.md").read_text(), re.M))
     for path in PRESETS:
-        comment: list[str] = []
-        table = ""
+        comment: list[str] = []  # the comment block over a run of values
+        table, after_value, checked = "", False, 0
         for n, line in enumerate(path.read_text().splitlines(), 1):
             stripped = line.strip()
             if stripped.startswith("#"):
-                comment.append(stripped)
+                comment = [*([] if after_value else comment), stripped]
+                after_value = False
             elif stripped.startswith("["):
-                table, comment = stripped, []
+                table, comment, after_value = stripped, [], False
             elif "=" in stripped and table != "[preset]" and not stripped.startswith(("env_ids", "family", '"')):
                 named = re.findall(r"[Ss]ection (\d+)", " ".join(comment))
                 assert named and set(named) <= sections, f"{path.name}:{n}: {stripped!r} names no section of results.md"
+                after_value, checked = True, checked + 1
             elif not stripped:
-                comment = []
+                comment, after_value = [], False
+        assert checked, f"{path.name}: no values"
 
 
 def test_the_presets_are_valid_for_every_program_and_each_env_id_has_one_family():
@@ -354,3 +357,13 @@ def test_one_short_run_per_family_starts_from_its_preset(env, tmp_path):
     planner = check_record(tmp_path / "planner", "hp-planner")
     assert planner["task_presets"][env] == preset["planner"]
     assert f"new task {env}:" in (tmp_path / "planner" / "planner.log").read_text()
+
+
+def test_hp_presets_off_leaves_the_built_in_defaults_for_the_benchmarks(monkeypatch):
+    """bench/experiments.py and bench_group.py run hp-run with HP_PRESETS=off: their recorded commands name every
+    setting they vary, and a preset must not change what such a command ran."""
+    monkeypatch.setenv(settings.PRESETS_SWITCH, "off")
+    c = resolve_run(["--env", "AntMazeU-v5"])
+    assert (c.worker.config.ddpg.gamma, c.worker.config.ant_gear, c.planner.config.planner.warmup_episodes) == (
+        None, None, 500)
+    assert resolve_planner([]).config.task_presets == {}
