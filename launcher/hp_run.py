@@ -184,6 +184,8 @@ def resolve_run(argv: list[str]) -> RunConfig:
     worker_argv += shlex.split(launcher.config.worker_args)
     planner_argv += shlex.split(launcher.config.planner_args)
     worker = resolve_worker(worker_argv, file_data, config_path)
+    if worker.config.env != env:  # the presets of every section were picked for `env`
+        raise settings.ConfigError(f"--worker-args sets the env ({worker.config.env}); give it as --env")
     planner = resolve_planner(planner_argv, file_data, config_path, env=env)
     _check_not_owned(worker, WORKER_OWNED, "worker")
     _check_not_owned(planner, PLANNER_OWNED, "planner")

@@ -251,7 +251,7 @@ def test_compose_hp_run_hp_worker_and_hp_planner_agree_with_the_preset_of_compos
 
 
 # ---- what a run dir records, and resuming it --------------------------------------------------------
-TINY_WORKER = "--updates 2 --batch-size 16 --hidden 16 --buffer-size 2000 --test-episodes 1 --rollouts 1 --no-tensorboard"
+TINY_WORKER = "--updates 2 --batch-size 16 --buffer-size 2000 --test-episodes 1 --rollouts 1 --no-tensorboard"
 
 
 def hp_run(*argv: str, timeout: int = 400) -> subprocess.CompletedProcess:
@@ -271,10 +271,10 @@ def check_record(directory: Path, program: str) -> dict:
 
 
 @pytest.mark.timeout(900)
-def test_a_run_dir_records_what_it_ran_and_refuses_to_resume_with_another_hidden(tmp_path):
+def test_a_run_dir_records_what_it_ran_and_refuses_to_resume_with_another_hidden(tmp_path, capsys):
     run_dir = tmp_path / "run"
     first = hp_run("--env", "FetchReach-v4", "--workers", "1", "--planner", "off", "--epochs", "1", "--cycles", "1",
-                   "--run-dir", str(run_dir), f"--worker-args={TINY_WORKER}")
+                   "--run-dir", str(run_dir), f"--worker-args={TINY_WORKER}", "--worker.hidden", "16")
     assert first.returncode == 0, first.stdout[-3000:]
     record = check_record(run_dir, "hp-run")
     assert set(record["config"]) == {"launcher", "worker", "planner"}
@@ -284,15 +284,16 @@ def test_a_run_dir_records_what_it_ran_and_refuses_to_resume_with_another_hidden
     worker = check_record(run_dir / "worker-0", "hp-worker")
     assert worker["config"]["worker"]["hidden"] == 16 and worker["config"]["worker"]["run_dir"] == str(run_dir / "worker-0")
 
-    other = hp_run("--env", "FetchReach-v4", "--workers", "1", "--planner", "off", "--epochs", "2", "--cycles", "1",
-                   "--run-dir", str(run_dir), f"--worker-args={TINY_WORKER}", "--worker.hidden", "32")
-    assert other.returncode == 2, other.stdout[-3000:]
-    assert "worker.hidden: 16 -> 32" in other.stdout and "--override" in other.stdout
-    assert "worker.epochs" not in other.stdout  # more epochs is what a resume is for
+    # Refused before any process starts (so run in this process): the field, its old and new value, the way out.
+    code, err = exit_code_and_stderr(cli, ["--env", "FetchReach-v4", "--workers", "1", "--planner", "off", "--epochs",
+                                           "2", "--cycles", "1", "--port", "0", "--run-dir", str(run_dir),
+                                           f"--worker-args={TINY_WORKER}", "--worker.hidden", "32"], capsys)
+    assert code == 2 and "worker.hidden: 16 -> 32" in err and "--override" in err
+    assert "worker.epochs" not in err  # more epochs is what a resume is for
     assert len(read_metrics(run_dir / "worker-0" / "metrics.jsonl")) == 1  # nothing ran
 
     more = hp_run("--env", "FetchReach-v4", "--workers", "1", "--planner", "off", "--epochs", "2", "--cycles", "1",
-                  "--run-dir", str(run_dir), f"--worker-args={TINY_WORKER}")
+                  "--run-dir", str(run_dir), f"--worker-args={TINY_WORKER}", "--worker.hidden", "16")
     assert more.returncode == 0, more.stdout[-3000:]  # the same settings and more epochs resume
     assert [r["epoch"] for r in read_metrics(run_dir / "worker-0" / "metrics.jsonl")] == [0, 1]
 
@@ -301,7 +302,7 @@ def test_hp_worker_refuses_a_checkpoint_trained_with_another_hidden_unless_overr
     from agent_worker.__main__ import run
 
     base = ["--env", "FetchReach-v4", "--epochs", "1", "--cycles", "1", "--run-dir", str(tmp_path), "--no-progress",
-            *TINY_WORKER.split()]
+            *TINY_WORKER.split(), "--hidden", "16"]
     first = resolve_worker(base)
     run(first.config, first)
     check_record(tmp_path, "hp-worker")
@@ -335,10 +336,13 @@ FAMILY_RUNS = {
 
 
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("env", list(FAMILY_RUNS))
+@pytest.mark.parametrize("env", [pytest.param(env, marks=[] if env == "AntMazeU-v5" else [pytest.mark.slow])
+                                 for env in FAMILY_RUNS])
 def test_one_short_run_per_family_starts_from_its_preset(env, tmp_path):
     """hp-run --env ID with only the run's length made tiny (1 epoch of 1 cycle, 1 test episode, 2 updates): the
-    planner, the workers and the preset's values reach every process, and the run ends cleanly."""
+    planner, the workers and the preset's values reach every process, and the run ends cleanly. 86-115 s each on
+    a loaded 2-core VM: AntMaze U (gamma, gear, targets, route-sample, a group of 2) stays in the default suite,
+    the other three are marked slow (make test-all)."""
     proc = hp_run("--env", env, "--epochs", "1", "--cycles", "1", "--run-dir", str(tmp_path),
                   "--worker.test-episodes", "1", "--worker.updates", "2", "--worker.no-tensorboard")
     assert proc.returncode == 0, proc.stdout[-3000:]
@@ -367,3 +371,22 @@ def test_hp_presets_off_leaves_the_built_in_defaults_for_the_benchmarks(monkeypa
     assert (c.worker.config.ddpg.gamma, c.worker.config.ant_gear, c.planner.config.planner.warmup_episodes) == (
         None, None, 500)
     assert resolve_planner([]).config.task_presets == {}
+
+
+def test_each_flags_help_is_one_or_two_lines_with_no_measurement_in_it():
+    """--help says what a flag does; what was measured lives in docs/results.md (and the presets point there)."""
+    import ast
+
+    classes = {"agent_worker/config.py": "WorkerConfig", "agent_worker/ddpg.py": "DDPGHyperParams",
+               "planner_service/config.py": "PlannerServiceConfig", "planner_service/planner.py": "PlannerHyperParams",
+               "launcher/hp_run.py": "LauncherConfig"}
+    checked = 0
+    for path, name in classes.items():
+        cls = next(n for n in ast.parse((ROOT / path).read_text()).body if isinstance(n, ast.ClassDef) and n.name == name)
+        for field, doc in zip(cls.body, cls.body[1:]):
+            if isinstance(field, ast.AnnAssign) and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
+                text = doc.value.value
+                assert text.count("\n") <= 1, f"{path} {name}.{field.target.id}: {text.count(chr(10)) + 1} lines"
+                assert not re.search(r"\d+ of \d+|\d %|seeds?:|\d+-\d+ (mean|test)", text), f"{name}.{field.target.id}: {text}"
+                checked += 1
+    assert checked > 80
