@@ -26,9 +26,10 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Callable, Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 SECTIONS = ("worker", "planner", "launcher")
 DEFAULT, PRESET, CONFIG, FLAG = "default", "preset", "config", "flag"
@@ -59,11 +60,6 @@ def _unwrap(tp: Any) -> tuple[Any, tuple]:
         args = typing.get_args(tp)
         return args[0], tuple(args[1:])
     return tp, ()
-
-
-def _is_marker(meta: tuple, name: str) -> bool:
-    return any(getattr(m, "__name__", None) == name or type(m).__name__ == name or repr(m).endswith(name)
-               for m in meta)
 
 
 @functools.cache
@@ -203,6 +199,7 @@ class Preset:
     """One env id's preset: the settings of each section, and the file (and table) each came from."""
     env_id: str
     family: str
+    file: str  # as shown in messages and sources: presets/ant_maze.toml
     sections: dict[str, dict[str, Any]]
     origins: dict[str, dict[str, str]]  # section -> key -> "presets/ant_maze.toml" (or with [env."ID".section])
 
@@ -244,7 +241,7 @@ def _load_presets(directory: str) -> dict[str, Preset]:
                 raise ConfigError(f"{shown}: [env.{env_id!r}] is for an env id not in this file's env_ids")
         for env_id in env_ids:
             if env_id in out:
-                raise ConfigError(f"{shown}: env id {env_id!r} has a preset in {out[env_id].family} already")
+                raise ConfigError(f"{shown}: env id {env_id!r} has a preset in {out[env_id].file} already")
             sections: dict[str, dict[str, Any]] = {}
             origins: dict[str, dict[str, str]] = {}
             for layer, label in ((data, shown), (per_env.get(env_id, {}), f"{shown} [env.\"{env_id}\"]")):
@@ -257,7 +254,7 @@ def _load_presets(directory: str) -> dict[str, Preset]:
                     for key, value in _flatten(table).items():
                         sections.setdefault(name, {})[key] = value
                         origins.setdefault(name, {})[key] = label
-            out[env_id] = Preset(env_id, str(head.get("family", path.stem)), sections, origins)
+            out[env_id] = Preset(env_id, str(head.get("family", path.stem)), shown, sections, origins)
     return out
 
 
@@ -270,9 +267,8 @@ def load_presets(is_registered: Callable[[str], bool] | None = None,
         return {}
     presets = _load_presets(str(presets_dir()))
     for preset in presets.values():
-        where = preset.origins and next(iter(next(iter(preset.origins.values())).values()), "presets")
         if is_registered is not None and not is_registered(preset.env_id):
-            raise ConfigError(f"{where.split(' ')[0]}: env_ids: {preset.env_id!r} is not a registered env id")
+            raise ConfigError(f"{preset.file}: [preset] env_ids: {preset.env_id!r} is not a registered env id")
         for section, cls in (checks or {}).items():
             for key, value in preset.sections.get(section, {}).items():
                 check_section(cls, {key: value}, f"{preset.origins[section][key]} [{section}]")
@@ -443,7 +439,7 @@ def run_record(program: str, sections: dict[str, Resolved], argv: list[str] | No
     return {
         "program": program,
         "argv": list(sys.argv[1:] if argv is None else argv),
-        "time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "time": datetime.now(UTC).isoformat(timespec="seconds"),
         "config": {name: plain(r.values()) for name, r in sections.items()},
         "sources": {name: dict(r.sources) for name, r in sections.items()},
         **(extra or {}),

@@ -46,7 +46,7 @@ def exit_code_and_stderr(fn, argv, capsys) -> tuple[int, str]:
 # ---- the presets hold what was measured ------------------------------------------------------------
 def test_hp_run_ant_maze_u_prints_the_settings_that_learnt_in_section_7_from_its_preset():
     proc = subprocess.run([sys.executable, "-m", "launcher", "--env", "AntMazeU-v5", "--print-config"],
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr
     shown: dict[tuple[str, str], tuple[str, str]] = {}
     section = ""
@@ -87,7 +87,7 @@ def test_each_family_gets_its_measured_planner_settings():
 
 
 def test_every_preset_value_names_the_section_of_docs_results_that_measured_it():
-    sections = set(re.findall(r"^## (\d+)\. ", (ROOT / "docs" / "results.md").read_text(), re.M))
+    sections = set(re.findall(r"^## (\d+)\. ", (ROOT / "docs" / "results.md").read_text(), re.MULTILINE))
     for path in PRESETS:
         comment: list[str] = []  # the comment block over a run of values
         table, after_value, checked = "", False, 0
@@ -256,7 +256,7 @@ TINY_WORKER = "--updates 2 --batch-size 16 --buffer-size 2000 --test-episodes 1 
 
 def hp_run(*argv: str, timeout: int = 400) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "launcher", "--port", "0", *argv], stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True, timeout=timeout)
+                          stderr=subprocess.STDOUT, text=True, timeout=timeout, check=False)
 
 
 def check_record(directory: Path, program: str) -> dict:
