@@ -208,8 +208,10 @@ def presets_dir() -> Path:
     override = os.environ.get(PRESETS_ENV)
     if override:
         return Path(override)
-    import presets
-
+    try:
+        import presets
+    except ImportError:  # an editable install made before the presets package existed: the checkout's folder
+        return Path(__file__).resolve().parents[1] / "presets"
     return Path(presets.__file__).parent
 
 
