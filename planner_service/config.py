@@ -1,9 +1,11 @@
-"""The planner service's configuration (its field docstrings are the --help of hp-planner)."""
+"""The planner service's configuration (its field docstrings are the --help of hp-planner: what a flag does; what was
+measured is in docs/results.md)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated, Literal
+from pathlib import Path
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -25,10 +27,8 @@ class PlannerServiceConfig:
     planner: Annotated[PlannerHyperParams, tyro.conf.OmitArgPrefixes] = field(default_factory=PlannerHyperParams)
     """Every task's planner: model, waypoints, warm-up and training."""
     task_settings: list[str] = field(default_factory=list)
-    """Per-task settings over the ones above, TASK:field=value[,field=value...], one per task, e.g.
-    HandManipulateBlockRotateZ-v1:k=2,warmup_episodes=100. Fields: goal_dim, k, strategy, warmup_episodes,
-    min_train_steps, updates_per_episode, qualify_factor, distance_threshold, rotation_threshold (goal_dim and
-    the thresholds win over the known-env table and over what the task's workers declare)."""
+    """Per-task settings over the others and the task's preset, TASK:field=value[,...] (fields: goal_dim, k, strategy,
+    warmup_episodes, min_train_steps, updates_per_episode, qualify_factor, distance/rotation_threshold)."""
     checkpoint_dir: str | None = None
     """Directory for per-task checkpoints (restored at start); none = no checkpoints."""
     keep_snapshots: bool = False
@@ -39,10 +39,8 @@ class PlannerServiceConfig:
     """Where the planners train: a child process of the service (queries and ingest never wait for training,
     and training gets a core of its own), or a thread of this process (one interpreter for everything)."""
     trainer_priority: Literal["idle", "normal"] = "idle"
-    """The trainer process's CPU priority. idle (Linux SCHED_IDLE): it trains on CPU time nothing else wants, so
-    queries, ingest and the workers on the same machine never wait for it, and it takes every idle core; on a
-    machine the workers keep busy it trains less (status says how much: training.updates_per_episode_made).
-    normal: it competes like any process."""
+    """The trainer process's CPU priority: idle (Linux SCHED_IDLE, only CPU time nothing else wants) or normal
+    (competes like any process; hp-run and compose pass it, their workers share the machine)."""
     num_threads: int = 1
     """torch intra-op threads in this process (and in the trainer process)."""
     log_level: str = "INFO"
@@ -62,9 +60,8 @@ class PlannerServiceConfig:
     max_pending_queries: int = 2048
     """Subgoal queries waiting for the query thread before new ones are refused at once (code overloaded)."""
     max_query_wait_ms: float = 25.0
-    """A subgoal query that waited longer than half the deadline its request states (`deadline_ms`), or than this
-    if it states none, in the planner's queue is refused (code overloaded) instead of answered late: 25 ms is
-    half the worker's 50 ms deadline."""
+    """A query queued longer than half its `deadline_ms`, or than this if it states none, is refused (code
+    overloaded) instead of answered late (25 ms: half the worker's 50 ms)."""
     max_tasks: int = 64
     """Tasks this planner serves at most; episodes of a further task are refused (code too_many_tasks)."""
     max_unknown_tasks: int = 4
@@ -72,3 +69,13 @@ class PlannerServiceConfig:
     episode says); episodes of a further one are refused (code too_many_tasks)."""
     repair_interval_s: float = 1.0
     """Seconds between replay sweeps that ask live workers for episodes the service has not seen."""
+
+    # --- where the settings come from (docs/presets.md) ------------------------------------
+    config: Path | None = None
+    """TOML file whose [planner] table overrides the built-in defaults (flags override it)."""
+    print_config: bool = False
+    """Print every resolved setting with its source, and each task's preset, and exit."""
+    override: bool = False
+    """Start from a checkpoint dir whose recorded training-shaping settings differ from these."""
+    task_presets: Annotated[dict[str, dict[str, Any]], tyro.conf.Suppress] = field(default_factory=dict)
+    """Per task: its preset's planner settings (presets/*.toml) that no file or flag set (filled by the CLI)."""

@@ -48,10 +48,11 @@ class PlannerHyperParams:
     strategy: Strategy = Strategy.time
     """Hindsight waypoint strategy: time (equal time intervals) or route (equal path-length intervals)."""
     warmup_episodes: int = 500
-    """Qualified episodes a task's planner needs before it answers with subgoals (the reference's 500)."""
+    """Qualified episodes a task's planner needs before it answers with subgoals (the reference's 500; the
+    presets' 20-50)."""
     min_train_steps: int = 1000
-    """Train steps a task's planner needs (besides the warm-up episodes) before it answers: plans after 1 step
-    were 0.75 x the start-goal distance off the line in one measured case, after 2,000 steps 0.02."""
+    """Train steps a task's planner needs (besides the warm-up episodes) before it answers (docs/results.md,
+    section 6)."""
     updates_per_episode: int = 20
     """Planner updates per ingested qualified episode (the reference: 40 updates per 2 episodes)."""
     max_backlog: int = 20_000
@@ -75,9 +76,8 @@ class PlannerHyperParams:
     """The environment's success distance threshold delta (0.05 for Fetch), for tasks whose workers do not
     declare their own (episode info `distance_threshold`; ours do: 0.45 for the mazes)."""
     rotation_threshold: float | None = None
-    """The orientation success angle in radians for 7-D position + quaternion goals (the Hand's 0.1), for tasks
-    whose workers do not declare their own (episode info `rotation_threshold`; ours do). None: such goals
-    qualify by their position alone."""
+    """Orientation success angle (rad) of 7-D position + quaternion goals, for tasks whose workers declare none
+    (ours do: the Hand's 0.1). None: such goals qualify by their position alone."""
     clip: float = 5.0
     """Normalised goals are clipped to +-clip."""
     publish_every: int = 10

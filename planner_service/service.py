@@ -41,7 +41,10 @@ class PlannerService:
         self.prefix = keys.check_prefix(config.prefix)
         self.stop = threading.Event()
         self.train_wake = threading.Event()
-        self.task_settings = parse_task_settings(config.task_settings)  # ValueError names a bad spec
+        # Per task: its preset's settings, then --task-settings over them. ValueError names a bad spec.
+        explicit = parse_task_settings(config.task_settings)
+        self.task_settings = {task: {**config.task_presets.get(task, {}), **explicit.get(task, {})}
+                              for task in {*config.task_presets, *explicit}}
         self.catalog = TaskCatalog(config.planner, self.task_settings)
         self.book = TaskBook(config.max_tasks, config.max_unknown_tasks, self.catalog.declared)
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
