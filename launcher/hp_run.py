@@ -283,6 +283,7 @@ class Supervisor:
         # Printed with this planner's status, they would read as the run's progress.
         self.started_at = time.time()
         self.watch: PlannerWatch | None = None
+        self.epoch_ends: dict[int, list[tuple[int, float]]] = {}  # worker -> (epoch, wall clock at its end) printed
 
     # ---- planner ----------------------------------------------------------------------
     def start_planner(self) -> None:
@@ -393,11 +394,24 @@ class Supervisor:
                 if row["epoch"] <= self.printed.get(i, -1) or row.get("time", 0.0) < self.started_at:
                     continue
                 self.printed[i] = row["epoch"]
+                ends = self.epoch_ends.setdefault(i, [])
+                ends.append((row["epoch"], row.get("time", time.time())))
                 prefix = f"group of {c.workers}" if in_group(c) else f"worker-{i}"
-                line = f"{prefix} " + epoch_line(row)
+                line = f"{prefix} " + epoch_line(row, c.epochs, seconds_left(ends, row, c.epochs))
                 if self.watch is not None:
                     line += " | " + self.watch.line(c.warmup_episodes)
                 print(line, flush=True)
+                if i == shown[-1] and (row["epoch"] + 1) % CURVES_EVERY_EPOCHS == 0:
+                    self.plot_curves()
+
+    def plot_curves(self) -> Path:
+        """learning_curves.png from every worker's metrics so far (every CURVES_EVERY_EPOCHS epochs, and at the end)."""
+        c = self.c
+        files = {f"worker-{i}": self.run_dir / f"worker-{i}" / "metrics.jsonl" for i in range(c.workers)}
+        shape = f"one training group of {c.workers}" if in_group(c) else f"{c.workers} independent worker(s)"
+        path = self.run_dir / "learning_curves.png"
+        plot_learning_curves(files, path, f"{c.env}: HP {c.planner.value}, {shape}")
+        return path
 
     def stop_all(self) -> None:
         stop([w.proc for w in self.workers if w.proc is not None and w.returncode is None], self.c.stop_timeout_s)
@@ -415,14 +429,41 @@ def _checkpoint_epoch(worker_dir: Path) -> int:
     return checkpoint_epoch(worker_dir / "checkpoint")
 
 
-def epoch_line(m: dict) -> str:
+CURVES_EVERY_EPOCHS = 5  # learning_curves.png is redrawn after every this many epochs while the run goes
+
+
+def seconds_left(ends: list[tuple[int, float]], row: dict, epochs: int) -> float | None:
+    """Time to the last epoch at the current rate: the wall clock per epoch over the last (up to) 5 epochs this
+    hp-run printed, or the epoch's own time before there are two."""
+    left = epochs - row["epoch"] - 1
+    recent = ends[-6:]
+    if len(recent) >= 2 and recent[-1][0] > recent[0][0]:
+        per_epoch = (recent[-1][1] - recent[0][1]) / (recent[-1][0] - recent[0][0])
+    elif "epoch_time_s" in row:
+        per_epoch = row["epoch_time_s"]
+    else:
+        return None
+    return max(0.0, left * per_epoch)
+
+
+def format_duration(seconds: float) -> str:
+    minutes = round(seconds / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else (
+        f"{minutes} min" if minutes >= 1 else f"{seconds:.0f} s")
+
+
+def epoch_line(m: dict, epochs: int | None = None, left_s: float | None = None) -> str:
+    """One epoch's line; with `epochs`: "epoch N/M" (N counted from 1), with `left_s`: the time left."""
+    at = f"epoch {m['epoch']:3d}" if epochs is None else f"epoch {m['epoch'] + 1}/{epochs}"
+    if left_s is not None:
+        at += f" ({format_duration(left_s)} left)"
     if "group_size" in m:
-        s = (f"epoch {m['epoch']:3d} | test {m['group_test_success']:.2f} ({m['group_test_episodes']} episodes) | "
+        s = (f"{at} | test {m['group_test_success']:.2f} ({m['group_test_episodes']} episodes) | "
              f"train {m['train_success']:.2f} | episodes {m['group_episodes']} | {m['group_env_steps_per_s']:.0f} steps/s "
              f"| sync {100 * m['sync_share']:.0f}%")
         direct = m.get("group_test_success_direct")
     else:
-        s = (f"epoch {m['epoch']:3d} | test {m['test_success']:.2f} | train {m['train_success']:.2f} | "
+        s = (f"{at} | test {m['test_success']:.2f} | train {m['train_success']:.2f} | "
              f"episodes {m['episodes']} | {m['env_steps_per_s']:.0f} steps/s")
         direct = m.get("test_success_direct")
     if "plan_share" in m:
@@ -481,7 +522,7 @@ def main(c: RunConfig) -> int:
     finally:
         sup.stop_all()
     files = {w.name: run_dir / w.name / "metrics.jsonl" for w in sup.workers}
-    plot_learning_curves(files, run_dir / "learning_curves.png", f"{c.env}: HP {c.planner.value}, {shape}")
+    sup.plot_curves()
     summary: dict = {name: (read_metrics(f) or [{}])[-1] for name, f in files.items()}
     summary["exit_codes"] = {w.name: w.returncode for w in sup.workers}
     summary["restarts"] = {w.name: w.restarts for w in sup.workers}

@@ -77,5 +77,40 @@ def test_hp_run_prints_only_the_epochs_its_own_workers_wrote(tmp_path, capsys):
     (worker_dir / "metrics.jsonl").write_text(row(0, time.time(), 0.44) + row(1, time.time(), 0.55))
     sup.print_new_epochs()
     out = capsys.readouterr().out.splitlines()
-    assert [line.split("|")[0].strip() for line in out] == ["worker-0 epoch   0", "worker-0 epoch   1"]
+    assert [line.split("|")[0].strip() for line in out] == ["worker-0 epoch 1/50", "worker-0 epoch 2/50 (0 s left)"]
     assert "test 0.44" in out[0] and "test 0.55" in out[1]
+
+
+def test_hp_run_says_epoch_n_of_m_and_the_time_left_and_redraws_the_curves_as_it_goes(tmp_path, capsys):
+    import time
+
+    from launcher.hp_run import CURVES_EVERY_EPOCHS, Fabric, RunConfig, Supervisor
+
+    sup = Supervisor(RunConfig(workers=1, independent=True, epochs=20, run_dir=tmp_path), tmp_path,
+                     Fabric("tcp/127.0.0.1:1"))
+    (tmp_path / "worker-0").mkdir()
+    start = time.time()
+
+    def row(epoch: int) -> str:  # epochs 60 s apart on the wall clock, 50 s of it in the epoch itself
+        return json.dumps({"epoch": epoch, "test_success": 0.1 * epoch, "train_success": 0.0, "episodes": 100 * (epoch + 1),
+                           "env_steps_per_s": 90.0, "epoch_time_s": 50.0, "time": start + 60.0 * epoch}) + "\n"
+
+    rows = [row(e) for e in range(CURVES_EVERY_EPOCHS + 1)]
+    (tmp_path / "worker-0" / "metrics.jsonl").write_text(rows[0])
+    sup.print_new_epochs()
+    # One epoch seen: its own 50 s per epoch, 19 to go.
+    assert capsys.readouterr().out.startswith("worker-0 epoch 1/20 (16 min left) | test 0.00")
+    assert not (tmp_path / "learning_curves.png").exists()
+    (tmp_path / "worker-0" / "metrics.jsonl").write_text("".join(rows[:CURVES_EVERY_EPOCHS]))
+    sup.print_new_epochs()
+    out = capsys.readouterr().out.splitlines()
+    # From two epochs on, the wall clock between them: 60 s per epoch.
+    assert [line.split(" | ")[0] for line in out] == [f"worker-0 epoch {e + 1}/20 ({60 * (19 - e) // 60} min left)"
+                                                      for e in range(1, CURVES_EVERY_EPOCHS)]
+    # The curves are drawn after every CURVES_EVERY_EPOCHS epochs, while the run goes, not only at its end.
+    png = tmp_path / "learning_curves.png"
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    drawn = png.stat().st_mtime_ns
+    (tmp_path / "worker-0" / "metrics.jsonl").write_text("".join(rows))
+    sup.print_new_epochs()
+    assert png.stat().st_mtime_ns == drawn  # epoch 6 of 20: not yet drawn again
