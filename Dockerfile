@@ -2,7 +2,7 @@
 # command. Build: docker build -t hindsight-planner:0.1.0 .   (~1.9 GB, CPU torch)
 FROM python:3.11-slim
 
-# MuJoCo renders offscreen through EGL (only the subgoal figures need it).
+# MuJoCo renders offscreen through EGL (the subgoal figures and the episode videos need it).
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libegl1 libgl1 libglib2.0-0 \
  && rm -rf /var/lib/apt/lists/*
@@ -25,6 +25,7 @@ COPY hp_common ./hp_common
 COPY planner_service ./planner_service
 COPY agent_worker ./agent_worker
 COPY launcher ./launcher
+COPY hindsight_planner ./hindsight_planner
 RUN pip install --no-deps . && hp-worker --help > /dev/null && hp-planner --help > /dev/null
 
 # Non-root, with the data volumes writable (/pki: the fabric's certificates, see docker-compose.yml).

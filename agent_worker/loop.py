@@ -330,6 +330,7 @@ class Worker:
             "epoch": self.epoch, "episodes": self.episodes, "env_steps": self.env_steps,
             "wall_time_s": self.wall_time, "published": self.published,
             "obs_dim": self.info.obs_dim, "goal_dim": self.info.goal_dim, "action_dim": self.info.action_dim,
+            "max_u": self.info.max_u,  # what the actor's tanh is scaled by (hindsight_planner.load_policy)
             "config": asdict(self.config),
             "rng": self.rng.bit_generator.state,
             "buffer_rng": self.buffer.rng.bit_generator.state,

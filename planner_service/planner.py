@@ -404,6 +404,9 @@ class TaskPlanner:
             "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
             "settings_distance_threshold": float(self.s.distance_threshold),
             "settings_rotation_threshold": self.s.rotation_threshold,
+            # What plan() needs besides the weights, so a checkpoint alone answers as the service did
+            # (hindsight_planner.load_planner); restoring reads neither, the service's own flags win.
+            "settings_reverse_decoding": bool(self.s.reverse_decoding), "settings_clip": float(self.s.clip),
             "model": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
             "optim": self.optim.state_dict(),
             "norm": {k: torch.as_tensor(v) for k, v in self.norm.state_dict().items()},
