@@ -11,16 +11,18 @@ import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 import tyro
 
 from agent_worker import checkpoint
 from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
-from agent_worker.envs import EnvSpecError
+from agent_worker.envs import EnvSpecError, env_state, restore_env_state
 from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, default_rendezvous_env, open_group
 from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id
-from agent_worker.metrics import MetricsWriter, set_aside_rows_from
+from agent_worker.metrics import MetricsWriter, TensorBoardMissing, set_aside_rows_from
+from agent_worker.rollout import SubgoalSource
 
 log = logging.getLogger("hp.worker")
 
@@ -114,6 +116,8 @@ def run(config: WorkerConfig) -> list[dict]:
                             "is older, or gone); the file as it was is kept as %s", worker.epoch, aside)
             writer = MetricsWriter(run_dir, tensorboard=config.tensorboard)
             stack.callback(writer.close)
+            if writer.tb_dir is not None:
+                log.info("TensorBoard: tensorboard --logdir %s", writer.tb_dir)
             log.info("worker %s: %s, planner %s, run dir %s", worker_id, config.env, config.planner.value, run_dir)
             try:
                 while worker.epoch < config.epochs:
@@ -171,9 +175,15 @@ class EvalConfig:
     seed: int = 1234
     """Seed of the evaluation envs."""
     planner: PlannerMode = PlannerMode.OFF
-    """on: evaluate with the planner's subgoals (needs a running hp-planner)."""
+    """on: evaluate with the planner's subgoals (needs a running hp-planner); a planner checkpoint without one: hp-eval."""
     connect: list[str] | None = None
     """Zenoh endpoints for --planner on (default: the ones the checkpoint was trained with)."""
+    video: Path | None = None
+    """Directory to write MP4s of --video-episodes episodes to, the goal and the subgoals drawn (MUJOCO_GL=egl)."""
+    video_episodes: int = 3
+    """Episodes recorded with --video (after the evaluation, on envs of their own)."""
+    video_size: tuple[int, int] = (480, 480)
+    """Width and height of the videos in pixels (even numbers)."""
 
 
 def eval_worker_config(meta: dict, config: EvalConfig) -> WorkerConfig:
@@ -190,21 +200,63 @@ def eval_worker_config(meta: dict, config: EvalConfig) -> WorkerConfig:
     ))
 
 
-def evaluate(config: EvalConfig) -> dict:
+def evaluate(config: EvalConfig, planner: SubgoalSource | None = None) -> dict:
+    """Success rate of a checkpoint's policy on `episodes` deterministic episodes. With subgoals (a live planner
+    with --planner on, or `planner`: anything with plan_many, such as hindsight_planner's checkpoint planner)
+    the same starts and goals are played again without them: `success_rate` is with plans, `success_rate_direct`
+    without."""
     torch.set_num_threads(1)
     meta = checkpoint.load_meta(config.checkpoint)
     wc = eval_worker_config(meta, config)
     with contextlib.ExitStack() as stack:
-        link = None
-        if config.planner is PlannerMode.ON:
+        if planner is None and config.planner is PlannerMode.ON:
             from agent_worker.planner_link import open_planner_link
 
-            link = stack.enter_context(open_planner_link(wc, f"eval-{default_worker_id()}"))
-        worker = Worker(wc, planner=link)
+            planner = stack.enter_context(open_planner_link(wc, f"eval-{default_worker_id()}"))
+        worker = Worker(wc, planner=planner)
         worker.agent.load_state(checkpoint.load_policy(config.checkpoint))
-        result = worker.evaluate(config.episodes, use_planner=link is not None)
+        before = [env_state(e) for e in worker.test_envs]
+        result = worker.evaluate(config.episodes, use_planner=planner is not None)
+        if planner is not None:  # the same starts and goals, without subgoals
+            for env, state in zip(worker.test_envs, before):
+                restore_env_state(env, state)
+            result["success_rate_direct"] = worker.evaluate(config.episodes, use_planner=False)["success_rate"]
+        if config.video is not None:
+            result["videos"] = [str(p) for p in record_videos(worker, config, planner)]
     return {"env": meta["env"], "checkpoint": str(config.checkpoint), "trained_epochs": meta["epoch"],
             "trained_episodes": meta["episodes"], **result}
+
+
+def record_videos(worker: Worker, config: EvalConfig, planner: SubgoalSource | None) -> list[Path]:
+    """`video_episodes` episodes of the worker's test policy (with the planner's subgoals where it answers), one
+    MP4 each in config.video, on envs of their own (seeds seed + 20000 + i)."""
+    from agent_worker.envs import make_env
+    from agent_worker.video import play_episode, write_video
+
+    wc, width_height = worker.config, config.video_size
+    rng = np.random.default_rng(0)
+
+    def act(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        return worker.agent.act(obs[None], goal[None], rng)[0]
+
+    def plan(start: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
+        got = planner.plan_many(start[None], goal[None])[0]
+        return None if got is None else got.subgoals
+
+    paths = []
+    for i in range(config.video_episodes):
+        env = make_env(wc.env, seed=config.seed + 20_000 + i, end_on_flip=wc.end_on_flip, ant_gear=wc.ant_gear,
+                       render_mode="rgb_array", width=width_height[0], height=width_height[1])
+        try:
+            played = play_episode(env, act, plan if planner is not None else None, worker.info.geometry,
+                                  wc.subgoal_threshold_factor, render=True)
+        finally:
+            env.close()
+        path = write_video(played.frames, config.video / f"{wc.env}-episode-{i}.mp4")
+        log.info("%s: success %.0f, %d of %d subgoals reached, %d frames", path, played.success, played.reached,
+                 len(played.subgoals), len(played.frames))
+        paths.append(path)
+    return paths
 
 
 @dataclass
@@ -232,13 +284,20 @@ def main(argv: list[str] | None = None) -> None:
         serve_rendezvous(rc.host, rc.port)
         return
     if argv[:1] == ["eval"]:
+        if any(a.split("=")[0] == "--planner-checkpoint" for a in argv):
+            # The worker never loads planner code (the layering: agent_worker and planner_service share only
+            # protocol/ and hp_common/); hp-eval, of the package above both, builds the planner and calls evaluate.
+            print("hp-worker: a planner checkpoint is read by hp-eval, which takes the flags of hp-worker eval and "
+                  "--planner-checkpoint: hp-eval " + " ".join(argv[1:]), file=sys.stderr)
+            sys.exit(2)
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
         result = evaluate(tyro.cli(EvalConfig, args=argv[1:], prog="hp-worker eval", config=CLI_STYLE))
         print(json.dumps(result, indent=2))
         return
     config = parse_args(argv)
     try:
         run(config)
-    except (EnvSpecError, GroupMismatch, RunDirInUse) as exc:  # a user error, not a crash: one clear line, exit code 2
+    except (EnvSpecError, GroupMismatch, RunDirInUse, TensorBoardMissing) as exc:  # a user error, not a crash: one clear line, exit code 2
         print(f"hp-worker: {exc}", file=sys.stderr)
         sys.exit(2)
     except PeerStopped as exc:
