@@ -356,9 +356,21 @@ def export_policy(policy: Policy, directory: str | Path, onnx: bool = True) -> E
     torch.export.save(program, pt2)
     onnx_path = None
     if onnx:
+        import logging
+
         onnx_path = directory / "policy.onnx"
-        torch.onnx.export(policy.net, example, onnx_path, input_names=["observation", "goal"], output_names=["action"],
-                          dynamic_axes={"observation": {0: "batch"}, "goal": {0: "batch"}, "action": {0: "batch"}},
-                          opset_version=18, dynamo=True, external_data=False, verbose=False)
+        # The exporter logs every pass it runs at INFO (and torchvision's absence at WARNING): quiet while it runs.
+        loggers = [logging.getLogger(name) for name in ("torch.onnx", "onnxscript", "onnx_ir")]
+        levels = [lg.level for lg in loggers]
+        for lg in loggers:
+            lg.setLevel(logging.ERROR)
+        try:
+            # From the program above: traced once, the same graph in both files.
+            torch.onnx.export(program, example, onnx_path, input_names=["observation", "goal"],
+                              output_names=["action"], opset_version=18, dynamo=True, external_data=False,
+                              verbose=False)
+        finally:
+            for lg, level in zip(loggers, levels):
+                lg.setLevel(level)
     return ExportedPolicy(pt2, onnx_path)
 
