@@ -69,7 +69,7 @@ class WorkerConfig:
     progress: bool = True
     """Show a progress bar per epoch."""
     tensorboard: bool = True
-    """Also log to TensorBoard in run_dir/tb when the tensorboard package is installed."""
+    """Also write every epoch's metrics for TensorBoard to run_dir/tb as the epoch ends."""
     num_threads: int = 1
     """torch threads; 1 by default because workers and the planner share the cores."""
     flush_denormal: bool = True

@@ -1,4 +1,4 @@
-"""Per-epoch metrics to JSONL and CSV in the run directory, and to TensorBoard if present."""
+"""Per-epoch metrics to JSONL and CSV in the run directory, and to TensorBoard (run_dir/tb) as each epoch ends."""
 from __future__ import annotations
 
 import csv
@@ -8,18 +8,24 @@ import os
 from pathlib import Path
 
 
+class TensorBoardMissing(RuntimeError):
+    """--tensorboard was asked for and the tensorboard package cannot be imported."""
+
+
 class MetricsWriter:
     def __init__(self, run_dir: Path, tensorboard: bool = True) -> None:
         self.jsonl_path = run_dir / "metrics.jsonl"
         self.csv_path = run_dir / "metrics.csv"
+        self.tb_dir: Path | None = None
         self._tb = None
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
-
-                self._tb = SummaryWriter(str(run_dir / "tb"))
-            except ImportError:  # tensorboard is optional
-                self._tb = None
+            except ImportError as exc:  # a dependency of the project: a broken install, said so, not skipped
+                raise TensorBoardMissing(f"--tensorboard: the tensorboard package does not import ({exc}); install "
+                                         f"the project's dependencies (pip install -e .), or pass --no-tensorboard") from None
+            self.tb_dir = run_dir / "tb"
+            self._tb = SummaryWriter(str(self.tb_dir))
 
     def write(self, row: dict) -> None:
         with open(self.jsonl_path, "a") as f:

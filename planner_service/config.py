@@ -33,6 +33,13 @@ class PlannerServiceConfig:
     """Directory for per-task checkpoints (restored at start); none = no checkpoints."""
     keep_snapshots: bool = False
     """Also keep every periodic checkpoint as <task>/snapshots/step-<N>.pt (for figures of the planner over training)."""
+    tensorboard: bool = True
+    """Write each task's series for TensorBoard while the service runs (loss, qualified episodes, buffer fill,
+    train steps/s, updates per episode made and dropped, lag, queries by outcome) to <tensorboard-dir>/<task>."""
+    tensorboard_dir: str | None = None
+    """Where the TensorBoard series go (default <checkpoint-dir>/tb; with neither, none are written and the log says so)."""
+    tensorboard_interval_s: float = 5.0
+    """Seconds between two points of the TensorBoard series."""
     checkpoint_every: int = 1000
     """Write a task's checkpoint every this many of its train steps (and always on shutdown)."""
     trainer: Literal["process", "thread"] = "process"

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from pathlib import Path
 
 import torch
 import zenoh
@@ -27,6 +28,7 @@ from planner_service.ingest import Ingest
 from planner_service.planner import PlannerSettings, parse_task_settings
 from planner_service.queries import Queries
 from planner_service.recovery import Checkpoints, Repair
+from planner_service.series import PlannerSeries
 from planner_service.tasks import TaskBook, TaskState
 from planner_service.trainer import TRAIN_CHUNK, TrainerProcess
 from protocol import keys
@@ -54,6 +56,12 @@ class PlannerService:
                                config.max_pending_queries, config.max_query_wait_ms)
         self.trainer = (TrainerProcess(self.book, config.num_threads, config.log_level, config.trainer_priority)
                         if config.trainer == "process" else None)
+        self.series: PlannerSeries | None = None
+        if config.tensorboard and (config.tensorboard_dir or config.checkpoint_dir):
+            self.series = PlannerSeries(Path(config.tensorboard_dir or Path(config.checkpoint_dir) / "tb"))
+        elif config.tensorboard:
+            log.warning("no TensorBoard series: give --tensorboard-dir or --checkpoint-dir (--no-tensorboard: none "
+                        "wanted)")
         self.session: zenoh.Session | None = None
         self._decl: list = []
         self._threads: list[threading.Thread] = []
@@ -138,9 +146,19 @@ class PlannerService:
                  self.cfg.planner.strategy.value,
                  self.cfg.planner.warmup_episodes,
                  f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread")
+        if self.series is not None:
+            log.info("TensorBoard series in %s (tensorboard --logdir %s)", self.series.log_dir, self.series.log_dir)
 
     def status_line(self) -> str:
         return self.queries.status_line()
+
+    def write_series(self) -> None:
+        """One point of every task's TensorBoard series (run() calls it every --tensorboard-interval-s)."""
+        if self.series is not None:
+            try:
+                self.series.write(self.book)
+            except Exception as e:  # a full disk must not stop the planner
+                log.error("could not write the TensorBoard series: %s", e)
 
     def shutdown(self) -> None:
         self.stop.set()
@@ -159,6 +177,9 @@ class PlannerService:
             t.join(timeout=10)
         self._threads.clear()
         log.info("final " + self.status_line())  # after the ingest queue's last episode
+        if self.series is not None:
+            self.write_series()
+            self.series.close()
         for ts in list(self.book.tasks.values()):
             try:
                 self.checkpoints.save(ts)
@@ -183,9 +204,12 @@ def run(config: PlannerServiceConfig, stop_event: threading.Event | None = None)
     """Run the service until ``stop_event`` is set (or forever)."""
     stop_event = stop_event or threading.Event()
     with PlannerService(config) as svc:
-        last = last_trim = time.monotonic()
+        last = last_trim = last_series = time.monotonic()
         while not stop_event.wait(0.2):
             svc.book.log_summary()
+            if time.monotonic() - last_series >= config.tensorboard_interval_s:
+                last_series = time.monotonic()
+                svc.write_series()
             if time.monotonic() - last >= config.status_log_interval_s:
                 last = time.monotonic()
                 log.info(svc.status_line())
