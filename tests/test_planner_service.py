@@ -213,7 +213,8 @@ def test_wildcards_and_hostile_names_get_one_error_and_make_no_task(port, client
         assert wait_for(lambda: task_stats(svc)["seq_jumps"] == 1)
         assert task_stats(svc)["missing"] <= 10_000 and codec.decode_status(raw_query(s, "hp/status", None)[0][1])
         worker.close()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"] and sorted(p.name for p in ckpt_dir.iterdir()) == [TASK]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"] and sorted(p.name for p in ckpt_dir.iterdir()) == [TASK, "tb"]
+    assert [p.name for p in (ckpt_dir / "tb").iterdir()] == [TASK]  # the TensorBoard series: the real task's only
 
 
 def test_restart_from_checkpoint_same_subgoals_and_buffer(port, client_session_factory, tmp_path):
