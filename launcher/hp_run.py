@@ -492,7 +492,8 @@ def main(c: RunConfig) -> int:
     (run_dir / "run_config.json").write_text(json.dumps(asdict(c), indent=2, default=str))
     fabric = make_fabric(c, run_dir, c.port or free_port())
     shape = f"one training group of {c.workers}" if in_group(c) else f"{c.workers} independent worker(s)"
-    say(f"{shape} on {c.env}, planner {c.planner.value}, run dir {run_dir}")
+    say(f"{shape} on {c.env}, planner {c.planner.value}, run dir {run_dir} (watch it live: tensorboard --logdir "
+        f"{run_dir})")
 
     stopping = {"now": False}
 
