@@ -18,13 +18,19 @@ import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import nn
 
+if TYPE_CHECKING:
+    import gymnasium as gym
+
+    from planner_service.planner import TaskPlanner
+
 __all__ = ["CheckpointError", "Policy", "Planner", "PlanResult", "EpisodeResult", "load_policy", "load_planner",
-           "run_episode", "export_policy", "ExportedPolicy"]
+           "run_episode", "export_policy", "ExportedPolicy", "make_env"]
 
 
 class CheckpointError(ValueError):
@@ -194,7 +200,7 @@ class Planner:
     TaskPlanner.plan_many). Unlike the service it answers before its warm-up is over; `ready_by_default` says
     whether a service with the default warm-up (500 qualified episodes, 1,000 train steps) would."""
 
-    def __init__(self, task: str, source: Path, task_planner) -> None:  # task_planner: planner_service TaskPlanner
+    def __init__(self, task: str, source: Path, task_planner: TaskPlanner) -> None:
         self.task = task
         self.source = source
         self._planner = task_planner
@@ -299,6 +305,14 @@ def load_planner(checkpoint_dir: str | Path, task: str | None = None, reverse_de
 
 
 # ---------------------------------------------------------------------------------------------- episodes
+def make_env(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
+    """The env a policy was trained on, as the workers make it (our mazes and restricted Fetch tasks registered,
+    an ant maze's wrappers); `kwargs` go to gymnasium.make (render_mode="rgb_array", width=, height=, ...)."""
+    from agent_worker.envs import make_env as make_worker_env
+
+    return make_worker_env(env_id, seed=seed, **kwargs)
+
+
 @dataclass(frozen=True)
 class EpisodeResult:
     success: bool
@@ -315,7 +329,7 @@ def run_episode(policy: Policy, planner: Planner | None = None, seed: int | None
     """One deterministic episode of the policy's env, with the planner's subgoals (Algorithm 1: pursue each until
     it is within `subgoal_threshold_factor` x the env's thresholds, then the next, then the goal), and with
     `video` an MP4 of it: the goal and subgoals drawn, the pursued one large."""
-    from agent_worker.envs import env_info, make_env
+    from agent_worker.envs import env_info
     from agent_worker.video import play_episode, write_video
 
     if planner is not None and planner.goal_dim != policy.goal_dim:
