@@ -128,7 +128,7 @@ def render_with_goals(env: gym.Env, desired_goal: np.ndarray, subgoals: np.ndarr
         centre = getattr(unwrapped, "initial_gripper_xpos", None)
         if centre is not None and not getattr(unwrapped, "_hp_video_camera", False):  # the table, closer
             viewer.cam.lookat[:] = np.asarray(centre[:3], np.float64) + np.array([0.1, 0.0, -0.12])
-            viewer.cam.distance, viewer.cam.elevation, viewer.cam.azimuth = 1.5, -45.0, 160.0
+            viewer.cam.distance, viewer.cam.elevation, viewer.cam.azimuth = 1.0, -35.0, 150.0
             unwrapped._hp_video_camera = True
         for j, (g, color) in enumerate(zip(goals, colors)):
             big = j == active
