@@ -14,9 +14,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen on a machine without a display; set before mujoco loads
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import gymnasium as gym
 import numpy as np

@@ -29,8 +29,19 @@ if TYPE_CHECKING:
 
     from planner_service.planner import TaskPlanner
 
-__all__ = ["CheckpointError", "Policy", "Planner", "PlanResult", "EpisodeResult", "load_policy", "load_planner",
-           "run_episode", "export_policy", "ExportedPolicy", "make_env"]
+__all__ = [
+    "CheckpointError",
+    "EpisodeResult",
+    "ExportedPolicy",
+    "PlanResult",
+    "Planner",
+    "Policy",
+    "export_policy",
+    "load_planner",
+    "load_policy",
+    "make_env",
+    "run_episode",
+]
 
 
 class CheckpointError(ValueError):

@@ -45,7 +45,8 @@ class PlannerSeries:
     """SummaryWriters per task under `log_dir`; `write(book)` adds one point of every series."""
 
     def __init__(self, log_dir: Path) -> None:
-        from torch.utils.tensorboard import SummaryWriter  # tensorboard is a dependency: an ImportError is a broken install
+        # tensorboard is a dependency: an ImportError here is a broken install, and says so
+        from torch.utils.tensorboard import SummaryWriter
 
         self._writer_class = SummaryWriter
         self.log_dir = Path(log_dir)

@@ -7,10 +7,16 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import wait_for
+from trained_checkpoints import (
+    TASK,
+    planner_config,
+    reach_episode,
+    train_planner,
+    train_worker,
+)
+
 from hindsight_planner import CheckpointError, load_planner, load_policy
-from trained_checkpoints import TASK, planner_config, reach_episode, train_planner, train_worker
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from trained_checkpoints import train_worker
 
 from hindsight_planner import export_policy, load_policy
-from trained_checkpoints import train_worker
 
 pytestmark = pytest.mark.timeout(300)
 TOLERANCE = 1e-5  # absolute, on actions in [-1, 1]: float32 rounding of other kernels, nothing more

@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-
 from trained_checkpoints import TASK, train_planner, train_worker
 
 pytestmark = pytest.mark.timeout(300)

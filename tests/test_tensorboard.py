@@ -9,7 +9,6 @@ import threading
 
 import numpy as np
 import pytest
-
 from conftest import wait_for
 from trained_checkpoints import TASK, planner_config, reach_episode
 
@@ -81,7 +80,7 @@ def test_the_planners_series_are_in_tensorboard_while_it_runs(port, client_sessi
             client.publish_episode(path, goal, True, distance_threshold=0.05)
         client.publish_episode(np.zeros((51, 3), np.float32), np.zeros(3, np.float32), False,
                                distance_threshold=0.05)  # never moves: received, not qualified
-        task_status = lambda: (client.status() or {}).get("tasks", {}).get(TASK, {})  # noqa: E731
+        task_status = lambda: (client.status() or {}).get("tasks", {}).get(TASK, {})
         assert wait_for(lambda: task_status().get("ready") and task_status().get("pending_updates") == 0, 60)
         status = task_status()  # training is done: nothing changes from here on but the query counts
         for _ in range(3):

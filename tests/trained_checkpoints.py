@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
 from conftest import wait_for
 
 TASK = "FetchReach-v4"
@@ -56,7 +55,7 @@ def train_planner(port: int, checkpoint_dir: Path, session_factory, episodes: in
         for _ in range(episodes):
             path, goal = reach_episode(rng)
             client.publish_episode(path, goal, True, distance_threshold=0.05)
-        stats = lambda: svc.tasks[TASK].stats() if TASK in svc.tasks else {}  # noqa: E731
+        stats = lambda: svc.tasks[TASK].stats() if TASK in svc.tasks else {}
         assert wait_for(lambda: stats().get("episodes_received") == episodes and stats().get("pending_updates") == 0
                         and stats().get("model_version") == stats().get("train_steps"), 60), stats()
         client.close()
