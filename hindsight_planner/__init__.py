@@ -91,6 +91,9 @@ class Policy:
     net: PolicyNet
     trained_epochs: int
     trained_episodes: int
+    ant_gear: float | None = None  # the env as it was trained on (ant mazes: the motors' gear, the end on a flip)
+    end_on_flip: bool = False
+    subgoal_threshold_factor: float = 2.0  # a subgoal counts as reached within this many x the env's thresholds
 
     def act(self, observation: Mapping[str, np.ndarray], goal: np.ndarray | None = None) -> np.ndarray:
         """The action for observation["observation"] pursuing `goal` (default: observation["desired_goal"]; a
@@ -192,8 +195,10 @@ def load_policy(run_or_checkpoint_dir: str | Path, worker: int = 0) -> Policy:
     net = PolicyNet(actor, norms["obs_norm"].mean, norms["obs_norm"].std, norms["goal_norm"].mean,
                     norms["goal_norm"].std, float(ddpg.get("clip_obs", 200.0)), float(ddpg.get("clip_norm", 5.0)))
     net.eval()
+    saved = meta["config"]
     return Policy(env, obs_dim, goal_dim, action_dim, float(max_u), directory, net, int(meta.get("epoch", 0)),
-                  int(meta.get("episodes", 0)))
+                  int(meta.get("episodes", 0)), saved.get("ant_gear"), bool(saved.get("end_on_flip", False)),
+                  float(saved.get("subgoal_threshold_factor", 2.0)))
 
 
 # ---------------------------------------------------------------------------------------------- the planner
@@ -316,12 +321,16 @@ def load_planner(checkpoint_dir: str | Path, task: str | None = None, reverse_de
 
 
 # ---------------------------------------------------------------------------------------------- episodes
-def make_env(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
-    """The env a policy was trained on, as the workers make it (our mazes and restricted Fetch tasks registered,
-    an ant maze's wrappers); `kwargs` go to gymnasium.make (render_mode="rgb_array", width=, height=, ...)."""
+def make_env(env: str | Policy, seed: int | None = None, **kwargs: Any) -> gym.Env:
+    """An env as the workers make it (our mazes and restricted Fetch tasks registered, an ant maze's wrappers): by
+    id, or a Policy's, as it was trained on (an ant maze's gear and end on a flip). `kwargs` go to gymnasium.make
+    (render_mode="rgb_array", width=, height=, max_episode_steps=, ...)."""
     from agent_worker.envs import make_env as make_worker_env
 
-    return make_worker_env(env_id, seed=seed, **kwargs)
+    if isinstance(env, Policy):
+        kwargs = {"ant_gear": env.ant_gear, "end_on_flip": env.end_on_flip, **kwargs}
+        env = env.env
+    return make_worker_env(env, seed=seed, **kwargs)
 
 
 @dataclass(frozen=True)
@@ -336,10 +345,11 @@ class EpisodeResult:
 
 def run_episode(policy: Policy, planner: Planner | None = None, seed: int | None = None,
                 video: str | Path | None = None, video_size: tuple[int, int] = (480, 480),
-                subgoal_threshold_factor: float = 2.0) -> EpisodeResult:
-    """One deterministic episode of the policy's env, with the planner's subgoals (Algorithm 1: pursue each until
-    it is within `subgoal_threshold_factor` x the env's thresholds, then the next, then the goal), and with
-    `video` an MP4 of it: the goal and subgoals drawn, the pursued one large."""
+                subgoal_threshold_factor: float | None = None) -> EpisodeResult:
+    """One deterministic episode of the policy's env as it was trained on, with the planner's subgoals (Algorithm
+    1: pursue each until it is within `subgoal_threshold_factor` x the env's thresholds, default the one the policy
+    trained with, then the next, then the goal), and with `video` an MP4 of it: the goal and subgoals drawn, the
+    pursued one large."""
     from agent_worker.envs import env_info
     from agent_worker.video import play_episode, write_video
 
@@ -347,7 +357,8 @@ def run_episode(policy: Policy, planner: Planner | None = None, seed: int | None
         raise ValueError(f"the planner in {planner.source} plans {planner.goal_dim}-D goals ({planner.task}), the "
                          f"policy in {policy.source} pursues {policy.goal_dim}-D ones ({policy.env})")
     kwargs = {} if video is None else {"render_mode": "rgb_array", "width": video_size[0], "height": video_size[1]}
-    env = make_env(policy.env, seed=seed, **kwargs)
+    env = make_env(policy, seed=seed, **kwargs)
+    factor = policy.subgoal_threshold_factor if subgoal_threshold_factor is None else subgoal_threshold_factor
     try:
         info = env_info(env)
 
@@ -355,7 +366,7 @@ def run_episode(policy: Policy, planner: Planner | None = None, seed: int | None
             return policy.act({"observation": obs, "desired_goal": goal})
 
         played = play_episode(env, act, planner.plan if planner is not None else None, info.geometry,
-                              subgoal_threshold_factor, seed=seed, render=video is not None)
+                              factor, seed=seed, render=video is not None)
     finally:
         env.close()
     path = write_video(played.frames, Path(video)) if video is not None else None

@@ -140,3 +140,26 @@ def test_a_missing_corrupt_or_foreign_planner_checkpoint_is_named_with_what_is_w
     torch.save({"planner": {**state, "model": hand["model"]}}, tmp_path / "FetchPush-v4" / "planner.pt")
     with pytest.raises(CheckpointError, match="its network takes goals of size 7, its settings say 3"):
         load_planner(tmp_path, "FetchPush-v4")
+
+
+def test_an_episode_is_played_on_the_env_as_the_policy_was_trained_on(worker_run):
+    import dataclasses
+
+    from hindsight_planner import make_env, run_episode
+
+    policy = load_policy(worker_run)
+    assert (policy.ant_gear, policy.end_on_flip, policy.subgoal_threshold_factor) == (None, False, 2.0)
+    episode = run_episode(policy, seed=3)
+    assert episode.steps == 50 and episode.subgoals.shape == (0, 3) and episode.subgoals_reached == 0
+    assert isinstance(episode.success, bool) and episode.video is None
+    # The same episode by hand: the policy's actions on make_env(policy)'s env, reset with the same seed.
+    env = make_env(policy, seed=3)
+    obs, _ = env.reset(seed=3)
+    for _ in range(50):
+        obs, _, _, _, info = env.step(policy.act(obs))
+    assert bool(info["is_success"]) == episode.success
+    np.testing.assert_array_equal(obs["desired_goal"].astype(np.float32), episode.desired_goal)
+    # An ant policy's env is the ant it was trained on (its gear), not gymnasium's.
+    ant = dataclasses.replace(policy, env="AntMazeU-v5", ant_gear=60.0, end_on_flip=True)
+    gear = make_env(ant).unwrapped.ant_env.model.actuator_gear[:, 0]
+    assert np.all(gear == 60.0)

@@ -95,3 +95,15 @@ def test_hp_eval_reports_success_with_and_without_a_planner_checkpoints_subgoals
     with pytest.raises(SystemExit) as exit_info:
         hp_eval(["--checkpoint", str(ckpt), "--planner-checkpoint", str(tmp_path / "none")])
     assert exit_info.value.code == 2 and f"{tmp_path / 'none'}: no such file" in capsys.readouterr().err
+
+
+def test_hp_eval_help_documents_its_flags():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "hindsight_planner", "--help"], capture_output=True, text=True,
+                         check=True).stdout
+    for flag in ("--checkpoint", "--planner-checkpoint", "--episodes", "--video", "--video-episodes", "--video-size",
+                 "--reverse-decoding"):
+        assert flag in out, flag
+    assert "without any service" in out
