@@ -62,6 +62,10 @@ def test_a_missing_corrupt_or_foreign_policy_checkpoint_is_named_with_what_is_wr
         load_policy(tmp_path)
     ckpt = tmp_path / "ckpt"
     shutil.copytree(worker_run / "worker-0" / "checkpoint", ckpt)
+    # Only meta.json and policy.pt are read: the training state and the replay may be anything, or gone.
+    (ckpt / "training.pt").write_bytes(b"not a torch file")
+    (ckpt / "replay.npz").unlink()
+    assert load_policy(ckpt).source == ckpt
     (ckpt / "policy.pt").write_bytes((ckpt / "policy.pt").read_bytes()[:200])  # torn
     with pytest.raises(CheckpointError, match=r"policy\.pt: unreadable or corrupt") as err:
         load_policy(ckpt)
