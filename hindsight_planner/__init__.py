@@ -400,12 +400,18 @@ def export_policy(policy: Policy, directory: str | Path, onnx: bool = True) -> E
         levels = [lg.level for lg in loggers]
         for lg in loggers:
             lg.setLevel(logging.ERROR)
+        # Its progress bars would start tqdm's monitor thread, which lives to the end of the process: a process
+        # with a second thread no longer forks (the planner's trainer process is forked from a single thread).
+        from tqdm import tqdm
+
+        monitor_interval, tqdm.monitor_interval = tqdm.monitor_interval, 0
         try:
             # From the program above: traced once, the same graph in both files.
             torch.onnx.export(program, example, onnx_path, input_names=["observation", "goal"],
                               output_names=["action"], opset_version=18, dynamo=True, external_data=False,
                               verbose=False)
         finally:
+            tqdm.monitor_interval = monitor_interval
             for lg, level in zip(loggers, levels):
                 lg.setLevel(level)
     return ExportedPolicy(pt2, onnx_path)

@@ -22,8 +22,14 @@ def random_observations(n: int, obs_dim: int, goal_dim: int) -> tuple[np.ndarray
 
 
 def test_the_exported_programs_act_as_the_loaded_policy_on_1000_random_observations(tmp_path):
+    import threading
+
     policy = load_policy(train_worker(tmp_path / "run"))
+    threads = set(threading.enumerate())
     exported = export_policy(policy, tmp_path / "exported")
+    # No thread left behind (the exporter's progress bars start tqdm's monitor): the planner's trainer process is
+    # forked only from a process with one thread.
+    assert set(threading.enumerate()) == threads
     obs, goals = random_observations(1000, policy.obs_dim, policy.goal_dim)
     expected = policy.act({"observation": obs, "desired_goal": goals})
     assert np.abs(expected).max() <= 1.0 and len(np.unique(expected.round(3), axis=0)) > 100
