@@ -28,9 +28,18 @@ def gl():
 
 
 def read_video(path):
+    import threading
+
     import imageio.v3 as iio
 
-    return iio.imread(path)
+    from conftest import wait_for
+
+    threads = threading.active_count()
+    frames = iio.imread(path)
+    # imageio-ffmpeg's reader leaves its log thread to end with ffmpeg; a later test in this process may fork
+    # the planner's trainer, which wants one thread.
+    wait_for(lambda: threading.active_count() <= threads, 10)
+    return frames
 
 
 def test_a_fetchreach_episode_is_written_as_an_mp4_with_its_goals_drawn(gl, tmp_path):
