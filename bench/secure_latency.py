@@ -42,12 +42,13 @@ def settings(secure: bool, pki_dir: Path) -> tuple[ZenohSettings, ZenohSettings]
     if not secure:
         return (ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]),
                 ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
-    pki = make_run_pki(pki_dir)
-    p, w = pki.identities["planner"], pki.identities["worker"]
+    pki = make_run_pki(pki_dir, clients=("bench",))
+    p, w = pki.identities["planner"], pki.identities["bench"]
     return (ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], security=FabricSecurity(
-                tls_ca=pki.ca, tls_cert=p.cert, tls_key=p.key, users_file=pki.users_file, access_control=True)),
+                tls_ca=pki.ca, tls_cert=p.cert, tls_key=p.key, users_file=pki.users_file, access_control=True,
+                worker_identities=["bench"])),
             ZenohSettings(mode="client", connect=[f"tls/localhost:{port}"], security=FabricSecurity(
-                tls_ca=pki.ca, tls_cert=w.cert, tls_key=w.key, user="worker", password_file=w.password_file)))
+                tls_ca=pki.ca, tls_cert=w.cert, tls_key=w.key, user=w.name, password_file=w.password_file)))
 
 
 def measure(secure: bool, n: int) -> tuple[float, float]:

@@ -85,34 +85,49 @@ class RunConfig:
     secure: bool = False
     """Secure fabric: make a throw-away CA, certificates and passwords for this run (<run_dir>/pki) and run
     Zenoh with mutual TLS on tls/localhost:<port>, user/password authentication, and the planner's access
-    control (only workers put episodes; only the planner serves plans)."""
+    control: one identity per process (each worker, the planner, the status watcher), each allowed only its
+    role (docs/security.md)."""
 
 
 @dataclass(frozen=True)
 class Fabric:
     """How this run's processes reach the planner: its endpoint and, on a secure fabric, the flags that
-    carry each role's credentials."""
+    carry each process's own credentials (one identity per worker, one for the status watcher)."""
     endpoint: str
     planner_flags: tuple[str, ...] = ()
-    worker_flags: tuple[str, ...] = ()
+    worker_flags: tuple[tuple[str, ...], ...] = ()
     watch_security: FabricSecurity = field(default_factory=FabricSecurity)
+
+    def flags_of_worker(self, i: int) -> tuple[str, ...]:
+        return self.worker_flags[i] if self.worker_flags else ()
+
+
+def worker_id_of(i: int) -> str:
+    return f"worker-{i}"
 
 
 def make_fabric(c: RunConfig, run_dir: Path, port: int) -> Fabric:
     if not c.secure:
         return Fabric(f"tcp/127.0.0.1:{port}")
     from launcher.certs import make_run_pki
+    from protocol.zenoh_config import PLANNER_IDENTITY, WATCH_IDENTITY
 
-    pki = make_run_pki(run_dir / "pki")
-    planner, worker = pki.identities["planner"], pki.identities["worker"]
-    worker_security = FabricSecurity(tls_ca=pki.ca, tls_cert=worker.cert, tls_key=worker.key, user=worker.name,
-                                     password_file=worker.password_file)
+    workers = [worker_id_of(i) for i in range(c.workers)]
+    pki = make_run_pki(run_dir / "pki", clients=(*workers, WATCH_IDENTITY))
+    planner, watch = pki.identities[PLANNER_IDENTITY], pki.identities[WATCH_IDENTITY]
+
+    def flags(name: str) -> tuple[str, ...]:
+        ident = pki.identities[name]
+        return ("--tls-ca", str(pki.ca), "--tls-cert", str(ident.cert), "--tls-key", str(ident.key),
+                "--user", ident.name, "--password-file", str(ident.password_file))
+
     return Fabric(f"tls/localhost:{port}",
                   planner_flags=("--tls-ca", str(pki.ca), "--tls-cert", str(planner.cert), "--tls-key", str(planner.key),
-                                 "--users-file", str(pki.users_file), "--access-control"),
-                  worker_flags=("--tls-ca", str(pki.ca), "--tls-cert", str(worker.cert), "--tls-key", str(worker.key),
-                                "--user", worker.name, "--password-file", str(worker.password_file)),
-                  watch_security=worker_security)
+                                 "--users-file", str(pki.users_file), "--access-control",
+                                 "--worker-identities", *workers, "--controller-identities", WATCH_IDENTITY),
+                  worker_flags=tuple(flags(w) for w in workers),
+                  watch_security=FabricSecurity(tls_ca=pki.ca, tls_cert=watch.cert, tls_key=watch.key,
+                                                user=watch.name, password_file=watch.password_file))
 
 
 def free_port() -> int:
@@ -149,7 +164,7 @@ def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvou
                    security_flags: tuple[str, ...] = ()) -> list[str]:
     cmd = [sys.executable, "-m", "agent_worker", "--env", c.env, "--seed", str(c.seed + i),
            "--epochs", str(c.epochs), "--cycles", str(c.cycles), "--planner", c.planner.value,
-           "--connect", endpoint, "--worker-id", f"worker-{i}", "--run-dir", str(run_dir / f"worker-{i}"),
+           "--connect", endpoint, "--worker-id", worker_id_of(i), "--run-dir", str(run_dir / f"worker-{i}"),
            "--no-progress"]
     if in_group(c):
         if rendezvous_port is None:
@@ -329,7 +344,7 @@ class Supervisor:
         if not self.workers:
             self.workers = [Child(f"worker-{i}", [], self.run_dir / f"worker-{i}" / "stdout.log") for i in range(c.workers)]
         for i, w in enumerate(self.workers):
-            w.command = worker_command(c, i, self.endpoint, self.run_dir, rendezvous, self.fabric.worker_flags)
+            w.command = worker_command(c, i, self.endpoint, self.run_dir, rendezvous, self.fabric.flags_of_worker(i))
             w.start()
 
     def check_workers(self) -> bool:

@@ -12,6 +12,7 @@ import tyro
 from planner_service.config import PlannerServiceConfig
 from planner_service.planner import parse_task_settings
 from planner_service.service import run
+from protocol.zenoh_config import check_fail_open
 
 
 def main_config(config: PlannerServiceConfig) -> None:
@@ -34,6 +35,7 @@ def parse_args(argv: list[str] | None = None) -> PlannerServiceConfig:
                                   "queries over Zenoh (by default it is also the Zenoh router).")
     try:
         parse_task_settings(config.task_settings)
+        check_fail_open(config.zenoh)  # a fail-open fabric is refused before anything starts
     except ValueError as exc:
         print(f"hp-planner: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -53,7 +53,8 @@ class PlannerServiceConfig:
     """Seconds between handing the heap's freed memory back to the OS (glibc malloc_trim; 0: never). Payloads of
     very different sizes leave the allocator holding freed memory, which otherwise shows as RSS growth."""
     max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
-    """Largest accepted message in bytes (checked before decoding; Zenoh itself drops oversized messages silently)."""
+    """Largest accepted message in bytes: Zenoh drops a longer one as it arrives (its receive limit, set from this),
+    and the payload is checked again before decoding."""
     max_queue: int = 200_000
     """Episodes waiting for ingestion before new ones are refused (code overloaded)."""
     max_queue_bytes: int = 256 * 2**20

@@ -176,13 +176,17 @@ class Repair:
                 self._tries.pop(key, None)
                 log.warning("gave up on seqs %d..%d of %s/%s", from_seq, holes_above - 1, task, worker_id)
                 return 0
-        payload = codec.encode(m.ReplayRequest(from_seq=from_seq, max_count=2000, stream=stream))
+        payload = codec.encode(m.ReplayRequest(from_seq=from_seq, max_count=m.MAX_REPLAY_EPISODES, stream=stream))
         replies = self.session.get(keys.replay_key(self.prefix, task, worker_id), payload=payload, timeout=2.0,
                                    consolidation=zenoh.ConsolidationMode.NONE)
-        got, first_seq, first_stream = 0, None, None
+        got, first_seq, first_stream, read = 0, None, None, 0
         for r in replies:
             if r.ok is None:
                 continue
+            read += 1
+            if read > m.MAX_REPLAY_EPISODES:  # more than was asked for: the rest is not read
+                self.book.invalid["replay:too_many_replies"] += 1
+                break
             data = r.ok.payload.to_bytes()
             try:
                 msg = codec.decode_episode(data, max_payload_bytes=self.max_payload_bytes)

@@ -118,7 +118,8 @@ class PlannerService:
         self.checkpoints.restore()
         if self.trainer is not None:
             self.trainer.start()  # before the Zenoh session and the threads: see TrainerProcess.start
-        self.session = self.repair.session = zenoh.open(make_zenoh_config(self.cfg.zenoh, self.cfg.prefix))
+        self.session = self.repair.session = zenoh.open(make_zenoh_config(self.cfg.zenoh, self.cfg.prefix,
+                                                                              self.cfg.max_payload_bytes))
         s, p = self.session, self.prefix
         self._decl.append(s.declare_subscriber(keys.all_episodes_key(p), self.on_episode))
         self._decl.append(s.declare_queryable(keys.all_subgoals_key(p), self.queries.on_subgoal_query))

@@ -79,7 +79,7 @@ class PlannerClient:
                 if seq >= from_seq:
                     query.reply(query.key_expr, data)
                     n += 1
-                    if n >= req.max_count:
+                    if n >= min(req.max_count, m.MAX_REPLAY_EPISODES):
                         break
             self.counters["replayed"] += n
         except m.ProtocolError as e:

@@ -269,8 +269,8 @@ def decode_replay_request(payload: bytes) -> m.ReplayRequest:
     obj = _unpack(payload, 4096)
     _expect_type(obj, m.T_REPLAY_REQUEST)
     max_count = _get(obj, "max_count", int)
-    if not 0 <= max_count <= MAX_SEQ:
-        raise ProtocolError(m.BAD_FIELD, f"max_count must be in 0..2^53-1, got {max_count}")
+    if not 0 <= max_count <= m.MAX_REPLAY_EPISODES:
+        raise ProtocolError(m.BAD_FIELD, f"max_count must be in 0..{m.MAX_REPLAY_EPISODES}, got {max_count}")
     return m.ReplayRequest(from_seq=_get_seq(obj, "from_seq"), max_count=max_count,
                            stream=_get_str(obj, "stream", required=False, default="", chunk=True))
 

@@ -109,6 +109,11 @@ class StatusReply:
                 "invalid": self.invalid, "memory": self.memory}
 
 
+# A replay request asks for at most this many episodes, a worker answers with at most this many and the planner
+# reads at most this many replies to one request: one request cannot make either side move a whole cache.
+MAX_REPLAY_EPISODES = 2000
+
+
 @dataclass
 class ReplayRequest:
     """Service -> worker: resend the cached episodes with seq >= from_seq (at most max_count)."""
