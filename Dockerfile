@@ -27,8 +27,13 @@ COPY agent_worker ./agent_worker
 COPY launcher ./launcher
 RUN pip install --no-deps . && hp-worker --help > /dev/null && hp-planner --help > /dev/null
 
-# Non-root, with the data volumes writable (/pki: the fabric's certificates, see docker-compose.yml).
-RUN useradd --create-home hp && mkdir -p /data /runs /pki && chown hp /data /runs /pki
+# Non-root. Compose runs each service as a user of its own (docker-compose.yml): the planner (10001) owns /data,
+# the agents (10002) own /runs, so a fresh volume there is writable by its service only; /pki holds one
+# directory per identity, each made and owned by the pki service.
+RUN useradd --create-home hp \
+ && useradd --uid 10001 --create-home hp-planner && useradd --uid 10002 --create-home hp-agent \
+ && useradd --uid 10004 --create-home hp-rendezvous \
+ && mkdir -p /data /runs /pki && chown hp-planner /data && chown hp-agent /runs && chmod 700 /data /runs
 USER hp
-VOLUME ["/data", "/runs", "/pki"]
+VOLUME ["/data", "/runs"]
 CMD ["hp-planner", "--help"]

@@ -1,6 +1,7 @@
 # Hindsight Planner on Docker: a Zenoh router, the planner service and N agent workers,
 # all Zenoh clients of the router, multicast scouting off everywhere, on a secure fabric: mutual
-# TLS, passwords and an access control, from the certificates the `pki` service makes. The N agents are ONE
+# TLS, passwords and an access control, from the certificates the `pki` service makes; each service
+# sees only its own identity's files and runs as its own user (docs/security.md). The N agents are ONE
 # training group (one policy, gradients averaged by torch.distributed): each agent's torchrun
 # meets the others at the `rendezvous` service, and they start once HP_GROUP_SIZE have arrived.
 #
@@ -17,17 +18,30 @@ name: hindsight-planner
 x-hp-image: &hp-image
   image: hindsight-planner:0.1.0
   build: .
+  # No process gains privileges (setuid binaries, file capabilities) and none keeps a Linux capability:
+  # an exploited service is an unprivileged user with its own files only.
+  security_opt: ["no-new-privileges:true"]
+  cap_drop: [ALL]
 
 services:
   pki:
     <<: *hp-image
-    # The fabric's CA, a certificate, key and password per identity (router, planner, worker) and the
-    # router's configuration (mutual TLS, passwords, the access control), in the `pki` volume. It makes only
-    # what is missing: a restarted stack keeps its identities; to bring your own CA, put ca.pem and the
-    # <identity>.pem/.key/.password files and users.txt in the volume before the first `up`.
-    command: ["python", "-m", "launcher.certs", "--out", "/pki", "--prefix", "${HP_PREFIX:-hp}"]
+    # The fabric's CA (its key in pki-ca, which only this service mounts) and, per identity (router, planner,
+    # agent, hp-query), a certificate, key and password in a volume of its own, owned by the user the service
+    # of that identity runs as; the router's also holds users.txt and its configuration (mutual TLS, passwords,
+    # the access control). Each service mounts only its own identity's volume. At every start it keeps what is
+    # there and issues again a certificate that is missing or has under 30 days left (docs/security.md).
+    command: ["python", "-m", "launcher.certs", "--out", "/pki", "--prefix", "${HP_PREFIX:-hp}",
+              "--owners", "router:10010", "planner:10001", "agent:10002", "hp-query:10003"]
+    # root, to hand each identity's files to its service's user; only the capabilities that takes
+    user: "0:0"
+    cap_add: [CHOWN, DAC_OVERRIDE, FOWNER]
     volumes:
-      - pki:/pki
+      - pki-ca:/pki/ca
+      - pki-router:/pki/router
+      - pki-planner:/pki/planner
+      - pki-agent:/pki/agent
+      - pki-query:/pki/hp-query
     restart: "no"
 
   router:
@@ -35,14 +49,17 @@ services:
     image: eclipse/zenoh:1.10.2
     # TLS only, with mutual authentication; every session also needs a user and password, and the access
     # control lets only the worker identity put episodes and only the planner serve subgoals and status.
-    command: ["-c", "/pki/router.json5", "-l", "tls/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
+    command: ["-c", "/pki/router/router.json5", "-l", "tls/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
+    user: "10010:10010"
+    security_opt: ["no-new-privileges:true"]
+    cap_drop: [ALL]
     volumes:
-      - pki:/pki:ro
+      - pki-router:/pki/router:ro
     depends_on:
       pki:
         condition: service_completed_successfully
     # Published on this host's loopback only. HP_ROUTER_BIND=0.0.0.0 opens it to the network: a client then
-    # still needs a certificate of the fabric's CA and a password (hp-query --tls-ca ... --user worker ...).
+    # still needs a certificate of the fabric's CA and its password (hp-query --tls-ca ... --user hp-query ...).
     ports:
       - "${HP_ROUTER_BIND:-127.0.0.1}:${HP_ROUTER_PORT:-7447}:7447"
     # Healthy once it listens on its port (7447 = 0x1D17 in /proc/net/tcp: no probe connection, so no failed TLS
@@ -64,15 +81,15 @@ services:
       - --connect
       - tls/router:7447
       - --tls-ca
-      - /pki/ca.pem
+      - /pki/planner/ca.pem
       - --tls-cert
-      - /pki/planner.pem
+      - /pki/planner/planner.pem
       - --tls-key
-      - /pki/planner.key
+      - /pki/planner/planner.key
       - --user
       - planner
       - --password-file
-      - /pki/planner.password
+      - /pki/planner/planner.password
       - --prefix
       - ${HP_PREFIX:-hp}
       # None: each task's own, the paper's (2 for the Hand tasks' position + quaternion goals, 4 for the rest).
@@ -92,14 +109,15 @@ services:
       # (the default here): it keeps its share beside agents on the same host, which would otherwise starve it.
       - --trainer-priority
       - ${HP_TRAINER_PRIORITY:-normal}
+    user: "10001:10001"
     volumes:
       - planner-data:/data
-      - pki:/pki:ro
+      - pki-planner:/pki/planner:ro
     # Healthy when it answers a status query through the router (so the router routes, too).
     healthcheck:
       test: ["CMD", "hp-query", "--status", "--connect", "tls/router:7447", "--prefix", "${HP_PREFIX:-hp}", "--timeout-s", "3",
-             "--tls-ca", "/pki/ca.pem", "--tls-cert", "/pki/planner.pem", "--tls-key", "/pki/planner.key",
-             "--user", "planner", "--password-file", "/pki/planner.password"]
+             "--tls-ca", "/pki/planner/ca.pem", "--tls-cert", "/pki/planner/planner.pem",
+             "--tls-key", "/pki/planner/planner.key", "--user", "planner", "--password-file", "/pki/planner/planner.password"]
       interval: 5s
       timeout: 15s
       retries: 24
@@ -115,6 +133,7 @@ services:
     <<: *hp-image
     # The key-value store the agents' torchrun meets at (none of the identical replicas can host it).
     command: ["hp-worker", "rendezvous", "--port", "29400"]
+    user: "10004:10004"
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 29400), 2)"]
       interval: 2s
@@ -146,16 +165,17 @@ services:
       - ${HP_PLANNER:-on}
       - --connect
       - tls/router:7447
+      # The replicas are one training group (one policy): they share the `agent` identity (docs/security.md).
       - --tls-ca
-      - /pki/ca.pem
+      - /pki/agent/ca.pem
       - --tls-cert
-      - /pki/worker.pem
+      - /pki/agent/agent.pem
       - --tls-key
-      - /pki/worker.key
+      - /pki/agent/agent.key
       - --user
-      - worker
+      - agent
       - --password-file
-      - /pki/worker.password
+      - /pki/agent/agent.password
       - --prefix
       - ${HP_PREFIX:-hp}
       # -1: each replica derives its seed from its worker id (its container hostname).
@@ -169,9 +189,10 @@ services:
     # Under torchrun the worker's id (and so its run directory) is <container hostname>-l0, which a
     # restart of the process or of the container keeps: it resumes its own checkpoint.
     working_dir: /runs
+    user: "10002:10002"
     volumes:
       - agent-runs:/runs
-      - pki:/pki:ro
+      - pki-agent:/pki/agent:ro
     # Agents start once the planner answers and the rendezvous accepts: none trains a first epoch
     # without plans because the planner was still loading.
     depends_on:
@@ -187,4 +208,9 @@ services:
 volumes:
   planner-data:
   agent-runs:
-  pki:
+  # one volume per identity: a service mounts its own only
+  pki-ca:
+  pki-router:
+  pki-planner:
+  pki-agent:
+  pki-query:

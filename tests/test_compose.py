@@ -36,7 +36,7 @@ def test_router_pinned_to_our_zenoh_version_with_multicast_off():
     assert Version(tag).release[:2] == Version(importlib.metadata.version("eclipse-zenoh")).release[:2]
     assert "--no-multicast-scouting" in router["command"]
     cmd = router["command"]
-    assert cmd[cmd.index("-l") + 1] == "tls/0.0.0.0:7447" and cmd[cmd.index("-c") + 1] == "/pki/router.json5"
+    assert cmd[cmd.index("-l") + 1] == "tls/0.0.0.0:7447" and cmd[cmd.index("-c") + 1] == "/pki/router/router.json5"
     # healthy when a socket listens on the port it is told to listen on (hex, as /proc/net/tcp writes it)
     check = router["healthcheck"]["test"][1]
     assert int(re.search(r":([0-9A-F]{4}) ", check).group(1), 16) == int(cmd[cmd.index("-l") + 1].rsplit(":", 1)[1])
@@ -57,18 +57,21 @@ def test_the_pki_service_makes_every_file_the_others_name_and_a_router_config_ze
     config = tyro.cli(PkiConfig, args=argv[3:])
     assert config.out == Path("/pki")
     config.out = tmp_path
-    write_fabric_pki(config)
-    named = set(re.findall(r"/pki/([\w.]+)", (ROOT / "docker-compose.yml").read_text()))
-    assert {"router.json5", "ca.pem", "planner.key", "worker.password"} <= named
-    assert all((tmp_path / name).is_file() for name in named), named - {p.name for p in tmp_path.iterdir()}
-    router = json.loads((tmp_path / "router.json5").read_text())
+    write_fabric_pki(config, log=lambda msg: None)
+    named = set(re.findall(r"/pki/([\w.-]+/[\w.-]+)", (ROOT / "docker-compose.yml").read_text()))
+    assert {"router/router.json5", "planner/ca.pem", "planner/planner.key", "agent/agent.password"} <= named
+    assert all((tmp_path / name).is_file() for name in named), sorted(n for n in named if not (tmp_path / n).is_file())
+    router = json.loads((tmp_path / "router" / "router.json5").read_text())
     assert router["transport"]["link"]["tls"]["enable_mtls"] is True
-    assert router["transport"]["auth"]["usrpwd"]["dictionary_file"] == str(tmp_path / "users.txt")
+    assert router["transport"]["link"]["tls"]["close_link_on_expiration"] is True
+    # paths as the router's container sees its volume
+    assert router["transport"]["auth"]["usrpwd"]["dictionary_file"] == "/pki/router/users.txt"
     assert router["access_control"]["default_permission"] == "deny"
-    zenoh.Config.from_file(str(tmp_path / "router.json5"))  # raises on a key zenoh does not know
-    before = (tmp_path / "ca.pem").read_bytes()
-    write_fabric_pki(config)  # a restarted stack keeps its identities
-    assert (tmp_path / "ca.pem").read_bytes() == before
+    assert router["transport"]["link"]["rx"]["max_message_size"] < 2 * 2**20  # not Zenoh's 1 GiB
+    zenoh.Config.from_file(str(tmp_path / "router" / "router.json5"))  # raises on a key zenoh does not know
+    before = {p: p.read_bytes() for p in tmp_path.glob("*/*.pem")}
+    write_fabric_pki(config, log=lambda msg: None)  # a restarted stack keeps its identities
+    assert {p: p.read_bytes() for p in tmp_path.glob("*/*.pem")} == before
 
 
 def agent_argv() -> tuple[list[str], list[str]]:
@@ -108,10 +111,11 @@ def test_service_commands_parse_with_our_clis(service):
     assert connect == ["tls/router:7447"]
     assert "router" in waits_for(service)
     security = config.security if service == "agent" else config.zenoh.security
-    identity = "worker" if service == "agent" else "planner"
+    identity = "agent" if service == "agent" else "planner"
+    d = Path("/pki") / identity
     assert (security.user, security.tls_ca, security.tls_cert, security.password_file) == (
-        identity, Path("/pki/ca.pem"), Path(f"/pki/{identity}.pem"), Path(f"/pki/{identity}.password"))
-    assert "pki:/pki:ro" in spec["volumes"]
+        identity, d / "ca.pem", d / f"{identity}.pem", d / f"{identity}.password")
+    assert f"pki-{identity}:/pki/{identity}:ro" in spec["volumes"]
 
 
 def waits_for(service: str) -> set[str]:
@@ -156,4 +160,65 @@ def test_dockerfile_installs_the_project_and_copies_every_package():
     # the CPU wheel by default: PyPI's torch is the CUDA build, a 5.9 GB image
     assert "ARG PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu" in text
     volumes = {v.split(":")[1] for s in ("planner", "agent") for v in COMPOSE["services"][s]["volumes"]}
-    assert volumes <= {"/data", "/runs", "/pki"}
+    assert volumes == {"/data", "/runs", "/pki/planner", "/pki/agent"}
+
+
+def pki_volumes() -> dict[str, str]:
+    """Each pki-* volume -> the identity directory the pki service writes into it."""
+    mounts = dict(v.split(":")[:2] for v in COMPOSE["services"]["pki"]["volumes"])
+    assert all(path.startswith("/pki/") for path in mounts.values()), mounts
+    return {volume: path.removeprefix("/pki/") for volume, path in mounts.items()}
+
+
+def test_each_service_mounts_only_its_own_identity_and_an_agent_cannot_read_the_planners_key(tmp_path):
+    """The pki service's command writes into a directory per volume, as compose would; then, for every service,
+    the files its volumes hold are all it can read: the agent reaches no key but its own."""
+    from launcher.certs import PkiConfig, write_fabric_pki
+
+    import tyro
+    config = tyro.cli(PkiConfig, args=[interpolate(a) for a in COMPOSE["services"]["pki"]["command"]][3:])
+    config.out = tmp_path
+    write_fabric_pki(config, log=lambda msg: None)
+    dirs = pki_volumes()
+    assert set(dirs.values()) == {"ca", "router", "planner", "agent", "hp-query"}
+
+    def readable(service: str) -> set[str]:
+        found = set()
+        for v in COMPOSE["services"][service].get("volumes", []):
+            volume, _, rest = v.partition(":")
+            if volume in dirs:
+                assert rest.endswith(":ro"), f"{service} mounts {volume} writable"
+                found |= {p.name for p in (tmp_path / dirs[volume]).iterdir()}
+        return found
+
+    agent, planner, router = readable("agent"), readable("planner"), readable("router")
+    assert agent == {"ca.pem", "agent.pem", "agent.key", "agent.password"}
+    assert planner == {"ca.pem", "planner.pem", "planner.key", "planner.password"}
+    assert router == {"ca.pem", "router.pem", "router.key", "router.password", "users.txt", "router.json5"}
+    assert readable("rendezvous") == set()
+    assert not {"planner.key", "planner.password", "router.key", "users.txt", "ca.key"} & agent
+    # nothing but the pki service mounts the CA's key
+    assert [s for s, spec in COMPOSE["services"].items() if any(v.startswith("pki-ca:") for v in spec.get("volumes", []))] \
+        == ["pki"]
+
+
+def test_services_run_as_distinct_users_without_privileges():
+    services = COMPOSE["services"]
+    for name, spec in services.items():
+        assert "no-new-privileges:true" in spec.get("security_opt", []), name
+        assert spec.get("cap_drop") == ["ALL"], name
+        assert not spec.get("privileged", False), name
+    users = {name: spec.get("user") for name, spec in services.items()}
+    assert users["pki"] == "0:0" and set(services["pki"]["cap_add"]) == {"CHOWN", "DAC_OVERRIDE", "FOWNER"}
+    assert all("cap_add" not in spec for name, spec in services.items() if name != "pki")
+    others = {n: u for n, u in users.items() if n != "pki"}
+    assert None not in others.values() and not any(u.split(":")[0] == "0" for u in others.values()), others
+    assert len(set(others.values())) == len(others), others
+    # the pki service gives each identity's files to the user of the service that mounts them
+    argv = [interpolate(a) for a in services["pki"]["command"]]
+    owners = dict(o.split(":") for o in argv[argv.index("--owners") + 1:])
+    for name, spec in services.items():
+        for v in spec.get("volumes", []):
+            identity = pki_volumes().get(v.split(":")[0])
+            if name != "pki" and identity is not None:
+                assert owners[identity] == spec["user"].split(":")[0], (name, identity)

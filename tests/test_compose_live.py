@@ -134,12 +134,20 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
         published = stack("port", "router", "7447").stdout.strip()
         assert published == f"127.0.0.1:{stack.port}", published  # loopback only unless HP_ROUTER_BIND says so
 
-        # The fabric is secure: the host's client presents the worker identity the pki service made.
+        # The fabric is secure: the host's client presents the hp-query identity the pki service made (in a
+        # volume no running service mounts; copied out of the finished pki container).
         pki = tmp_path / "pki"
-        _run(["docker", "cp", f"{stack.container('planner')}:/pki", str(pki)], 60)
+        _run(["docker", "cp", f"{stack.container('pki')}:/pki/hp-query", str(pki)], 60)
         settings = ZenohSettings(mode="client", connect=[f"tls/localhost:{stack.port}"], security=FabricSecurity(
-            tls_ca=pki / "ca.pem", tls_cert=pki / "worker.pem", tls_key=pki / "worker.key", user="worker",
-            password_file=pki / "worker.password"))
+            tls_ca=pki / "ca.pem", tls_cert=pki / "hp-query.pem", tls_key=pki / "hp-query.key", user="hp-query",
+            password_file=pki / "hp-query.password"))
+        # Each service sees its own identity only, as its own user: an agent cannot read the planner's key.
+        agent = stack.container("agent", 1)
+        assert _run(["docker", "exec", agent, "id", "-u"], 30).stdout.strip() == "10002"
+        assert _run(["docker", "exec", agent, "ls", "/pki"], 30).stdout.split() == ["agent"]
+        for secret in ("/pki/planner/planner.key", "/pki/router/router.key", "/pki/ca/ca.key"):
+            assert _run(["docker", "exec", agent, "cat", secret], 30, check=False).returncode != 0, secret
+        assert _run(["docker", "exec", stack.container("planner"), "ls", "/pki"], 30).stdout.split() == ["planner"]
         with pytest.raises(zenoh.ZError):  # and nothing else gets in
             zenoh.open(make_zenoh_config(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{stack.port}"])))
         with zenoh.open(make_zenoh_config(settings)) as session, PlannerClient(session, TASK) as client:
