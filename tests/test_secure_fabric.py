@@ -364,3 +364,35 @@ def test_a_64_mib_put_is_dropped_by_zenoh_before_the_planner_copies_it(processes
     assert grown_mib < 16, f"the planner's peak RSS grew by {grown_mib:.0f} MiB"
     assert "too_large" not in client.status()["tasks"][TASK]["rejected"]
     client.close()
+
+
+def test_the_fabric_pki_renews_certificates_near_their_end_from_the_kept_ca(tmp_path):
+    from cryptography import x509
+
+    from launcher.certs import PkiConfig, write_fabric_pki
+
+    out = tmp_path / "fabric"
+
+    def certs() -> dict[str, bytes]:
+        return {p.name: p.read_bytes() for p in out.glob("*/*.pem") if p.name != "ca.pem"}
+
+    write_fabric_pki(PkiConfig(out=out, cert_days=90), log=lambda msg: None)
+    first, passwords = certs(), {p.name: p.read_bytes() for p in out.glob("*/*.password")}
+    assert sorted(first) == ["agent.pem", "hp-query.pem", "planner.pem", "router.pem"]
+    write_fabric_pki(PkiConfig(out=out, cert_days=90), log=lambda msg: None)
+    assert certs() == first  # 90 days left: kept
+    said = []
+    write_fabric_pki(PkiConfig(out=out, cert_days=90, renew_days=100), log=said.append)  # under 100 days left: renewed
+    renewed = certs()
+    assert all(renewed[n] != first[n] for n in first) and len(said) == 4, said
+    assert {p.name: p.read_bytes() for p in out.glob("*/*.password")} == passwords  # passwords kept
+    ca = x509.load_pem_x509_certificate((out / "ca" / "ca.pem").read_bytes())
+    for name, pem in renewed.items():
+        cert = x509.load_pem_x509_certificate(pem)
+        cert.verify_directly_issued_by(ca)
+        assert cert.not_valid_after_utc <= ca.not_valid_after_utc
+    # a brought CA without its key: nothing can be renewed, and it says which certificate needed it
+    (out / "ca" / "ca.key").unlink()
+    (out / "agent" / "agent.pem").unlink()
+    with pytest.raises(FileNotFoundError, match="agent.pem must be issued again"):
+        write_fabric_pki(PkiConfig(out=out), log=lambda msg: None)
