@@ -123,7 +123,8 @@ class WorkerConfig:
     prefix: str = "hp"
     """Zenoh key prefix shared with the planner."""
     security: Annotated[FabricSecurity, tyro.conf.OmitArgPrefixes] = field(default_factory=FabricSecurity)
-    """Secure fabric: this worker's certificate (common name `worker`) and password (PROTOCOL.md)."""
+    """Secure fabric: this worker's certificate (common name = its worker id, or its group's identity) and
+    password (docs/security.md)."""
     worker_id: str | None = None
     """Name announced to the planner (default: <host>-<pid>)."""
     subgoals: int | None = None

@@ -36,8 +36,8 @@ class QueryConfig:
     status: bool = False
     """Print the planner's status as JSON instead of asking for subgoals."""
     security: Annotated[FabricSecurity, tyro.conf.OmitArgPrefixes] = field(default_factory=FabricSecurity)
-    """On a secure fabric: --tls-ca/--tls-cert/--tls-key, --user and --password-file (a worker identity may
-    ask for subgoals and status)."""
+    """On a secure fabric: --tls-ca/--tls-cert/--tls-key, --user and --password-file of a controller identity
+    (e.g. compose's hp-query: it may ask for subgoals and status; docs/security.md)."""
 
 
 def main_config(config: QueryConfig) -> int:

@@ -268,9 +268,8 @@ def test_only_servers_hold_server_certificates_and_a_workers_key_cannot_pose_as_
     w0 = pki.identities["w0"]
     fake = ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], security=FabricSecurity(
         tls_ca=pki.ca, tls_cert=w0.cert, tls_key=w0.key, insecure=True))
-    with zenoh.open(make_zenoh_config(fake)):
-        with pytest.raises(zenoh.ZError):
-            zenoh.open(make_zenoh_config(identity_settings(pki, port, "w1")))
+    with zenoh.open(make_zenoh_config(fake)), pytest.raises(zenoh.ZError):
+        zenoh.open(make_zenoh_config(identity_settings(pki, port, "w1")))
 
 
 def test_fail_open_settings_are_refused_unless_insecure(tmp_path):
@@ -295,7 +294,7 @@ def test_fail_open_settings_are_refused_unless_insecure(tmp_path):
     check_fail_open(ZenohSettings(mode="router", listen=["tcp/0.0.0.0:7447"], security=FabricSecurity(insecure=True)))
     # hp-planner says so in one line and exits 2, before it loads anything
     proc = subprocess.run([sys.executable, "-m", "planner_service", "--listen", "tcp/0.0.0.0:7447"],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 2 and "--insecure" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
@@ -387,7 +386,7 @@ def test_the_fabric_pki_renews_certificates_near_their_end_from_the_kept_ca(tmp_
     assert all(renewed[n] != first[n] for n in first) and len(said) == 4, said
     assert {p.name: p.read_bytes() for p in out.glob("*/*.password")} == passwords  # passwords kept
     ca = x509.load_pem_x509_certificate((out / "ca" / "ca.pem").read_bytes())
-    for name, pem in renewed.items():
+    for pem in renewed.values():
         cert = x509.load_pem_x509_certificate(pem)
         cert.verify_directly_issued_by(ca)
         assert cert.not_valid_after_utc <= ca.not_valid_after_utc
