@@ -79,8 +79,9 @@ class LauncherConfig:
     stop_timeout_s: float = 60.0
     """How long to wait for processes to checkpoint and exit before killing them."""
     secure: bool = False
-    """Secure fabric: a throw-away CA and passwords for this run (<run_dir>/pki), mutual TLS and the planner's
-    access control."""
+    """Secure fabric: make a throw-away CA, certificates and passwords for this run (<run_dir>/pki) and run
+    Zenoh with mutual TLS, user/password authentication and access control: one identity per process (each
+    worker, the planner, the status watcher), each allowed only its role (docs/security.md)."""
     config: Path | None = None
     """TOML file with [launcher], [worker] and [planner] tables over the env's preset (flags override it)."""
     print_config: bool = False
@@ -230,28 +231,42 @@ def _given(resolved: settings.Resolved, owned: frozenset[str]) -> list[str]:
 @dataclass(frozen=True)
 class Fabric:
     """How this run's processes reach the planner: its endpoint and, on a secure fabric, the flags that
-    carry each role's credentials."""
+    carry each process's own credentials (one identity per worker, one for the status watcher)."""
     endpoint: str
     planner_flags: tuple[str, ...] = ()
-    worker_flags: tuple[str, ...] = ()
+    worker_flags: tuple[tuple[str, ...], ...] = ()
     watch_security: FabricSecurity = field(default_factory=FabricSecurity)
+
+    def flags_of_worker(self, i: int) -> tuple[str, ...]:
+        return self.worker_flags[i] if self.worker_flags else ()
+
+
+def worker_id_of(i: int) -> str:
+    return f"worker-{i}"
 
 
 def make_fabric(c: RunConfig, run_dir: Path, port: int) -> Fabric:
     if not c.run.secure:
         return Fabric(f"tcp/127.0.0.1:{port}")
     from launcher.certs import make_run_pki
+    from protocol.zenoh_config import PLANNER_IDENTITY, WATCH_IDENTITY
 
-    pki = make_run_pki(run_dir / "pki")
-    planner, worker = pki.identities["planner"], pki.identities["worker"]
-    worker_security = FabricSecurity(tls_ca=pki.ca, tls_cert=worker.cert, tls_key=worker.key, user=worker.name,
-                                     password_file=worker.password_file)
+    workers = [worker_id_of(i) for i in range(c.run.workers)]
+    pki = make_run_pki(run_dir / "pki", clients=(*workers, WATCH_IDENTITY))
+    planner, watch = pki.identities[PLANNER_IDENTITY], pki.identities[WATCH_IDENTITY]
+
+    def flags(name: str) -> tuple[str, ...]:
+        ident = pki.identities[name]
+        return ("--tls-ca", str(pki.ca), "--tls-cert", str(ident.cert), "--tls-key", str(ident.key),
+                "--user", ident.name, "--password-file", str(ident.password_file))
+
     return Fabric(f"tls/localhost:{port}",
                   planner_flags=("--tls-ca", str(pki.ca), "--tls-cert", str(planner.cert), "--tls-key", str(planner.key),
-                                 "--users-file", str(pki.users_file), "--access-control"),
-                  worker_flags=("--tls-ca", str(pki.ca), "--tls-cert", str(worker.cert), "--tls-key", str(worker.key),
-                                "--user", worker.name, "--password-file", str(worker.password_file)),
-                  watch_security=worker_security)
+                                 "--users-file", str(pki.users_file), "--access-control",
+                                 "--worker-identities", *workers, "--controller-identities", WATCH_IDENTITY),
+                  worker_flags=tuple(flags(w) for w in workers),
+                  watch_security=FabricSecurity(tls_ca=pki.ca, tls_cert=watch.cert, tls_key=watch.key,
+                                                user=watch.name, password_file=watch.password_file))
 
 
 def free_port() -> int:
@@ -282,7 +297,7 @@ def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: 
 def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvous_port: int | None = None,
                    security_flags: tuple[str, ...] = ()) -> list[str]:
     cmd = [sys.executable, "-m", "agent_worker", "--env", c.env, *to_flags(c.worker, _given(c.worker, WORKER_OWNED)),
-           "--seed", str(c.run.seed + i), "--connect", endpoint, "--worker-id", f"worker-{i}",
+           "--seed", str(c.run.seed + i), "--connect", endpoint, "--worker-id", worker_id_of(i),
            "--run-dir", str(run_dir / f"worker-{i}"), "--no-progress", *(["--override"] if c.run.override else [])]
     if in_group(c):
         if rendezvous_port is None:
@@ -464,7 +479,7 @@ class Supervisor:
         if not self.workers:
             self.workers = [Child(f"worker-{i}", [], self.run_dir / f"worker-{i}" / "stdout.log") for i in range(c.run.workers)]
         for i, w in enumerate(self.workers):
-            w.command = worker_command(c, i, self.endpoint, self.run_dir, rendezvous, self.fabric.worker_flags)
+            w.command = worker_command(c, i, self.endpoint, self.run_dir, rendezvous, self.fabric.flags_of_worker(i))
             w.start()
 
     def check_workers(self) -> bool:

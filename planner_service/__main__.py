@@ -14,6 +14,7 @@ from hp_common import settings
 from planner_service.config import PlannerServiceConfig
 from planner_service.planner import TASK_SETTINGS, PlannerHyperParams, parse_task_settings
 from planner_service.service import run
+from protocol.zenoh_config import check_fail_open
 
 DESCRIPTION = ("The Hindsight Planner service: trains from episode messages, answers subgoal queries over Zenoh (by "
                "default it is also the Zenoh router). Settings: built-in default < each task's preset (presets/*.toml) "
@@ -97,6 +98,7 @@ def resolve_args(argv: list[str], file_data: dict | None = None, config_file: Pa
                                 config_file, file_data)
     try:
         parse_task_settings(resolved.config.task_settings)
+        check_fail_open(resolved.config.zenoh)  # a fail-open fabric is refused before anything starts
     except ValueError as exc:
         raise settings.ConfigError(str(exc)) from None
     # The planner does not import the worker's env registry; hp-run and hp-worker check the presets' env ids.
