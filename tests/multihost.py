@@ -220,28 +220,50 @@ class HpSystem:
     that meets on b's address. Each method starts one process and returns it; the argv are the documented
     commands, with the test's tiny settings."""
 
-    def __init__(self, hosts: Hosts, work: Path, group_timeout_s: float = 60) -> None:
-        self.hosts, self.work, self.group_timeout_s = hosts, work, group_timeout_s
+    def __init__(self, hosts: Hosts, work: Path, group_timeout_s: float = 60, secure: bool = False) -> None:
+        self.hosts, self.work, self.group_timeout_s, self.secure = hosts, work, group_timeout_s, secure
         work.mkdir(parents=True, exist_ok=True)
-        self.planner_address = f"tcp/{hosts['a'].address}:{PLANNER_PORT}"
+        self.scheme = "tls" if secure else "tcp"
+        self.planner_address = f"{self.scheme}/{hosts['a'].address}:{PLANNER_PORT}"
+        self.local_router = f"{self.scheme}/127.0.0.1:{ROUTER_PORT}"
         self.rendezvous = f"tcp://{hosts['b'].address}:{RENDEZVOUS_PORT}"
         self.members: dict[str, subprocess.Popen] = {}
         self.routers: dict[str, subprocess.Popen] = {}
+        if secure:
+            from launcher.certs import make_run_pki
+
+            # One CA; certificates valid for every host's address and for loopback (each host's workers dial
+            # their own router on 127.0.0.1). The planner's host presents `planner`; a worker host's router
+            # speaks for its workers and presents `worker`, so host a's access control sees it as one.
+            self.pki = make_run_pki(work / "pki", hosts=("localhost", "127.0.0.1",
+                                                          *(h.address for h in hosts.hosts.values())))
+
+    def identity(self, name: str, router: bool = False) -> list[str]:
+        """The secure-fabric flags of a process with identity `name` (a router also checks who connects)."""
+        if not self.secure:
+            return []
+        ident = self.pki.identities[name]
+        flags = ["--tls-ca", str(self.pki.ca), "--tls-cert", str(ident.cert), "--tls-key", str(ident.key)]
+        if router:
+            flags += ["--users-file", str(self.pki.users_file), "--access-control"]
+        if not router or name == "worker":  # a router that dials another authenticates like any session
+            flags += ["--user", name, "--password-file", str(ident.password_file)]
+        return flags
 
     def log(self, name: str) -> Path:
         return self.work / f"{name}.log"
 
     def planner_argv(self) -> list[str]:
         return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", self.planner_address,
-                *TINY_PLANNER]
+                *self.identity("planner", router=True), *TINY_PLANNER]
 
     def router_argv(self, host: str) -> list[str]:
-        return [sys.executable, "-m", "protocol.router", "--listen", f"tcp/127.0.0.1:{ROUTER_PORT}",
-                "--connect", self.planner_address]
+        return [sys.executable, "-m", "protocol.router", "--listen", self.local_router, "--connect",
+                self.planner_address, *self.identity("worker", router=True)]
 
     def member_argv(self, host: str, rank: int, epochs: int) -> list[str]:
         return [sys.executable, "-m", "agent_worker", *TINY_WORKER, "--epochs", str(epochs), "--seed", str(rank),
-                "--planner", "on", "--connect", f"tcp/127.0.0.1:{ROUTER_PORT}", "--worker-id", f"{host}-member",
+                "--planner", "on", "--connect", self.local_router, *self.identity("worker"), "--worker-id", f"{host}-member",
                 "--run-dir", str(self.run_dir(host)), "--group-size", "2", "--group-rank", str(rank),
                 "--group-rendezvous", self.rendezvous, "--group-timeout-s", str(self.group_timeout_s)]
 
@@ -277,7 +299,8 @@ class HpSystem:
     def status(self, via: str = "b", timeout_s: float = 5) -> dict | None:
         """The planner's status, asked from `via` through that host's own router (None: no answer)."""
         proc = self.hosts.run(via, [sys.executable, "-m", "protocol.query_cli", "--status", "--task", TASK,
-                                    "--connect", f"tcp/127.0.0.1:{ROUTER_PORT}", "--timeout-s", str(timeout_s)],
+                                    "--connect", self.local_router, *self.identity("worker"),
+                                    "--timeout-s", str(timeout_s)],
                               timeout_s=timeout_s + 90)
         if proc.returncode != 0:
             return None

@@ -1,0 +1,208 @@
+"""The whole system across separate network hosts (network namespaces on one bridge, tests/multihost.py):
+host a runs the planner as the Zenoh router, hosts b and c a router each meshed with a's and one member
+each of a training group of 2 that meets on b's address. Nothing here can lean on a shared 127.0.0.1: each
+host's loopback is its own, and every worker reaches the planner only through its own host's router.
+
+Needs root (skipped with the reason otherwise). The partition and router-loss runs are marked slow."""
+from __future__ import annotations
+
+import ipaddress
+import signal
+import sys
+import time
+
+import pytest
+
+from agent_worker.checkpoint import load_meta, load_training
+from agent_worker.group import EXIT_GROUP_LOST
+from agent_worker.metrics import read_metrics
+from tests.conftest import wait_for
+from tests.multihost import IFNAME, TASK, Hosts, HpSystem, sweep_stale, unavailable_reason
+from tests.test_group import _listening_addresses, tensor_checksums
+
+REASON = unavailable_reason()
+pytestmark = pytest.mark.skipif(REASON is not None, reason=f"multi-host harness: {REASON}")
+
+
+@pytest.fixture
+def system(tmp_path, request):
+    sweep_stale()
+    hosts = Hosts(3)
+    try:
+        yield HpSystem(hosts, tmp_path / "hosts", group_timeout_s=45, secure=getattr(request, "param", False))
+    finally:
+        hosts.close()  # every process on the hosts, the namespaces, their links: pass or fail
+
+
+def rows(system: HpSystem, host: str) -> list[dict]:
+    return read_metrics(system.run_dir(host) / "metrics.jsonl")
+
+
+def answered(counters: dict) -> int:
+    """Queries the planner answered (a plan, not ready yet, or an error reply: each one came back from it)."""
+    return counters["ok"] + counters["not_ready"] + counters["error"]
+
+
+def task_stats(system: HpSystem, via: str) -> dict | None:
+    st = system.status(via)
+    return None if st is None or TASK not in st["tasks"] else st["tasks"][TASK]
+
+
+def weights(system: HpSystem, host: str) -> dict[str, str]:
+    state = load_training(system.run_dir(host) / "checkpoint")
+    return tensor_checksums({k: v for k, v in state.items() if k != "torch_rng"})
+
+
+def assert_nothing_listens_beyond_its_host(system: HpSystem) -> None:
+    """The planner listens on host a's address, each router on its host's loopback only, rank 0 on the
+    rendezvous address (b's) and gloo on each host's interface address: nothing on 0.0.0.0 or ::."""
+    hosts = system.hosts
+    listening = {"planner": _listening_addresses(system.planner.pid),
+                 **{f"router-{h}": _listening_addresses(p.pid) for h, p in system.routers.items()},
+                 **{f"member-{h}": _listening_addresses(p.pid) for h, p in system.members.items()}}
+    assert listening["planner"] == [f"{hosts['a'].address}:7447"], listening
+    for h in ("b", "c"):
+        assert listening[f"router-{h}"] == ["127.0.0.1:7447"], listening
+        member = [ipaddress.ip_address(a.rsplit(":", 1)[0]) for a in listening[f"member-{h}"]]
+        assert member and all(str(a) == hosts[h].address for a in member), listening
+    assert f"{hosts['b'].address}:29500" in listening["member-b"], listening
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("system", [False, True], ids=["plain", "secure"], indirect=True)
+def test_a_group_across_hosts_trains_and_plans_through_each_hosts_router(system):
+    """Plain, and on the secure fabric: every link mutual TLS with a password, host a's router (the planner)
+    and each host's router enforcing the access control."""
+    system.start_all(epochs=1000)
+    assert wait_for(lambda: len(rows(system, "b")) >= 1, timeout_s=300), system.log("member-b").read_text()[-3000:]
+    assert_nothing_listens_beyond_its_host(system)
+    # Plans, once the planner is past its warm-up: each host's worker gets them through its own router.
+    assert wait_for(lambda: all(rows(system, h)[-1]["planner_queries"]["ok"] > 0 for h in ("b", "c")),
+                    timeout_s=400), [rows(system, h)[-1]["planner_queries"] for h in ("b", "c")]
+    assert max(r["plan_share"] for h in ("b", "c") for r in rows(system, h)) > 0
+    # SIGTERM to b's member: the group stops at one cycle and both checkpoint (b exits 0, c to be restarted).
+    system.members["b"].send_signal(signal.SIGTERM)
+    codes = [system.members[h].wait(timeout=200) for h in ("b", "c")]
+    assert codes == [0, EXIT_GROUP_LOST], [system.log(f"member-{h}").read_text()[-3000:] for h in ("b", "c")]
+    # One policy: the same weights, targets, optimiser state and normalisers on both hosts.
+    assert weights(system, "b") == weights(system, "c")
+    last = {h: rows(system, h)[-1] for h in ("b", "c")}
+    assert last["b"]["group_size"] == 2 and last["b"]["group_episodes"] == last["b"]["episodes"] + last["c"]["episodes"]
+    # The planner saw every episode of both hosts.
+    published = sum(load_meta(system.run_dir(h) / "checkpoint")["published"] for h in ("b", "c"))
+    assert wait_for(lambda: (s := task_stats(system, "c")) is not None and s["episodes_received"] == published,
+                    timeout_s=60), (task_stats(system, "c"), published)
+    assert task_stats(system, "b")["missing"] == 0
+    if system.secure:  # a session without the fabric's certificate gets nowhere, not even on the host's loopback
+        bare = system.hosts.run("b", [sys.executable, "-m", "protocol.query_cli", "--status", "--task", TASK,
+                                      "--connect", "tcp/127.0.0.1:7447", "--timeout-s", "3"], timeout_s=120)
+        assert bare.returncode != 0 and "cannot connect" in bare.stderr, bare
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_arrives(system):
+    """A cut shorter than the group timeout but longer than Zenoh's 10 s lease: the group pauses (gloo's TCP
+    connections ride it out) and what c published meanwhile reaches the planner by replay. A cut longer than
+    the group timeout: both members stop (EXIT_GROUP_LOST, their checkpoints intact), nothing hangs, the
+    planner keeps answering; mended and restarted, the group resumes from its checkpoints."""
+    timeout_s = system.group_timeout_s
+    system.start_all(epochs=1000)
+    assert wait_for(lambda: len(rows(system, "c")) >= 1, timeout_s=300), system.log("member-c").read_text()[-3000:]
+
+    system.hosts.cut("c")
+    time.sleep(15)  # > Zenoh's lease (10 s): a's router drops c's, c's episodes meanwhile have no route
+    assert task_stats(system, "b") is not None  # the planner serves b's side of the cut
+    system.hosts.mend("c")
+    epochs_at_mend = len(rows(system, "c"))
+    assert wait_for(lambda: len(rows(system, "c")) >= epochs_at_mend + 1, timeout_s=timeout_s + 120), \
+        system.log("member-c").read_text()[-3000:]
+    assert all(p.poll() is None for p in system.members.values())  # paused, not stopped
+    assert wait_for(lambda: "FetchReach-v4/c-member" in (system.status("c") or {}).get("workers", []), timeout_s=60)
+    after_short = task_stats(system, "b")
+
+    system.hosts.cut("c")
+    cut_at = time.monotonic()
+    try:
+        codes = [system.members[h].wait(timeout=timeout_s + 120) for h in ("b", "c")]
+    except Exception:
+        pytest.fail("a member did not stop within the group timeout + 120 s of the cut: " +
+                    str([system.log(f"member-{h}").read_text()[-2000:] for h in ("b", "c")]))
+    assert time.monotonic() - cut_at >= timeout_s * 0.9  # noticed by the timeout: nothing was closed
+    assert codes == [EXIT_GROUP_LOST, EXIT_GROUP_LOST]
+    assert "the training group lost a member" in system.log("member-b").read_text()
+    assert task_stats(system, "b") is not None  # the planner still serves
+    system.hosts.mend("c")
+
+    # The supervisor (hp-run, torchrun, a Job's restart) starts both again: they resume from the checkpoints.
+    epoch = max(load_meta(system.run_dir(h) / "checkpoint")["epoch"] for h in ("b", "c"))
+    system.start_member("b", 0, epoch + 1)
+    system.start_member("c", 1, epoch + 1)
+    codes = [system.members[h].wait(timeout=400) for h in ("b", "c")]
+    assert codes == [0, 0], [system.log(f"member-{h}").read_text()[-3000:] for h in ("b", "c")]
+    for h in ("b", "c"):
+        assert "resumed from" in (system.run_dir(h) / "worker.log").read_text()
+    assert weights(system, "b") == weights(system, "c")
+    final = task_stats(system, "b")
+    assert final["missing"] == 0 and final["episodes_received"] > after_short["episodes_received"], final
+    # What the short cut held back came by replay (c kept its episodes and was asked for them again).
+    assert after_short["missing"] == 0, after_short
+    print(f"short cut: received {after_short['episodes_received']} replayed {after_short['replayed']}; "
+          f"final: received {final['episodes_received']} replayed {final['replayed']}")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_lost_router_leaves_its_worker_training_and_it_reattaches(system):
+    system.start_all(epochs=1000)
+    assert wait_for(lambda: len(rows(system, "b")) >= 1, timeout_s=300), system.log("member-b").read_text()[-3000:]
+    router = system.routers["b"]
+    router.send_signal(signal.SIGKILL)
+    router.wait(timeout=30)
+    lost_at = len(rows(system, "b"))
+    assert wait_for(lambda: len(rows(system, "b")) >= lost_at + 2, timeout_s=300)  # b trains on, on its own goals
+    during = rows(system, "b")[-1]
+    assert during["plan_share"] == 0 and during["group_size"] == 2
+    assert system.members["b"].poll() is None and system.members["c"].poll() is None
+    answered_before = answered(during["planner_queries"])
+
+    system.start_router("b")
+    assert wait_for(lambda: "FetchReach-v4/b-member" in (system.status("b") or {}).get("workers", []), timeout_s=120)
+    assert wait_for(lambda: answered(rows(system, "b")[-1]["planner_queries"]) > answered_before, timeout_s=300)
+    # SIGTERM: the group stops at one cycle and checkpoints (b exits 0, c to be restarted).
+    system.members["b"].send_signal(signal.SIGTERM)
+    assert [system.members[h].wait(timeout=200) for h in ("b", "c")] == [0, EXIT_GROUP_LOST]
+    published = sum(load_meta(system.run_dir(h) / "checkpoint")["published"] for h in ("b", "c"))
+    # What b published while its router was gone came by replay once it was back.
+    assert wait_for(lambda: (s := task_stats(system, "c")) is not None and s["episodes_received"] >= published,
+                    timeout_s=60), (task_stats(system, "c"), published)
+    final = task_stats(system, "c")
+    assert final["replayed"] > 0 and final["missing"] == 0, final
+
+
+def test_the_hosts_are_separate_and_a_cut_isolates_one(tmp_path):
+    """The harness itself: each host has its own loopback and address; a cut host is unreachable until mended;
+    and nothing of it is left after close()."""
+    import subprocess
+    import sys
+
+    sweep_stale()
+    probe = [sys.executable, "-c", "import socket, sys; socket.create_connection((sys.argv[1], 9), 2)"]
+    with Hosts(3) as hosts:
+        listener = hosts.popen("c", [sys.executable, "-c", "import socket, time; s = socket.create_server(('0.0.0.0', 9)); "
+                                     "time.sleep(120)"], tmp_path / "listener.log")
+        from tests.multihost import wait_listening
+
+        assert wait_listening(hosts, "c", 9, timeout_s=60)
+        assert hosts.run("a", [*probe, hosts["c"].address]).returncode == 0
+        assert hosts.run("a", [*probe, "127.0.0.1"]).returncode != 0  # a's loopback is a's own
+        hosts.cut("c")
+        assert hosts.run("a", [*probe, hosts["c"].address]).returncode != 0
+        hosts.mend("c")
+        assert wait_for(lambda: hosts.run("a", [*probe, hosts["c"].address]).returncode == 0, timeout_s=30)
+        assert IFNAME in hosts.run("b", ["ip", "-br", "link"]).stdout
+        names = [h.ns for h in hosts.hosts.values()] + [hosts.switch]
+    assert listener.poll() is not None
+    left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert not any(n in left for n in names), left
