@@ -163,6 +163,11 @@ def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, worker: str = WORKER_ID
          "permission": "allow", "key_exprs": [f"{p}/*/replay/*"]},
         {"id": "worker-plans", "messages": ["query", "reply"], "flows": both, "permission": "allow",
          "key_exprs": [f"{p}/*/subgoals", f"{p}/status"]},
+        # A worker host's router (docs/multi-host.md) is a worker to this one, and routes its workers' queries
+        # only to queryables it was told of: denied the planner's, its workers' queries got no reply. Egress
+        # only, as for the subscriber above: it learns where the planner is, it cannot serve in its place.
+        {"id": "worker-plans-queryable", "messages": ["declare_queryable"], "flows": ["egress"], "permission": "allow",
+         "key_exprs": [f"{p}/*/subgoals", f"{p}/status"]},
     ]
     planner_rules = [
         {"id": "planner-episodes", "messages": ["declare_subscriber", "put"], "flows": both, "permission": "allow",

@@ -78,9 +78,12 @@ def test_a_group_across_hosts_trains_and_plans_through_each_hosts_router(system)
     assert wait_for(lambda: len(rows(system, "b")) >= 1, timeout_s=300), system.log("member-b").read_text()[-3000:]
     assert_nothing_listens_beyond_its_host(system)
     # Plans, once the planner is past its warm-up: each host's worker gets them through its own router.
-    assert wait_for(lambda: all(rows(system, h)[-1]["planner_queries"]["ok"] > 0 for h in ("b", "c")),
-                    timeout_s=400), [rows(system, h)[-1]["planner_queries"] for h in ("b", "c")]
-    assert max(r["plan_share"] for h in ("b", "c") for r in rows(system, h)) > 0
+    def planned(h: str) -> bool:  # some episode of this host's worker, training or test, acted on a plan
+        return any(r["plan_share"] > 0 or r["test_plan_share"] > 0 for r in rows(system, h))
+
+    assert wait_for(lambda: planned("b") and planned("c"), timeout_s=400), \
+        [rows(system, h)[-1]["planner_queries"] for h in ("b", "c")]
+    assert all(rows(system, h)[-1]["planner_queries"]["ok"] > 0 for h in ("b", "c"))
     # SIGTERM to b's member: the group stops at one cycle and both checkpoint (b exits 0, c to be restarted).
     system.members["b"].send_signal(signal.SIGTERM)
     codes = [system.members[h].wait(timeout=200) for h in ("b", "c")]
