@@ -284,6 +284,15 @@ class HpSystem:
                                               GLOO_SOCKET_IFNAME=IFNAME)
         return self.members[host]
 
+    def start_lone_worker(self, host: str, epochs: int) -> subprocess.Popen:
+        """A worker of no group on `host` (`<host>-lone`): it trains on through a partition, so what it
+        publishes while cut off is still there to be replayed when the link is back."""
+        argv = [sys.executable, "-m", "agent_worker", *TINY_WORKER, "--epochs", str(epochs), "--seed", "7",
+                "--planner", "on", "--connect", self.local_router, *self.identity("worker"),
+                "--worker-id", f"{host}-lone", "--run-dir", str(self.run_dir(f"{host}-lone"))]
+        self.members[f"{host}-lone"] = self.hosts.popen(host, argv, self.log(f"lone-{host}"))
+        return self.members[f"{host}-lone"]
+
     def start_all(self, epochs: int) -> None:
         self.start_planner()
         if not wait_listening(self.hosts, "a", PLANNER_PORT):

@@ -106,24 +106,36 @@ def test_a_group_across_hosts_trains_and_plans_through_each_hosts_router(system)
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_arrives(system):
-    """A cut shorter than the group timeout but longer than Zenoh's 10 s lease: the group pauses (gloo's TCP
-    connections ride it out) and what c published meanwhile reaches the planner by replay. A cut longer than
-    the group timeout: both members stop (EXIT_GROUP_LOST, their checkpoints intact), nothing hangs, the
-    planner keeps answering; mended and restarted, the group resumes from its checkpoints."""
+    """A cut (20 s) shorter than the group timeout (45 s) but longer than Zenoh's 10 s lease: the group pauses (gloo's TCP
+    connections ride it out), and what c's lone worker (of no group: it trains on through the cut) published
+    meanwhile reaches the planner by replay. A cut longer than the group timeout: both members stop
+    (EXIT_GROUP_LOST, their checkpoints intact), nothing hangs, the planner keeps answering; mended and
+    restarted, the group resumes from its checkpoints."""
     timeout_s = system.group_timeout_s
     system.start_all(epochs=1000)
-    assert wait_for(lambda: len(rows(system, "c")) >= 1, timeout_s=300), system.log("member-c").read_text()[-3000:]
+    lone = system.start_lone_worker("c", epochs=1000)
+    assert wait_for(lambda: len(rows(system, "c")) >= 1 and len(rows(system, "c-lone")) >= 1, timeout_s=300), \
+        system.log("member-c").read_text()[-3000:]
+    assert wait_for(lambda: "FetchReach-v4/c-lone" in (system.status("c") or {}).get("workers", []), timeout_s=60)
+    before = task_stats(system, "b")
 
     system.hosts.cut("c")
-    time.sleep(15)  # > Zenoh's lease (10 s): a's router drops c's, c's episodes meanwhile have no route
+    lone_rows = len(rows(system, "c-lone"))
+    time.sleep(20)  # > Zenoh's lease (10 s): a's router drops c's, and c's episodes meanwhile have no route
     assert task_stats(system, "b") is not None  # the planner serves b's side of the cut
+    assert len(rows(system, "c-lone")) > lone_rows  # c's lone worker trained (and published) through the cut
     system.hosts.mend("c")
     epochs_at_mend = len(rows(system, "c"))
     assert wait_for(lambda: len(rows(system, "c")) >= epochs_at_mend + 1, timeout_s=timeout_s + 120), \
         system.log("member-c").read_text()[-3000:]
     assert all(p.poll() is None for p in system.members.values())  # paused, not stopped
-    assert wait_for(lambda: "FetchReach-v4/c-member" in (system.status("c") or {}).get("workers", []), timeout_s=60)
+    # What c published while cut off came by replay once its router was back in the mesh.
+    assert wait_for(lambda: (s := task_stats(system, "c")) is not None and s["replayed"] > before["replayed"],
+                    timeout_s=120), (before, task_stats(system, "c"))
     after_short = task_stats(system, "b")
+    assert after_short["missing"] == 0, after_short
+    lone.send_signal(signal.SIGTERM)
+    assert lone.wait(timeout=120) == 0
 
     system.hosts.cut("c")
     cut_at = time.monotonic()
@@ -149,10 +161,7 @@ def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_a
     assert weights(system, "b") == weights(system, "c")
     final = task_stats(system, "b")
     assert final["missing"] == 0 and final["episodes_received"] > after_short["episodes_received"], final
-    # What the short cut held back came by replay (c kept its episodes and was asked for them again).
-    assert after_short["missing"] == 0, after_short
-    print(f"short cut: received {after_short['episodes_received']} replayed {after_short['replayed']}; "
-          f"final: received {final['episodes_received']} replayed {final['replayed']}")
+    print(f"before the cuts: {before}\nafter the short cut: {after_short}\nat the end: {final}")
 
 
 @pytest.mark.slow
