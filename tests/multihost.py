@@ -42,24 +42,25 @@ def unavailable_reason() -> str | None:
     if shutil.which("ip") is None:
         return "the `ip` command (iproute2) is not installed"
     probe = f"{PREFIX}probe{os.getpid():x}"
-    made = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+    made = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True, check=False)
     if made.returncode != 0:
         return f"`ip netns add` fails here: {made.stderr.strip()}"
     try:
         veth = subprocess.run(["ip", "-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1"],
-                              capture_output=True, text=True)
+                              capture_output=True, text=True, check=False)
         if veth.returncode != 0:
             return f"veth pairs are not available: {veth.stderr.strip()}"
-        bridge = subprocess.run(["ip", "-n", probe, "link", "add", "br0", "type", "bridge"], capture_output=True, text=True)
+        bridge = subprocess.run(["ip", "-n", probe, "link", "add", "br0", "type", "bridge"], capture_output=True, text=True,
+                                check=False)
         if bridge.returncode != 0:
             return f"Linux bridges are not available: {bridge.stderr.strip()}"
     finally:
-        subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+        subprocess.run(["ip", "netns", "del", probe], capture_output=True, check=False)
     return None
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run(["ip", *args], capture_output=True, text=True)
+    proc = subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
     if check and proc.returncode != 0:
         raise RuntimeError(f"ip {' '.join(args)}: {proc.stderr.strip()}")
     return proc
@@ -147,7 +148,7 @@ class Hosts:
     def __getitem__(self, name: str) -> Host:
         return self.hosts[name]
 
-    def __enter__(self) -> "Hosts":
+    def __enter__(self) -> Hosts:  # noqa: PYI034 (not subclassed)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -159,14 +160,15 @@ class Hosts:
 
     def popen(self, host: str, argv: list[str], log: Path, **env: str) -> subprocess.Popen:
         """`argv` run on `host` (ip netns exec: the process is argv itself, in that namespace), output to `log`."""
-        proc = subprocess.Popen(["ip", "netns", "exec", self.hosts[host].ns, *argv], env=self.env(**env),
-                                stdout=open(log, "ab"), stderr=subprocess.STDOUT, cwd=ROOT)
+        with open(log, "ab") as out:  # the child keeps its own copy of the descriptor
+            proc = subprocess.Popen(["ip", "netns", "exec", self.hosts[host].ns, *argv], env=self.env(**env),
+                                    stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
         self._procs.append(proc)
         return proc
 
     def run(self, host: str, argv: list[str], timeout_s: float = 60) -> subprocess.CompletedProcess:
         return subprocess.run(["ip", "netns", "exec", self.hosts[host].ns, *argv], env=self.env(), capture_output=True,
-                              text=True, timeout=timeout_s, cwd=ROOT)
+                              text=True, timeout=timeout_s, cwd=ROOT, check=False)
 
     def cut(self, host: str) -> None:
         _ip("-n", self.switch, "link", "set", self.hosts[host].switch_port, "down")
@@ -198,7 +200,7 @@ def wait_listening(hosts: Hosts, host: str, port: int, timeout_s: float = 120) -
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         out = hosts.run(host, ["cat", "/proc/net/tcp"], timeout_s=10).stdout
-        if re.search(rf"^\s*\d+: [0-9A-F]+:{port:04X} [0-9A-F]+:0000 0A", out, re.M):
+        if re.search(rf"^\s*\d+: [0-9A-F]+:{port:04X} [0-9A-F]+:0000 0A", out, re.MULTILINE):
             return True
         time.sleep(0.5)
     return False

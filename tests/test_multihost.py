@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ipaddress
 import signal
+import subprocess
 import sys
 import time
 
@@ -17,7 +18,15 @@ from agent_worker.checkpoint import load_meta, load_training
 from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
 from tests.conftest import wait_for
-from tests.multihost import IFNAME, TASK, Hosts, HpSystem, sweep_stale, unavailable_reason
+from tests.multihost import (
+    IFNAME,
+    TASK,
+    Hosts,
+    HpSystem,
+    sweep_stale,
+    unavailable_reason,
+    wait_listening,
+)
 from tests.test_group import _listening_addresses, tensor_checksums
 
 REASON = unavailable_reason()
@@ -141,7 +150,7 @@ def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_a
     cut_at = time.monotonic()
     try:
         codes = [system.members[h].wait(timeout=timeout_s + 120) for h in ("b", "c")]
-    except Exception:
+    except subprocess.TimeoutExpired:
         pytest.fail("a member did not stop within the group timeout + 120 s of the cut: " +
                     str([system.log(f"member-{h}").read_text()[-2000:] for h in ("b", "c")]))
     assert time.monotonic() - cut_at >= timeout_s * 0.9  # noticed by the timeout: nothing was closed
@@ -196,15 +205,11 @@ def test_a_lost_router_leaves_its_worker_training_and_it_reattaches(system):
 def test_the_hosts_are_separate_and_a_cut_isolates_one(tmp_path):
     """The harness itself: each host has its own loopback and address; a cut host is unreachable until mended;
     and nothing of it is left after close()."""
-    import subprocess
-    import sys
-
     sweep_stale()
     probe = [sys.executable, "-c", "import socket, sys; socket.create_connection((sys.argv[1], 9), 2)"]
     with Hosts(3) as hosts:
-        listener = hosts.popen("c", [sys.executable, "-c", "import socket, time; s = socket.create_server(('0.0.0.0', 9)); "
-                                     "time.sleep(120)"], tmp_path / "listener.log")
-        from tests.multihost import wait_listening
+        listener = hosts.popen("c", [sys.executable, "-c", ("import socket, time; s = socket.create_server(('0.0.0.0', 9)); "
+                                                          "time.sleep(120)")], tmp_path / "listener.log")
 
         assert wait_listening(hosts, "c", 9, timeout_s=60)
         assert hosts.run("a", [*probe, hosts["c"].address]).returncode == 0
@@ -216,5 +221,5 @@ def test_the_hosts_are_separate_and_a_cut_isolates_one(tmp_path):
         assert IFNAME in hosts.run("b", ["ip", "-br", "link"]).stdout
         names = [h.ns for h in hosts.hosts.values()] + [hosts.switch]
     assert listener.poll() is not None
-    left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True).stdout
     assert not any(n in left for n in names), left
