@@ -3,7 +3,7 @@ host a runs the planner as the Zenoh router, hosts b and c a router each meshed 
 each of a training group of 2 that meets on b's address. Nothing here can lean on a shared 127.0.0.1: each
 host's loopback is its own, and every worker reaches the planner only through its own host's router.
 
-Needs root (skipped with the reason otherwise). The partition and router-loss runs are marked slow."""
+Needs root (skipped with the reason otherwise). The secure, partition and router-loss runs are marked slow."""
 from __future__ import annotations
 
 import ipaddress
@@ -77,9 +77,9 @@ def assert_nothing_listens_beyond_its_host(system: HpSystem) -> None:
     assert f"{hosts['b'].address}:29500" in listening["member-b"], listening
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(600)
-@pytest.mark.parametrize("system", [False, True], ids=["plain", "secure"], indirect=True)
+@pytest.mark.timeout(600)  # plain: 64 s alone on the 2-core VM under others' load, in the default suite
+@pytest.mark.parametrize("system", [pytest.param(False, id="plain"), pytest.param(True, id="secure", marks=pytest.mark.slow)],
+                         indirect=True)
 def test_a_group_across_hosts_trains_and_plans_through_each_hosts_router(system):
     """Plain, and on the secure fabric: every link mutual TLS with a password, host a's router (the planner)
     and each host's router enforcing the access control."""
