@@ -237,7 +237,11 @@ def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, *, workers: list[str] =
         return {"id": rid, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": key_exprs}
 
     plans = [f"{p}/*/subgoals", f"{p}/status"]
-    ask_plans = [rule("ask-plans", ["query"], "ingress", plans), rule("ask-plans-replies", ["reply"], "egress", plans)]
+    ask_plans = [rule("ask-plans", ["query"], "ingress", plans), rule("ask-plans-replies", ["reply"], "egress", plans),
+                 # A worker host's router (docs/multi-host.md) asks on its workers' behalf and routes their queries
+                 # only to queryables it was told of: denied the planner's, its workers' queries got no reply.
+                 # Egress only: it learns where the planner is, it cannot serve in its place.
+                 rule("learn-plans-queryable", ["declare_queryable"], "egress", plans)]
     episodes = [
         rule("put-episodes", ["put"], "ingress", [f"{p}/*/episodes"]),
         # A worker's publisher sends only where it knows a subscriber (Zenoh's write-side filtering): denied
