@@ -119,13 +119,18 @@ def _worker_checkpoint_dir(path: Path, worker: int) -> Path:
 
 
 def _read(path: Path, what: str, read):
+    from agent_worker.checkpoint import CorruptCheckpoint
+
     try:
-        return read()
+        try:
+            return read()
+        except CorruptCheckpoint as exc:  # the worker's own reader names the file; say what is wrong in our words
+            raise exc.__cause__ if isinstance(exc.__cause__, Exception) else exc from None
     except FileNotFoundError:
         raise CheckpointError(path, f"missing ({what})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(path, f"not valid JSON ({what}): {exc}") from None
-    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError) as exc:
+    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, CorruptCheckpoint) as exc:
         raise CheckpointError(path, f"unreadable or corrupt ({what}); torch.load(weights_only=True) said: "
                                     f"{str(exc).splitlines()[0][:300]}") from None
 

@@ -23,8 +23,8 @@ def test_a_hand_run_through_hp_run_qualifies_by_orientation_and_plans_quaternion
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=540)
     assert proc.returncode == 0, proc.stdout[-3000:]
     log = (tmp_path / "planner" / "planner.log").read_text()
-    assert (f"new task {TASK}: goal size 7, k 2, distance threshold 0.01 (declared by its worker), "
-            f"rotation threshold 0.1 rad") in log
+    assert (f"new task {TASK}: goal size 7, k 2, distance threshold 0.01, rotation threshold 0.1 rad, from the "
+            f"known-env table") in log
     rows = read_metrics(tmp_path / "worker-0" / "metrics.jsonl")
     assert [r["episodes"] for r in rows] == [6, 12]
     assert rows[-1]["plan_share"] > 0  # plans arrived and were followed

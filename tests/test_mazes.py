@@ -279,7 +279,7 @@ def test_point_maze_u_learns_through_hp_run_with_plans_on_the_zero_one_path(tmp_
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=840)
     assert proc.returncode == 0, proc.stdout[-3000:]
     planner_log = (tmp_path / "planner" / "planner.log").read_text()
-    assert "new task PointMazeU-v3: goal size 2, k 4, distance threshold 0.45 (declared by its worker)" in planner_log
+    assert "new task PointMazeU-v3: goal size 2, k 4, distance threshold 0.45, from the known-env table" in planner_log
     rows = read_metrics(tmp_path / "worker-0" / "metrics.jsonl")
     assert [r["episodes"] for r in rows] == [20, 40, 60, 80, 100, 120, 140]
     planned = [r for r in rows if r["plan_share"] > 0]

@@ -85,10 +85,10 @@ def test_hp_run_prints_only_the_epochs_its_own_workers_wrote(tmp_path, capsys):
 def test_hp_run_says_epoch_n_of_m_and_the_time_left_and_redraws_the_curves_as_it_goes(tmp_path, capsys):
     import time
 
-    from launcher.hp_run import CURVES_EVERY_EPOCHS, Fabric, RunConfig, Supervisor
+    from launcher.hp_run import CURVES_EVERY_EPOCHS, Fabric, Supervisor, resolve_run
 
-    sup = Supervisor(RunConfig(workers=1, independent=True, epochs=20, run_dir=tmp_path), tmp_path,
-                     Fabric("tcp/127.0.0.1:1"))
+    sup = Supervisor(resolve_run(["--env", "FetchReach-v4", "--workers", "1", "--independent", "--epochs", "20",
+                                  "--run-dir", str(tmp_path)]), tmp_path, Fabric("tcp/127.0.0.1:1"))
     (tmp_path / "worker-0").mkdir()
     start = time.time()
 
