@@ -21,6 +21,7 @@ from agent_worker.envs import EnvSpecError
 from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, default_rendezvous_env, open_group
 from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id
 from agent_worker.metrics import MetricsWriter, set_aside_rows_from
+from hp_common.accel import UnsupportedCompute, distributed_backend, resolve_compute
 
 log = logging.getLogger("hp.worker")
 
@@ -79,8 +80,12 @@ def run(config: WorkerConfig) -> list[dict]:
     run_dir = config.run_dir or default_run_dir(config, worker_id)
     run_dir.mkdir(parents=True, exist_ok=True)
     config.run_dir = run_dir
+    # Before the group forms: the device picks its backend. A member's GPU is its local rank's (one per member).
+    local_rank = int(os.environ.get("LOCAL_RANK", config.group_rank))
+    compute = resolve_compute(config.device, config.precision, device_index=local_rank)
     lock = _lock_run_dir(run_dir)  # held until run() returns (or the process dies)
     _setup_logging(run_dir)
+    log.info("learner: %s", compute.describe())
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
 
     stop = {"requested": False}
@@ -98,9 +103,10 @@ def run(config: WorkerConfig) -> list[dict]:
                 from agent_worker.planner_link import open_planner_link  # Zenoh only when asked for
 
                 link = stack.enter_context(open_planner_link(config, worker_id))
-            group = open_group(config.group_rendezvous, config.group_rank, config.group_size, config.group_timeout_s)
+            group = open_group(config.group_rendezvous, config.group_rank, config.group_size, config.group_timeout_s,
+                               distributed_backend(compute.device))
             stack.callback(group.close)
-            worker = Worker(config, planner=link, sink=link, group=group)
+            worker = Worker(config, planner=link, sink=link, group=group, compute=compute)
             ckpt_dir = run_dir / "checkpoint"
             if ckpt_dir.is_dir():
                 checkpoint.finish_interrupted_save(ckpt_dir)
@@ -238,7 +244,7 @@ def main(argv: list[str] | None = None) -> None:
     config = parse_args(argv)
     try:
         run(config)
-    except (EnvSpecError, GroupMismatch, RunDirInUse) as exc:  # a user error, not a crash: one clear line, exit code 2
+    except (EnvSpecError, GroupMismatch, RunDirInUse, UnsupportedCompute) as exc:  # a user error, not a crash: one clear line, exit code 2
         print(f"hp-worker: {exc}", file=sys.stderr)
         sys.exit(2)
     except PeerStopped as exc:

@@ -94,13 +94,15 @@ def load_meta(directory: Path) -> dict:
 
 
 def load_policy(directory: Path) -> dict:
-    return _read_committed(directory, POLICY_FILE, lambda p: torch.load(p, weights_only=True))
+    # map_location: a checkpoint written on a GPU loads on a CPU-only machine (and the reverse: load_state copies
+    # the CPU tensors into the learner's device).
+    return _read_committed(directory, POLICY_FILE, lambda p: torch.load(p, weights_only=True, map_location="cpu"))
 
 
 def load_training(directory: Path) -> dict | None:
     if not _committed(directory, TRAINING_FILE).is_file():
         return None
-    return _read_committed(directory, TRAINING_FILE, lambda p: torch.load(p, weights_only=True))
+    return _read_committed(directory, TRAINING_FILE, lambda p: torch.load(p, weights_only=True, map_location="cpu"))
 
 
 def load_replay(directory: Path) -> dict[str, np.ndarray] | None:

@@ -11,6 +11,7 @@ import tyro
 from agent_worker.ddpg import DDPGHyperParams
 
 from agent_worker.her_buffer import GoalStrategy, Prioritize
+from hp_common.accel import Device, Precision
 from protocol.zenoh_config import FabricSecurity
 
 
@@ -72,6 +73,11 @@ class WorkerConfig:
     """Also log to TensorBoard in run_dir/tb when the tensorboard package is installed."""
     num_threads: int = 1
     """torch threads; 1 by default because workers and the planner share the cores."""
+    precision: Precision = Precision.AUTO
+    """Learner arithmetic: bf16 (autocast matmuls; weights, optimiser, losses, TD targets stay fp32) or fp32. auto:
+    bf16 on a CPU with AVX512-BF16 or AMX, else fp32; bf16 is refused on a CPU that would emulate it."""
+    device: Device = Device.AUTO
+    """Where the learner (and the actor it acts with) runs: cpu or cuda; auto: cuda where torch sees a GPU."""
     flush_denormal: bool = True
     """Flush float32 denormals to zero. Adam's moments of dead ReLU units decay into the denormal range
     (a third of them late in a FetchPush run) and every update then runs ~35 % slower on x86 CPUs;

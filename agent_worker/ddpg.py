@@ -3,6 +3,9 @@
 The update reads top to bottom: TD target (clipped to the reachable return range),
 critic step, actor step with the action L2 penalty. Target networks move once per cycle
 through `update_targets()` (polyak averaging), as in the reference implementations.
+The learner trains on `compute.device` in `compute.precision` (hp_common/accel.py): under bf16 the forward passes
+run in autocast (bf16 matmuls) while weights, Adam's state, losses, TD targets and normalisers stay float32.
+Acting runs the same actor on the same device, in float32 (one or two observations: bf16 buys nothing there).
 `update_many` runs the updates of a cycle with the same results and half the all-reduces of a
 training group.
 """
@@ -17,7 +20,10 @@ from torch import nn
 
 from agent_worker.group import LoneGroup
 from agent_worker.networks import Actor, Critic
+from hp_common.accel import Compute
 from hp_common.normalizer import RunningNormalizer
+
+FP32_CPU = Compute("cpu", "fp32", "default")
 
 
 @dataclass
@@ -66,10 +72,13 @@ def polyak_update(target: nn.Module, source: nn.Module, polyak: float) -> None:
 
 class DDPGAgent:
     def __init__(self, obs_dim: int, goal_dim: int, action_dim: int, max_u: float, hp: DDPGHyperParams,
-                 group: LoneGroup | None = None, reward_range: tuple[float, float] = (-1.0, 0.0)) -> None:
+                 group: LoneGroup | None = None, reward_range: tuple[float, float] = (-1.0, 0.0),
+                 compute: Compute = FP32_CPU) -> None:
         if hp.gamma is None:
             raise ValueError("DDPGHyperParams.gamma is unset: resolve it from the env's episode length first")
         self.hp = hp
+        self.compute = compute
+        self.device = torch.device(compute.device)
         # A training group averages every gradient and sums every normaliser update over its
         # members; the LoneGroup (one worker) does neither.
         self.group = group if group is not None else LoneGroup()
@@ -82,6 +91,8 @@ class DDPGAgent:
         self.critic_target = Critic(in_dim, action_dim, max_u, hp.hidden, hp.layers)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critic_target.load_state_dict(self.critic.state_dict())
+        for net in (self.actor, self.critic, self.actor_target, self.critic_target):
+            net.to(self.device)
         for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
             p.requires_grad_(False)
         # fused: one kernel per step instead of a loop over parameters (measured ~0.5 ms/update saved on CPU).
@@ -96,7 +107,10 @@ class DDPGAgent:
         obs = np.clip(obs, -self.hp.clip_obs, self.hp.clip_obs)
         goals = np.clip(goals, -self.hp.clip_obs, self.hp.clip_obs)
         x = np.concatenate([self.obs_norm.normalize(obs), self.goal_norm.normalize(goals)], axis=-1)
-        return torch.as_tensor(x, dtype=torch.float32)
+        return torch.as_tensor(x, dtype=torch.float32).to(self.device, non_blocking=True)
+
+    def _tensor(self, values: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(values, dtype=torch.float32).to(self.device, non_blocking=True)
 
     @torch.no_grad()
     def act(
@@ -109,7 +123,7 @@ class DDPGAgent:
     ) -> np.ndarray:
         """Batched actions: Gaussian noise (noise_eps * max_u), then a uniformly random
         action with probability random_eps. noise_eps = random_eps = 0 is the test policy."""
-        u = self.actor(self.preprocess(obs, goals)).numpy()
+        u = self.actor(self.preprocess(obs, goals)).cpu().numpy()
         if noise_eps > 0:
             u = np.clip(u + noise_eps * self.max_u * rng.standard_normal(u.shape), -self.max_u, self.max_u)
         if random_eps > 0:
@@ -167,15 +181,18 @@ class DDPGAgent:
         """The critic's TD loss on `batch`, its gradients left in the critic's .grad (not applied)."""
         x = self.preprocess(batch["obs"], batch["goals"])
         x_next = self.preprocess(batch["next_obs"], batch["goals"])
-        actions = torch.as_tensor(batch["actions"])
-        rewards = torch.as_tensor(batch["rewards"]).unsqueeze(-1)
+        actions = self._tensor(batch["actions"])
+        rewards = self._tensor(batch["rewards"]).unsqueeze(-1)
         with torch.no_grad():
-            q_next = self.critic_target(x_next, self.actor_target(x_next))
+            with self.compute.autocast():
+                q_next = self.critic_target(x_next, self.actor_target(x_next))
+            q_next = q_next.float()  # fp32 already (the networks' heads are): the TD target is float32 arithmetic
             if "dones" in batch:  # a terminal step's value is its reward alone; time limits still bootstrap
-                q_next = q_next * (1.0 - torch.as_tensor(batch["dones"]).unsqueeze(-1))
+                q_next = q_next * (1.0 - self._tensor(batch["dones"]).unsqueeze(-1))
             target = (rewards + self.hp.gamma * q_next).clamp(self.target_lo, self.target_hi)
-        q = self.critic(x, actions)
-        critic_loss = (q - target).pow(2).mean()
+        with self.compute.autocast():
+            q = self.critic(x, actions)
+        critic_loss = (q.float() - target).pow(2).mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         return x, critic_loss, q
@@ -184,8 +201,11 @@ class DDPGAgent:
         """The actor's loss on the current critic, its gradients left in the actor's .grad."""
         # Critic weights are not trained by the actor loss; freezing them skips their gradients.
         self.critic.requires_grad_(False)
-        pi = self.actor(x)
-        actor_loss = -self.critic(x, pi).mean() + self.hp.action_l2 * (pi / self.max_u).pow(2).mean()
+        with self.compute.autocast():
+            pi = self.actor(x)
+            q_pi = self.critic(x, pi)
+        pi = pi.float()
+        actor_loss = -q_pi.float().mean() + self.hp.action_l2 * (pi / self.max_u).pow(2).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.critic.requires_grad_(True)

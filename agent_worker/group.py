@@ -95,21 +95,22 @@ class TorchGroup(LoneGroup):
     `env://` (torchrun's RANK, WORLD_SIZE, MASTER_ADDR and MASTER_PORT; rank and size then come
     from there)."""
 
-    def __init__(self, rendezvous: str, rank: int | None, size: int | None, timeout_s: float) -> None:
+    def __init__(self, rendezvous: str, rank: int | None, size: int | None, timeout_s: float,
+                 backend: str = "gloo") -> None:
         import torch.distributed as dist
 
         self._dist = dist
         kwargs = {} if rendezvous == "env://" else {"rank": rank, "world_size": size}
         started = time.monotonic()
         try:
-            dist.init_process_group("gloo", init_method=rendezvous, timeout=timedelta(seconds=timeout_s), **kwargs)
+            dist.init_process_group(backend, init_method=rendezvous, timeout=timedelta(seconds=timeout_s), **kwargs)
         except Exception as exc:  # a timeout (a member never came) or a refused connection
             raise GroupLost(f"the training group did not form at {rendezvous} within {timeout_s:.0f} s: {exc}") from exc
         self.rank = dist.get_rank()
         self.size = dist.get_world_size()
         self.sync_time_s = 0.0
-        log.info("joined training group at %s as rank %d of %d (%.1f s)", rendezvous, self.rank, self.size,
-                 time.monotonic() - started)
+        log.info("joined training group at %s as rank %d of %d over %s (%.1f s)", rendezvous, self.rank, self.size,
+                 backend, time.monotonic() - started)
 
     def _collective(self, what: str, fn, *args, **kwargs) -> None:
         t0 = time.perf_counter()
@@ -170,7 +171,7 @@ class _TorchAverage(GradientAverage):
             offset += n
 
 
-def open_group(rendezvous: str | None, rank: int, size: int, timeout_s: float) -> LoneGroup:
+def open_group(rendezvous: str | None, rank: int, size: int, timeout_s: float, backend: str = "gloo") -> LoneGroup:
     """The group the config asks for: a LoneGroup for one member without a rendezvous."""
     if rendezvous is None and size == 1:
         return LoneGroup()
@@ -183,7 +184,7 @@ def open_group(rendezvous: str | None, rank: int, size: int, timeout_s: float) -
                     "restarted group can read the addresses of the members it lost and fail to form again "
                     "(pytorch/pytorch#135712); start torchrun with TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 in its "
                     "environment (the compose file does)")
-    return TorchGroup(rendezvous, rank, size, timeout_s)
+    return TorchGroup(rendezvous, rank, size, timeout_s, backend)
 
 
 def torchrun_store_outlives_restarts() -> bool:
@@ -214,7 +215,8 @@ def state_to_bytes(state: dict) -> bytes:
 
 
 def state_from_bytes(data: bytes) -> dict:
-    return torch.load(io.BytesIO(data), weights_only=True)  # no pickle: tensors and plain containers only
+    # no pickle: tensors and plain containers only; on the CPU, whatever device the sender trained on.
+    return torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
 
 
 def pick_source(group: LoneGroup, position: tuple[int, int]) -> int:

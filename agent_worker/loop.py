@@ -25,6 +25,7 @@ from agent_worker.ddpg import DDPGAgent
 from agent_worker.envs import env_info, env_state, is_hand_task, is_maze_task, make_env, restore_env_state
 from agent_worker.group import GroupMismatch, LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
 from agent_worker.her_buffer import HerReplayBuffer
+from hp_common.accel import Compute, resolve_compute
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
 from protocol.keys import as_name
 
@@ -83,8 +84,11 @@ class Worker:
         planner: SubgoalSource | None = None,
         sink: EpisodeSink | None = None,
         group: LoneGroup | None = None,
+        compute: Compute | None = None,
     ) -> None:
         self.config = config
+        # Resolved once (run() resolves it before the group forms, to pick the group's backend).
+        self.compute = compute if compute is not None else resolve_compute(config.device, config.precision)
         self.planner = planner
         self.sink = sink
         self.group = group if group is not None else LoneGroup()
@@ -100,7 +104,8 @@ class Worker:
         i = self.info
         # gamma unset: 1 - 1/T of this env (0.98 for Fetch's 50 steps).
         self.hyper = config.ddpg if config.ddpg.gamma is not None else replace(config.ddpg, gamma=i.default_gamma)
-        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, self.hyper, self.group, i.reward_range)
+        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, self.hyper, self.group, i.reward_range,
+                               compute=self.compute)
         self.target_every = config.target_every if config.target_every is not None else int(is_maze_task(config.env))
         self.clip_energy = config.clip_energy if config.clip_energy is not None else (
             2.5 if is_hand_task(config.env) else 0.5)
@@ -211,6 +216,8 @@ class Worker:
             "env_steps": self.env_steps,
             "env_steps_per_s": p.env_steps / p.train_time_s,
             "buffer_episodes": self.buffer.n_episodes,
+            "precision": self.compute.precision,
+            "device": self.compute.device,
         }
         if self.planner is not None:
             # Without plans on the same starts and goals; then the test envs go on as if only the planned episodes
@@ -282,7 +289,9 @@ class Worker:
                 "batch_size": c.batch_size, "replay_k": c.replay_k, "goal_strategy": c.goal_strategy.value,
                 "prioritize": c.prioritize.value, "clip_energy": self.clip_energy, "energy_temperature": c.energy_temperature,
                 "ddpg": asdict(self.hyper), "planner": c.planner.value, "stored_goal": c.stored_goal.value,
-                "noise_eps": c.noise_eps, "random_eps": c.random_eps, "group_size": self.group.size}
+                "noise_eps": c.noise_eps, "random_eps": c.random_eps, "group_size": self.group.size,
+                # One policy, one arithmetic: a bf16 member beside an fp32 one would make neither run's figures.
+                "precision": self.compute.precision, "device_type": self.compute.device_type}
 
     def join_group(self) -> int:
         """Call once the worker has restored its own checkpoint (if any): the members check their settings

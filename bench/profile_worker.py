@@ -3,11 +3,14 @@ and DDPG updates, with the reference settings (2 rollouts x 50 steps, 40 updates
 256 per cycle). Prints a markdown table for docs/results.md.
 
     python bench/profile_worker.py --env FetchPush-v4 --cycles 10
+    python bench/profile_worker.py --env FetchPush-v4 --cycles 10 --precision fp32 bf16
+
+With several --precision values each is timed in turn in this one process, on workers built alike (same seed).
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import tyro
@@ -15,6 +18,7 @@ import tyro
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGAgent
 from agent_worker.loop import Worker
+from hp_common.accel import Device, Precision
 
 
 @dataclass
@@ -27,6 +31,10 @@ class Args:
     """DDPG updates per cycle."""
     batch_size: int = 256
     """Batch per update."""
+    precision: list[Precision] = field(default_factory=lambda: [Precision.AUTO])
+    """Learner precisions to time, one after the other."""
+    device: Device = Device.AUTO
+    """Learner device."""
 
 
 class Timed:
@@ -45,8 +53,15 @@ class Timed:
 
 def main(args: Args) -> None:
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)  # as hp-worker does
+    for precision in args.precision:
+        profile(args, precision)
+
+
+def profile(args: Args, precision: Precision) -> None:
     w = Worker(WorkerConfig(env=args.env, updates=args.updates, batch_size=args.batch_size, progress=False,
-                            tensorboard=False))
+                            tensorboard=False, precision=precision, device=args.device))
+    print(f"\n{args.env}, learner: {w.compute.describe()}\n")
     timer = Timed()
     for env in w.envs:
         env.step = timer.wrap("env.step", env.step)
@@ -80,4 +95,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(tyro.cli(Args, config=(tyro.conf.EnumChoicesFromValues,)))

@@ -41,6 +41,7 @@ from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
 from agent_worker.plots import plot_learning_curves
 from planner_service.planner import Strategy  # the planner's own enum: one list of waypoint strategies
+from hp_common.accel import Device, Precision
 from protocol.zenoh_config import FabricSecurity
 
 
@@ -71,6 +72,10 @@ class RunConfig:
     """TCP port on 127.0.0.1 where the planner listens as the Zenoh router (0: pick a free one)."""
     run_dir: Path | None = None
     """Run directory (default runs/hp-<env>-<time>)."""
+    precision: Precision = Precision.AUTO
+    """Learner arithmetic of every worker and of the planner's trainer (their --precision; docs/hardware.md)."""
+    device: Device = Device.AUTO
+    """Learner device of every worker and of the planner's trainer (their --device)."""
     worker_args: str = ""
     """Extra flags for every hp-worker, one string: --worker-args="--test-episodes 20 --updates 40" (given
     twice, the strings are joined)."""
@@ -142,7 +147,8 @@ def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: 
             "--checkpoint-dir", str(run_dir / "planner"), "--seed", str(c.seed), *security_flags,
             # The workers share this machine: the planner's training keeps its share of the CPU beside them (at
             # idle priority it would get none while they train); --planner-args can say otherwise.
-            "--trainer-priority", "normal", *shlex.split(c.planner_args)]
+            "--trainer-priority", "normal", "--precision", c.precision.value, "--device", c.device.value,
+            *shlex.split(c.planner_args)]
 
 
 def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvous_port: int | None = None,
@@ -150,7 +156,7 @@ def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvou
     cmd = [sys.executable, "-m", "agent_worker", "--env", c.env, "--seed", str(c.seed + i),
            "--epochs", str(c.epochs), "--cycles", str(c.cycles), "--planner", c.planner.value,
            "--connect", endpoint, "--worker-id", f"worker-{i}", "--run-dir", str(run_dir / f"worker-{i}"),
-           "--no-progress"]
+           "--no-progress", "--precision", c.precision.value, "--device", c.device.value]
     if in_group(c):
         if rendezvous_port is None:
             raise ValueError("a training group needs a rendezvous port")
