@@ -61,10 +61,10 @@ class Compute:
         return f"device {self.device}, precision {self.precision} ({self.reason})"
 
 
-def cpu_flags(cpuinfo: Path = CPUINFO) -> set[str]:
+def cpu_flags(cpuinfo: Path | None = None) -> set[str]:
     """The first processor's flags in /proc/cpuinfo; empty where there is no such file (not Linux)."""
     try:
-        text = cpuinfo.read_text()
+        text = (cpuinfo or CPUINFO).read_text()
     except OSError:
         return set()
     for line in text.splitlines():

@@ -7,6 +7,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from hp_common.accel import Device, Precision
 from planner_service.planner import PlannerHyperParams
 from protocol.codec import DEFAULT_MAX_PAYLOAD_BYTES
 from protocol.zenoh_config import ZenohSettings
@@ -43,6 +44,11 @@ class PlannerServiceConfig:
     queries, ingest and the workers on the same machine never wait for it, and it takes every idle core; on a
     machine the workers keep busy it trains less (status says how much: training.updates_per_episode_made).
     normal: it competes like any process."""
+    precision: Precision = Precision.AUTO
+    """The trainer's arithmetic: bf16 (autocast matmuls; weights, Adam and the loss stay fp32) or fp32. auto: bf16
+    on a CPU with AVX512-BF16 or AMX, else fp32; bf16 is refused on a CPU that would emulate it."""
+    device: Device = Device.AUTO
+    """Where the planners train: cpu or cuda; auto: cuda where torch sees a GPU. Queries are answered on the CPU."""
     num_threads: int = 1
     """torch intra-op threads in this process (and in the trainer process)."""
     log_level: str = "INFO"

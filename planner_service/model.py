@@ -5,6 +5,20 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
+
+
+def lstm_step(cell: nn.LSTMCell, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None):
+    """One step of `cell`. Under autocast (bf16) as two autocast matmuls and float32 gates, since torch's fused
+    LSTM cell ignores CPU autocast and would run in float32; otherwise the fused cell itself."""
+    if not torch.is_autocast_enabled(x.device.type):
+        return cell(x, state)
+    gates = F.linear(x, cell.weight_ih, cell.bias_ih)
+    if state is not None:
+        gates = gates + F.linear(state[0], cell.weight_hh, cell.bias_hh)
+    i, f, g, o = gates.float().chunk(4, dim=-1)
+    c = torch.sigmoid(i) * torch.tanh(g) if state is None else torch.sigmoid(f) * state[1] + torch.sigmoid(i) * torch.tanh(g)
+    return torch.sigmoid(o) * torch.tanh(c), c
 
 
 class Seq2SeqPlanner(nn.Module):
@@ -24,12 +38,13 @@ class Seq2SeqPlanner(nn.Module):
     def forward(self, start: torch.Tensor, goal: torch.Tensor, k: int, teacher: torch.Tensor | None = None):
         """start, goal: (B, d). teacher: (B, k, d) targets in decoding order, or None (autoregressive).
         Returns means (B, k, d) in decoding order."""
-        h, c = self.encoder(start)
+        h, c = lstm_step(self.encoder, start)
         x = goal
         outs = []
         for i in range(k):
-            h, c = self.decoder(x, (h, c))
-            y = self.head(h)
+            h, c = lstm_step(self.decoder, x, (h, c))
+            with torch.autocast(h.device.type, enabled=False):  # under bf16 autocast the means stay float32
+                y = self.head(h.float())
             outs.append(y)
             x = teacher[:, i] if teacher is not None else y
         return torch.stack(outs, dim=1)

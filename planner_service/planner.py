@@ -23,6 +23,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from hp_common.accel import Compute
 from hp_common.goal_geometry import GoalGeometry, canonical, moved
 from hp_common.normalizer import RunningNormalizer
 from planner_service import waypoints as wp
@@ -90,6 +91,10 @@ class PlannerSettings(PlannerHyperParams):
     episode)."""
 
     goal_dim: int
+    precision: str = "fp32"
+    """The trainer's arithmetic, resolved by the service (hp_common/accel.py): fp32 or bf16 (autocast)."""
+    device: str = "cpu"
+    """The trainer's torch device, resolved by the service: cpu, cuda or cuda:<i>."""
 
     def __post_init__(self) -> None:
         if self.k is None:  # the paper's: 2 on the Hand tasks (position + quaternion goals), 4 on Fetch and the mazes
@@ -171,6 +176,11 @@ class TaskPlanner:
         d, n = s.goal_dim, s.buffer_episodes
         torch.manual_seed(s.seed)
         self.rng = np.random.default_rng(s.seed)
+        self.compute = Compute(s.device, s.precision, "the service's --device and --precision")
+        # The model sits on the CPU until its first train step moves it to the trainer's device: the service's
+        # mirror of a task trained in the trainer process never touches the GPU (nor initialises CUDA before the
+        # trainer process is forked).
+        self.device = torch.device("cpu")
         self.model = Seq2SeqPlanner(d, s.hidden_size)
         # fused: one kernel for all parameters; a train step 13.6 -> 10.7 ms on one idle core here (same math, other
         # rounding). A checkpoint of an unfused optimiser stays unfused (its saved settings win on load).
@@ -295,23 +305,35 @@ class TaskPlanner:
             rows_n = self.norm.normalize(rows)
         return rows_n, rho
 
+    def _to_training_device(self) -> None:
+        device = torch.device(self.s.device)
+        if device == self.device:
+            return
+        self.model.to(device)  # in place: the optimiser keeps its parameters
+        for state in self.optim.state.values():  # a restored checkpoint's Adam moments are on the CPU
+            for key, value in state.items():
+                if torch.is_tensor(value):
+                    state[key] = value.to(device)
+        self.device = device
+
     def train_step(self) -> float | None:
         b = self._batch()
         if b is None:
             return None
+        self._to_training_device()
         rows_n, rho = b
         s = self.s
-        start = torch.from_numpy(rows_n[:, 0])
-        dest = torch.from_numpy(rows_n[:, 1])
-        target = torch.from_numpy(rows_n[:, 2:])
+        rows_t = torch.from_numpy(rows_n).to(self.device, non_blocking=True)
+        start, dest, target = rows_t[:, 0], rows_t[:, 1], rows_t[:, 2:]
         if s.reverse_decoding:
             target = target.flip(1)
         weight = None
         if s.rho_weighting:
-            r = torch.from_numpy(rho).double()
+            r = torch.from_numpy(rho).double().to(self.device)
             weight = (r / r.mean().clamp_min(1e-8)).float()  # normalised to mean 1 over the batch
-        mean = self.model(start, dest, s.k, teacher=target)
-        loss = self.model.nll(mean, target, weight)
+        with self.compute.autocast():  # bf16: the LSTMs' matmuls; the head, the loss and Adam stay float32
+            mean = self.model(start, dest, s.k, teacher=target)
+        loss = self.model.nll(mean.float(), target, weight)
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
@@ -331,7 +353,7 @@ class TaskPlanner:
         """The model's weights and the normaliser they were trained with (what a trainer process sends)."""
         with self.lock:
             mean, std = self.norm.mean.copy(), self.norm.std.copy()
-        return {k: v.detach().numpy().copy() for k, v in self.model.state_dict().items()}, mean, std
+        return {k: v.detach().cpu().numpy().copy() for k, v in self.model.state_dict().items()}, mean, std
 
     def install_snapshot(self, params: dict[str, np.ndarray], mean: np.ndarray, std: np.ndarray, version: int) -> None:
         """Serve weights trained elsewhere (the trainer process) at train step ``version``; this planner's
@@ -404,7 +426,7 @@ class TaskPlanner:
             "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
             "settings_distance_threshold": float(self.s.distance_threshold),
             "settings_rotation_threshold": self.s.rotation_threshold,
-            "model": {k: v.detach().clone() for k, v in self.model.state_dict().items()},
+            "model": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
             "optim": self.optim.state_dict(),
             "norm": {k: torch.as_tensor(v) for k, v in self.norm.state_dict().items()},
             "labels": torch.from_numpy(self.labels[: self.s.buffer_episodes].copy()),

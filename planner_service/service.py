@@ -21,6 +21,7 @@ import time
 import torch
 import zenoh
 
+from hp_common.accel import resolve_compute
 from hp_common.memory import trim_heap
 from planner_service.config import PlannerServiceConfig
 from planner_service.ingest import Ingest
@@ -43,6 +44,7 @@ class PlannerService:
         self.train_wake = threading.Event()
         self.book = TaskBook(config.max_tasks)
         self.task_settings = parse_task_settings(config.task_settings)  # ValueError names a bad spec
+        self.compute = resolve_compute(config.device, config.precision)  # UnsupportedCompute says why not
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
                              on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid),
                              max_queue_bytes=config.max_queue_bytes)
@@ -64,8 +66,10 @@ class PlannerService:
 
     def _settings(self, task: str, goal_dim: int, distance_threshold: float | None = None,
                   rotation_threshold: float | None = None) -> PlannerSettings:
-        return PlannerSettings.for_task(self.cfg.planner, goal_dim, distance_threshold, rotation_threshold,
-                                        self.task_settings.get(task))
+        s = PlannerSettings.for_task(self.cfg.planner, goal_dim, distance_threshold, rotation_threshold,
+                                     self.task_settings.get(task))
+        s.precision, s.device = self.compute.precision, self.compute.device
+        return s
 
     def on_episode(self, sample: zenoh.Sample) -> None:
         try:
@@ -132,12 +136,13 @@ class PlannerService:
             t.start()
             self._threads.append(t)
         log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %s, strategy %s, warm-up %d, "
-                 "training in %s", self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none",
+                 "training in %s, %s", self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none",
                  self.cfg.zenoh.connect, p,
                  self.cfg.planner.k if self.cfg.planner.k is not None else "per task (2 for 7-D goals, else 4)",
                  self.cfg.planner.strategy.value,
                  self.cfg.planner.warmup_episodes,
-                 f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread")
+                 f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread",
+                 self.compute.describe())
 
     def status_line(self) -> str:
         return self.queries.status_line()

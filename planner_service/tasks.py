@@ -105,6 +105,8 @@ class TaskState:
             "ready_after": {"qualified": p.s.warmup_episodes, "train_steps": p.s.min_train_steps} if p else None,
             "goal_dim": p.s.goal_dim if p else None,
             "k": p.s.k if p else None,
+            "precision": p.s.precision if p else None,
+            "device": p.s.device if p else None,
             "distance_threshold": p.s.distance_threshold if p else None,
             "rotation_threshold": p.s.rotation_threshold if p else None,
             "bad_threshold_info": self.bad_threshold_info,
