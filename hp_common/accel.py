@@ -105,9 +105,11 @@ def resolve_device(requested: Device | str) -> str:
     return requested.value
 
 
-def resolve_compute(device: Device | str, precision: Precision | str, device_index: int | None = None) -> Compute:
+def resolve_compute(device: Device | str, precision: Precision | str, device_index: int | None = None,
+                    auto_bf16: str | None = None) -> Compute:
     """The device and precision a learner trains in. `auto` precision is bf16 on a CPU that multiplies it
     natively and fp32 elsewhere, a GPU included (bf16 on a GPU is measured nowhere yet: ask for it explicitly).
+    `auto_bf16`: why auto keeps fp32 even there (a learner whose bf16 step measured no faster), or None.
     Raises UnsupportedCompute for a GPU that is not there, or bf16 on a CPU that would only emulate it."""
     import torch
 
@@ -131,6 +133,8 @@ def resolve_compute(device: Device | str, precision: Precision | str, device_ind
         return Compute(dev, "bf16", f"asked for; {why}")
     if precision is Precision.FP32:
         return Compute(dev, "fp32", "asked for")
+    if native and auto_bf16 is not None:
+        return Compute(dev, "fp32", f"auto: {why}, but {auto_bf16}")
     return Compute(dev, "bf16" if native else "fp32", f"auto: {why}")
 
 

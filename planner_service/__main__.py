@@ -12,7 +12,7 @@ import tyro
 from hp_common.accel import UnsupportedCompute, resolve_compute
 from planner_service.config import PlannerServiceConfig
 from planner_service.planner import parse_task_settings
-from planner_service.service import run
+from planner_service.service import PLANNER_KEEPS_FP32, run
 
 
 def main_config(config: PlannerServiceConfig) -> None:
@@ -35,7 +35,7 @@ def parse_args(argv: list[str] | None = None) -> PlannerServiceConfig:
                                   "queries over Zenoh (by default it is also the Zenoh router).")
     try:
         parse_task_settings(config.task_settings)
-        resolve_compute(config.device, config.precision)  # refused here, with one line, before anything starts
+        resolve_compute(config.device, config.precision, auto_bf16=PLANNER_KEEPS_FP32)  # refused here, with one line, before anything starts
     except (ValueError, UnsupportedCompute) as exc:
         print(f"hp-planner: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -45,8 +45,8 @@ class PlannerServiceConfig:
     machine the workers keep busy it trains less (status says how much: training.updates_per_episode_made).
     normal: it competes like any process."""
     precision: Precision = Precision.AUTO
-    """The trainer's arithmetic: bf16 (autocast matmuls; weights, Adam and the loss stay fp32) or fp32. auto: bf16
-    on a CPU with AVX512-BF16 or AMX, else fp32; bf16 is refused on a CPU that would emulate it."""
+    """The trainer's arithmetic: bf16 (autocast matmuls; weights, Adam and the loss stay fp32) or fp32. auto: fp32
+    (the planner's small LSTMs gain nothing from bf16); bf16 is refused on a CPU that would emulate it."""
     device: Device = Device.AUTO
     """Where the planners train: cpu or cuda; auto: cuda where torch sees a GPU. Queries are answered on the CPU."""
     num_threads: int = 1

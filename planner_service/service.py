@@ -33,6 +33,10 @@ from planner_service.trainer import TRAIN_CHUNK, TrainerProcess
 from protocol import keys
 from protocol.zenoh_config import listened_endpoints, make_zenoh_config
 
+# Why hp-planner's --precision auto stays fp32 on a bf16 CPU: LSTMs of 64 units on batches of 128 are too small for
+# bf16 matmuls to pay (docs/results.md, bf16 section: the train step measured no faster); --precision bf16 still can.
+PLANNER_KEEPS_FP32 = "the planner's small LSTMs train no faster in bf16 (docs/results.md)"
+
 log = logging.getLogger("hp.planner")
 
 
@@ -44,7 +48,7 @@ class PlannerService:
         self.train_wake = threading.Event()
         self.book = TaskBook(config.max_tasks)
         self.task_settings = parse_task_settings(config.task_settings)  # ValueError names a bad spec
-        self.compute = resolve_compute(config.device, config.precision)  # UnsupportedCompute says why not
+        self.compute = resolve_compute(config.device, config.precision, auto_bf16=PLANNER_KEEPS_FP32)
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
                              on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid),
                              max_queue_bytes=config.max_queue_bytes)

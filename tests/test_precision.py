@@ -210,3 +210,27 @@ def test_a_planner_checkpoint_written_on_a_gpu_loads_on_the_cpu(tmp_path: Path):
     restored.load_state_dict(planner_checkpoint.load(path)["planner"])
     assert restored.train_steps == 1
     assert np.isfinite(restored.train_step())
+
+
+def test_hp_run_passes_precision_and_device_to_every_worker_and_the_planner(tmp_path: Path):
+    from launcher.hp_run import parse_args, planner_command, worker_command
+
+    c = parse_args(["--env", "FetchPush-v4", "--precision", "fp32", "--device", "cpu"])
+    for argv in (worker_command(c, 1, "tcp/127.0.0.1:1", tmp_path, rendezvous_port=2),
+                 planner_command(c, "tcp/127.0.0.1:1", tmp_path)):
+        assert argv[argv.index("--precision") + 1] == "fp32" and argv[argv.index("--device") + 1] == "cpu"
+    assert parse_args(["--env", "FetchPush-v4"]).precision.value == "auto"
+
+
+def test_the_planner_service_gives_each_task_the_resolved_precision_and_device(monkeypatch):
+    from planner_service.config import PlannerServiceConfig
+    from planner_service.service import PlannerService
+
+    from hp_common.accel import Precision
+
+    for native in (False, True):  # auto keeps fp32 on a bf16 CPU too: the planner's bf16 step is no faster
+        cpu_reports(monkeypatch, avx512_bf16=native)
+        s = PlannerService(PlannerServiceConfig(trainer="thread"))._settings("FetchPush-v4", 3)
+        assert (s.precision, s.device) == ("fp32", "cpu")
+    s = PlannerService(PlannerServiceConfig(trainer="thread", precision=Precision.BF16))._settings("FetchPush-v4", 3)
+    assert s.precision == "bf16"
