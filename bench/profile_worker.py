@@ -38,16 +38,20 @@ class Args:
 
 
 class Timed:
+    """Wall time per part, and this process's CPU time (which other processes on a shared machine move less)."""
+
     def __init__(self):
         self.total = {}
+        self.cpu = {}
 
     def wrap(self, name, fn):
         def timed(*a, **kw):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             try:
                 return fn(*a, **kw)
             finally:
                 self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - t
+                self.cpu[name] = self.cpu.get(name, 0.0) + time.process_time() - c
         return timed
 
 
@@ -82,6 +86,7 @@ def profile(args: Args, precision: Precision) -> None:
     for _ in range(2):
         cycle()
     timer.total.clear()
+    timer.cpu.clear()
     t0 = time.perf_counter()
     steps = sum(cycle() for _ in range(args.cycles))
     wall = time.perf_counter() - t0
@@ -91,7 +96,8 @@ def profile(args: Args, precision: Precision) -> None:
     other = wall - sum(timer.total.values())
     print(f"| other (loop, bookkeeping) | {1000 * other / args.cycles:.1f} | {other / wall:.0%} |")
     print(f"\n{steps / wall:.0f} env steps/s with {args.updates} updates of batch {args.batch_size} per "
-          f"{steps // args.cycles} env steps; one update = {1000 * timer.total['DDPG update'] / (args.cycles * args.updates):.2f} ms")
+          f"{steps // args.cycles} env steps; one update = {1000 * timer.total['DDPG update'] / (args.cycles * args.updates):.2f} ms "
+          f"({1000 * timer.cpu['DDPG update'] / (args.cycles * args.updates):.2f} ms of CPU time)")
 
 
 if __name__ == "__main__":
