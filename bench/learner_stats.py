@@ -15,7 +15,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from agent_worker.metrics import read_metrics  # noqa: E402
+from agent_worker.metrics import read_metrics
 
 
 @dataclass

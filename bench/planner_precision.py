@@ -20,8 +20,8 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from hp_common.accel import resolve_compute  # noqa: E402
-from planner_service.planner import PlannerSettings, TaskPlanner  # noqa: E402
+from hp_common.accel import resolve_compute
+from planner_service.planner import PlannerSettings, TaskPlanner
 
 
 @dataclass

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import torch.serialization as serialization
+from torch import serialization
 
 from agent_worker import checkpoint
 from agent_worker.config import WorkerConfig
@@ -17,7 +17,12 @@ from agent_worker.ddpg import DDPGAgent, DDPGHyperParams
 from agent_worker.group import state_from_bytes
 from agent_worker.loop import Worker
 from hp_common import accel
-from hp_common.accel import Compute, UnsupportedCompute, distributed_backend, resolve_compute
+from hp_common.accel import (
+    Compute,
+    UnsupportedCompute,
+    distributed_backend,
+    resolve_compute,
+)
 from planner_service import checkpoint as planner_checkpoint
 from planner_service.planner import PlannerSettings, TaskPlanner
 
@@ -223,10 +228,9 @@ def test_hp_run_passes_precision_and_device_to_every_worker_and_the_planner(tmp_
 
 
 def test_the_planner_service_gives_each_task_the_resolved_precision_and_device(monkeypatch):
+    from hp_common.accel import Precision
     from planner_service.config import PlannerServiceConfig
     from planner_service.service import PlannerService
-
-    from hp_common.accel import Precision
 
     for native in (False, True):  # auto keeps fp32 on a bf16 CPU too: the planner's bf16 step is no faster
         cpu_reports(monkeypatch, avx512_bf16=native)
