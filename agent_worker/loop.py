@@ -25,8 +25,8 @@ from agent_worker.ddpg import DDPGAgent
 from agent_worker.envs import env_info, env_state, is_hand_task, is_maze_task, make_env, restore_env_state
 from agent_worker.group import GroupMismatch, LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
 from agent_worker.her_buffer import HerReplayBuffer
-from hp_common.accel import Compute, resolve_compute
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
+from hp_common.accel import Compute, resolve_compute
 from protocol.keys import as_name
 
 log = logging.getLogger("hp.worker")

@@ -40,8 +40,8 @@ from agent_worker.envs import EnvSpecError, make_env
 from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
 from agent_worker.plots import plot_learning_curves
-from planner_service.planner import Strategy  # the planner's own enum: one list of waypoint strategies
 from hp_common.accel import Device, Precision
+from planner_service.planner import Strategy  # the planner's own enum: one list of waypoint strategies
 from protocol.zenoh_config import FabricSecurity
 
 
