@@ -19,9 +19,9 @@ from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError
 from agent_worker.group import EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, default_rendezvous_env, open_group
-from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id
+from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id, resolve_learner
 from agent_worker.metrics import MetricsWriter, set_aside_rows_from
-from hp_common.accel import UnsupportedCompute, distributed_backend, resolve_compute
+from hp_common.accel import UnsupportedCompute, distributed_backend
 
 log = logging.getLogger("hp.worker")
 
@@ -82,7 +82,7 @@ def run(config: WorkerConfig) -> list[dict]:
     config.run_dir = run_dir
     # Before the group forms: the device picks its backend. A member's GPU is its local rank's (one per member).
     local_rank = int(os.environ.get("LOCAL_RANK", config.group_rank))
-    compute = resolve_compute(config.device, config.precision, device_index=local_rank)
+    compute = resolve_learner(config, device_index=local_rank)
     lock = _lock_run_dir(run_dir)  # held until run() returns (or the process dies)
     _setup_logging(run_dir)
     log.info("learner: %s", compute.describe())

@@ -75,7 +75,7 @@ class WorkerConfig:
     """torch threads; 1 by default because workers and the planner share the cores."""
     precision: Precision = Precision.AUTO
     """Learner arithmetic: bf16 (autocast matmuls; weights, optimiser, losses, TD targets stay fp32) or fp32. auto:
-    bf16 on a CPU with AVX512-BF16 or AMX, else fp32; bf16 is refused on a CPU that would emulate it."""
+    fp32 for now (docs/hardware.md); bf16 is refused on a CPU without AVX512-BF16 or AMX, which would emulate it."""
     device: Device = Device.AUTO
     """Where the learner (and the actor it acts with) runs: cpu or cuda; auto: cuda where torch sees a GPU."""
     flush_denormal: bool = True

@@ -32,6 +32,17 @@ from protocol.keys import as_name
 log = logging.getLogger("hp.worker")
 
 
+# Why the learner's --precision auto keeps fp32 even on a CPU with native bf16 (None: auto picks bf16 there). bf16
+# becomes the default only once FetchPush HER groups learn within noise of fp32 (docs/results.md, section 9): that
+# check is unfinished, and behind on one seed of two where it stopped. --precision bf16 asks for it.
+AUTO_KEEPS_FP32: str | None = "bf16's FetchPush learning check against fp32 is unfinished (docs/results.md, section 9)"
+
+
+def resolve_learner(config: WorkerConfig, device_index: int | None = None) -> Compute:
+    """The device and precision this worker's learner trains in (hp_common.accel.resolve_compute)."""
+    return resolve_compute(config.device, config.precision, device_index, auto_bf16=AUTO_KEEPS_FP32)
+
+
 class EpochInterrupted(Exception):
     """The worker (every member of its group, at the same cycle) was asked to stop mid-epoch."""
 
@@ -88,7 +99,7 @@ class Worker:
     ) -> None:
         self.config = config
         # Resolved once (run() resolves it before the group forms, to pick the group's backend).
-        self.compute = compute if compute is not None else resolve_compute(config.device, config.precision)
+        self.compute = compute if compute is not None else resolve_learner(config)
         self.planner = planner
         self.sink = sink
         self.group = group if group is not None else LoneGroup()

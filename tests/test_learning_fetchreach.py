@@ -53,8 +53,8 @@ def test_a_group_of_two_reaches_90_percent_within_5_short_epochs(tmp_path):
     assert 1 <= len(curve) <= 5 and [r["group_test_success"] for r in rows(1)][: len(curve)] == curve
     assert rows(0)[-1]["group_episodes"] == 2 * len(curve) * 10 * 2  # both members' episodes, 2 per cycle each
     assert max(curve) >= 0.9, f"group test success per epoch: {curve}"
-    # In the precision --precision auto picks on this machine (bf16 on a CPU with AVX512-BF16 or AMX), on the CPU.
-    from hp_common.accel import resolve_compute
+    # In the precision and on the device hp-worker's --precision auto and --device auto pick on this machine.
+    from agent_worker.loop import resolve_learner
 
-    auto = resolve_compute("auto", "auto")
+    auto = resolve_learner(WorkerConfig())
     assert {(r["precision"], r["device"]) for i in (0, 1) for r in rows(i)} == {(auto.precision, auto.device)}

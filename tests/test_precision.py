@@ -238,3 +238,14 @@ def test_the_planner_service_gives_each_task_the_resolved_precision_and_device(m
         assert (s.precision, s.device) == ("fp32", "cpu")
     s = PlannerService(PlannerServiceConfig(trainer="thread", precision=Precision.BF16))._settings("FetchPush-v4", 3)
     assert s.precision == "bf16"
+
+
+def test_the_workers_auto_keeps_fp32_on_a_bf16_cpu_until_bf16s_learning_check_is_done(monkeypatch):
+    from agent_worker import loop
+
+    cpu_reports(monkeypatch, avx512_bf16=True)
+    assert loop.AUTO_KEEPS_FP32  # docs/results.md, section 9: set to None once FetchPush shows bf16 within noise
+    assert loop.resolve_learner(WorkerConfig()).precision == "fp32"
+    assert loop.resolve_learner(WorkerConfig(precision="bf16")).precision == "bf16"
+    monkeypatch.setattr(loop, "AUTO_KEEPS_FP32", None)
+    assert loop.resolve_learner(WorkerConfig()).precision == "bf16"
