@@ -21,10 +21,12 @@ from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError, env_state, restore_env_state
 from agent_worker.group import (EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, SettingsDisagree,
                                 default_rendezvous_env, open_group)
-from agent_worker.loop import EpochInterrupted, Worker, default_run_dir, default_worker_id, started_by_torchrun
+from agent_worker.loop import (EpochInterrupted, Worker, default_run_dir, default_worker_id, resolve_learner,
+                               started_by_torchrun)
 from agent_worker.metrics import MetricsWriter, TensorBoardMissing, set_aside_rows_from
 from agent_worker.rollout import SubgoalSource
 from hp_common import settings
+from hp_common.accel import UnsupportedCompute, distributed_backend
 
 log = logging.getLogger("hp.worker")
 
@@ -86,6 +88,9 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
     run_dir = config.run_dir or default_run_dir(config, worker_id)
     run_dir.mkdir(parents=True, exist_ok=True)
     config.run_dir = run_dir
+    # Before the group forms: the device picks its backend. A member's GPU is its local rank's (one per member).
+    local_rank = int(os.environ.get("LOCAL_RANK", config.group_rank))
+    compute = resolve_learner(config, device_index=local_rank)
     lock = _lock_run_dir(run_dir)  # held until run() returns (or the process dies)
     _setup_logging(run_dir)
     resolved = resolved if resolved is not None and resolved.config is config else settings.Resolved(
@@ -98,6 +103,7 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
             lock.close()
             raise
     settings.write_record(run_dir, settings.run_record("hp-worker", {"worker": resolved}))
+    log.info("learner: %s", compute.describe())
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
 
     stop = {"requested": False}
@@ -115,11 +121,12 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
                 from agent_worker.planner_link import open_planner_link  # Zenoh only when asked for
 
                 link = stack.enter_context(open_planner_link(config, worker_id))
-            group = open_group(config.group_rendezvous, config.group_rank, config.group_size, config.group_timeout_s)
+            group = open_group(config.group_rendezvous, config.group_rank, config.group_size, config.group_timeout_s,
+                               distributed_backend(compute.device))
             # A clean close (every member leaves at the same point) when the run ended or the group stopped together.
             stack.push(lambda kind, exc, tb: group.close(
                 clean=kind is None or isinstance(exc, (PeerStopped, SettingsDisagree))))
-            worker = Worker(config, planner=link, sink=link, group=group)
+            worker = Worker(config, planner=link, sink=link, group=group, compute=compute)
             ckpt_dir = run_dir / "checkpoint"
             if ckpt_dir.is_dir():
                 checkpoint.finish_interrupted_save(ckpt_dir)
@@ -304,7 +311,9 @@ DESCRIPTION = ("Train a DDPG+HER agent worker. Settings: built-in default < the 
 COSMETIC = frozenset({"progress", "tensorboard", "epochs", "run_dir", "worker_id", "checkpoint_every", "save_replay",
                       "connect", "prefix", "tls_ca", "tls_cert", "tls_key", "user", "password_file", "users_file",
                       "access_control", "num_threads", "group_timeout_s", "group_rendezvous", "group_id",
-                      "plan_timeout_s"})
+                      "plan_timeout_s", "insecure", "worker_identities", "group_identities", "controller_identities",
+                      # the learner's arithmetic and device: a checkpoint resumes on another device, in either precision
+                      "planner_identity", "precision", "device"})
 
 
 def env_is_registered(env_id: str) -> bool:
@@ -372,7 +381,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     try:
         run(config, resolved)
-    except (EnvSpecError, GroupMismatch, RunDirInUse, settings.ConfigError, TensorBoardMissing,
+    except (EnvSpecError, GroupMismatch, RunDirInUse, settings.ConfigError, TensorBoardMissing, UnsupportedCompute,
             checkpoint.CheckpointMismatch) as exc:  # a user error, not a crash: one clear line, exit code 2
         print(f"hp-worker: {exc}", file=sys.stderr)
         sys.exit(2)

@@ -12,6 +12,7 @@ import tyro
 from agent_worker.ddpg import DDPGHyperParams
 
 from agent_worker.her_buffer import GoalStrategy, Prioritize
+from hp_common.accel import Device, Precision
 from protocol.zenoh_config import FabricSecurity
 
 
@@ -66,6 +67,11 @@ class WorkerConfig:
     """Also write every epoch's metrics for TensorBoard to run_dir/tb as the epoch ends."""
     num_threads: int = 1
     """torch threads; 1 by default because workers and the planner share the cores."""
+    precision: Precision = Precision.AUTO
+    """Learner arithmetic: bf16 (autocast matmuls; weights, optimiser, losses, TD targets stay fp32) or fp32. auto:
+    fp32 for now (docs/hardware.md); bf16 is refused on a CPU without AVX512-BF16 or AMX, which would emulate it."""
+    device: Device = Device.AUTO
+    """Where the learner (and the actor it acts with) runs: cpu or cuda; auto: cuda where torch sees a GPU."""
     flush_denormal: bool = True
     """Flush float32 denormals to zero, which keeps late updates fast (docs/results.md, Throughput);
     --no-flush-denormal keeps IEEE gradual underflow."""

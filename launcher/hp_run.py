@@ -94,6 +94,8 @@ class LauncherConfig:
 SHORT_FLAGS = {"--env": "--worker.env", "--epochs": "--worker.epochs", "--cycles": "--worker.cycles",
                "--planner": "--worker.planner", "--group-timeout-s": "--worker.group-timeout-s",
                "--k": "--planner.k", "--strategy": "--planner.strategy", "--warmup-episodes": "--planner.warmup-episodes"}
+# The learner's arithmetic and device: one flag for every worker and the planner's trainer (docs/hardware.md).
+BOTH_FLAGS = frozenset({"--precision", "--device"})
 # Settings hp-run gives each child itself (per worker, or from --seed, --port, --secure, --run-dir).
 WORKER_OWNED = frozenset({"seed", "connect", "worker_id", "run_dir", "progress", "group_size", "group_rank",
                           "group_rendezvous", "group_id", "tls_ca", "tls_cert", "tls_key", "user", "password_file",
@@ -133,12 +135,24 @@ class RunConfig:
 
 def split_sections(argv: list[str]) -> tuple[list[str], list[str], list[str]]:
     """hp-run's argv as (launcher, worker, planner) flags: `--worker.X` and `--planner.X` lose their prefix, the
-    short flags (SHORT_FLAGS) go to their section, and each flag takes the values that follow it."""
+    short flags (SHORT_FLAGS) go to their section, BOTH_FLAGS to the worker's and the planner's, and each flag
+    takes the values that follow it."""
     out: dict[str, list[str]] = {"launcher": [], "worker": [], "planner": []}
     target = out["launcher"]
+    pending_both: list[str] | None = None  # a BOTH_FLAGS flag whose value comes next
     for arg in argv:
+        if pending_both is not None and not arg.startswith("--"):
+            out["worker"].append(arg)
+            out["planner"].append(arg)
+            continue
+        pending_both = None
         if arg.startswith("--"):
             name, eq, value = arg.partition("=")
+            if name in BOTH_FLAGS:
+                out["worker"].append(arg)
+                out["planner"].append(arg)
+                pending_both = [] if not eq else None
+                continue
             name = SHORT_FLAGS.get(name, name)
             section, dot, rest = name[2:].partition(".")
             if dot and section in ("worker", "planner"):

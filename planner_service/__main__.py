@@ -11,9 +11,10 @@ from pathlib import Path
 import tyro
 
 from hp_common import settings
+from hp_common.accel import UnsupportedCompute, resolve_compute
 from planner_service.config import PlannerServiceConfig
 from planner_service.planner import TASK_SETTINGS, PlannerHyperParams, parse_task_settings
-from planner_service.service import run
+from planner_service.service import PLANNER_KEEPS_FP32, run
 from protocol.zenoh_config import check_fail_open
 
 DESCRIPTION = ("The Hindsight Planner service: trains from episode messages, answers subgoal queries over Zenoh (by "
@@ -99,7 +100,9 @@ def resolve_args(argv: list[str], file_data: dict | None = None, config_file: Pa
     try:
         parse_task_settings(resolved.config.task_settings)
         check_fail_open(resolved.config.zenoh)  # a fail-open fabric is refused before anything starts
-    except ValueError as exc:
+        # refused here, with one line, before anything starts
+        resolve_compute(resolved.config.device, resolved.config.precision, auto_bf16=PLANNER_KEEPS_FP32)
+    except (ValueError, UnsupportedCompute) as exc:
         raise settings.ConfigError(str(exc)) from None
     # The planner does not import the worker's env registry; hp-run and hp-worker check the presets' env ids.
     resolved.config.task_presets = task_presets(resolved, presets)

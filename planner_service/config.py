@@ -9,6 +9,7 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
+from hp_common.accel import Device, Precision
 from planner_service.planner import PlannerHyperParams
 from protocol.codec import DEFAULT_MAX_PAYLOAD_BYTES
 from protocol.zenoh_config import ZenohSettings
@@ -48,6 +49,11 @@ class PlannerServiceConfig:
     trainer_priority: Literal["idle", "normal"] = "idle"
     """The trainer process's CPU priority: idle (Linux SCHED_IDLE, only CPU time nothing else wants) or normal
     (competes like any process; hp-run and compose pass it, their workers share the machine)."""
+    precision: Precision = Precision.AUTO
+    """The trainer's arithmetic: bf16 (autocast matmuls; weights, Adam and the loss stay fp32) or fp32; auto: fp32
+    (docs/hardware.md). bf16 is refused on a CPU that would emulate it."""
+    device: Device = Device.AUTO
+    """Where the planners train: cpu or cuda; auto: cuda where torch sees a GPU. Queries are answered on the CPU."""
     num_threads: int = 1
     """torch intra-op threads in this process (and in the trainer process)."""
     log_level: str = "INFO"

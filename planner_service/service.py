@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 import zenoh
 
+from hp_common.accel import resolve_compute
 from hp_common.memory import trim_heap
 from planner_service.config import PlannerServiceConfig
 from planner_service.ingest import Ingest
@@ -33,6 +34,10 @@ from planner_service.tasks import TaskBook, TaskCatalog, TaskState
 from planner_service.trainer import TRAIN_CHUNK, TrainerProcess
 from protocol import keys
 from protocol.zenoh_config import listened_endpoints, make_zenoh_config
+
+# Why hp-planner's --precision auto stays fp32 on a bf16 CPU: LSTMs of 64 units on batches of 128 are too small for
+# bf16 matmuls to pay (docs/results.md, bf16 section: the train step measured no faster); --precision bf16 still can.
+PLANNER_KEEPS_FP32 = "the planner's small LSTMs train no faster in bf16 (docs/results.md)"
 
 log = logging.getLogger("hp.planner")
 
@@ -49,6 +54,7 @@ class PlannerService:
                               for task in {*config.task_presets, *explicit}}
         self.catalog = TaskCatalog(config.planner, self.task_settings)
         self.book = TaskBook(config.max_tasks, config.max_unknown_tasks, self.catalog.declared)
+        self.compute = resolve_compute(config.device, config.precision, auto_bf16=PLANNER_KEEPS_FP32)
         self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
                              on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid),
                              max_queue_bytes=config.max_queue_bytes, goal_dim_for=self.catalog.goal_dim,
@@ -77,7 +83,9 @@ class PlannerService:
 
     def _settings(self, task: str, goal_dim: int, distance_threshold: float | None = None,
                   rotation_threshold: float | None = None) -> PlannerSettings:
-        return self.catalog.settings(task, goal_dim, distance_threshold, rotation_threshold)
+        s = self.catalog.settings(task, goal_dim, distance_threshold, rotation_threshold)
+        s.precision, s.device = self.compute.precision, self.compute.device
+        return s
 
     def on_episode(self, sample: zenoh.Sample) -> None:
         try:
@@ -145,12 +153,13 @@ class PlannerService:
             t.start()
             self._threads.append(t)
         log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %s, strategy %s, warm-up %d, "
-                 "training in %s", self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none",
+                 "training in %s, %s", self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none",
                  self.cfg.zenoh.connect, p,
                  self.cfg.planner.k if self.cfg.planner.k is not None else "per task (2 for 7-D goals, else 4)",
                  self.cfg.planner.strategy.value,
                  self.cfg.planner.warmup_episodes,
-                 f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread")
+                 f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread",
+                 self.compute.describe())
         if self.series is not None:
             log.info("TensorBoard series in %s (tensorboard --logdir %s)", self.series.log_dir, self.series.log_dir)
 
