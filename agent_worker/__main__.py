@@ -1,4 +1,5 @@
 """`hp-worker`: train a DDPG+HER agent (optionally guided by the planner); `hp-worker eval`."""
+
 from __future__ import annotations
 
 import contextlib
@@ -19,10 +20,23 @@ from agent_worker import checkpoint
 from agent_worker.config import PlannerMode, WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.envs import EnvSpecError, env_state, restore_env_state
-from agent_worker.group import (EXIT_GROUP_LOST, GroupLost, GroupMismatch, PeerStopped, SettingsDisagree,
-                                default_rendezvous_env, open_group)
-from agent_worker.loop import (EpochInterrupted, Worker, default_run_dir, default_worker_id, resolve_learner,
-                               started_by_torchrun)
+from agent_worker.group import (
+    EXIT_GROUP_LOST,
+    GroupLost,
+    GroupMismatch,
+    PeerStopped,
+    SettingsDisagree,
+    default_rendezvous_env,
+    open_group,
+)
+from agent_worker.loop import (
+    EpochInterrupted,
+    Worker,
+    default_run_dir,
+    default_worker_id,
+    resolve_learner,
+    started_by_torchrun,
+)
 from agent_worker.metrics import MetricsWriter, TensorBoardMissing, set_aside_rows_from
 from agent_worker.rollout import SubgoalSource
 from hp_common import settings
@@ -37,18 +51,32 @@ CLI_STYLE = (tyro.conf.EnumChoicesFromValues,)
 
 def _setup_logging(run_dir: Path) -> None:
     handlers = [logging.StreamHandler(sys.stderr), logging.FileHandler(run_dir / "worker.log")]
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", handlers=handlers, force=True)
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", handlers=handlers, force=True
+    )
 
 
 def summary_line(m: dict) -> str:
-    parts = [f"epoch {m['epoch']:3d}", f"test {m['test_success']:.2f}", f"train {m['train_success']:.2f}",
-             f"episodes {m['episodes']}", f"{m['env_steps_per_s']:.0f} steps/s", f"Q {m['q_mean']:.2f}"]
+    parts = [
+        f"epoch {m['epoch']:3d}",
+        f"test {m['test_success']:.2f}",
+        f"train {m['train_success']:.2f}",
+        f"episodes {m['episodes']}",
+        f"{m['env_steps_per_s']:.0f} steps/s",
+        f"Q {m['q_mean']:.2f}",
+    ]
     if "group_size" in m:
-        parts += [f"group of {m['group_size']}: test {m['group_test_success']:.2f} over {m['group_test_episodes']}, "
-                  f"episodes {m['group_episodes']}, {m['group_env_steps_per_s']:.0f} steps/s, sync {100 * m['sync_share']:.0f}%"]
+        parts += [
+            f"group of {m['group_size']}: test {m['group_test_success']:.2f} over {m['group_test_episodes']}, "
+            f"episodes {m['group_episodes']}, {m['group_env_steps_per_s']:.0f} steps/s, sync {100 * m['sync_share']:.0f}%"
+        ]
     if "plan_share" in m:
-        parts += [f"direct {m['test_success_direct']:.2f}", f"planned {m['plan_share']:.2f}",
-                  f"reached {m['subgoals_reached']:.2f}", f"planner v{m['planner_version']}"]
+        parts += [
+            f"direct {m['test_success_direct']:.2f}",
+            f"planned {m['plan_share']:.2f}",
+            f"reached {m['subgoals_reached']:.2f}",
+            f"planner v{m['planner_version']}",
+        ]
     return " | ".join(parts)
 
 
@@ -64,8 +92,10 @@ def _lock_run_dir(run_dir: Path):
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         f.seek(0)
-        raise RunDirInUse(f"run directory {run_dir} is in use by another worker (pid {f.read().strip() or '?'}); give "
-                          f"each worker its own --run-dir (or --worker-id, which names the default one)") from None
+        raise RunDirInUse(
+            f"run directory {run_dir} is in use by another worker (pid {f.read().strip() or '?'}); give "
+            f"each worker its own --run-dir (or --worker-id, which names the default one)"
+        ) from None
     f.truncate(0)
     f.write(str(os.getpid()))
     f.flush()
@@ -93,12 +123,16 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
     compute = resolve_learner(config, device_index=local_rank)
     lock = _lock_run_dir(run_dir)  # held until run() returns (or the process dies)
     _setup_logging(run_dir)
-    resolved = resolved if resolved is not None and resolved.config is config else settings.Resolved(
-        config, {k: "python" for k in settings.keys_of(WorkerConfig)})
+    resolved = (
+        resolved
+        if resolved is not None and resolved.config is config
+        else settings.Resolved(config, {k: "python" for k in settings.keys_of(WorkerConfig)})
+    )
     if checkpoint.has_checkpoint(run_dir / "checkpoint"):
         try:
-            settings.refuse_changed_resume(run_dir, {"worker": resolved}, {"worker": COSMETIC}, config.override,
-                                           "hp-worker")
+            settings.refuse_changed_resume(
+                run_dir, {"worker": resolved}, {"worker": COSMETIC}, config.override, "hp-worker"
+            )
         except settings.ConfigError:
             lock.close()
             raise
@@ -121,11 +155,19 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
                 from agent_worker.planner_link import open_planner_link  # Zenoh only when asked for
 
                 link = stack.enter_context(open_planner_link(config, worker_id))
-            group = open_group(config.group_rendezvous, config.group_rank, config.group_size, config.group_timeout_s,
-                               distributed_backend(compute.device))
+            group = open_group(
+                config.group_rendezvous,
+                config.group_rank,
+                config.group_size,
+                config.group_timeout_s,
+                distributed_backend(compute.device),
+            )
             # A clean close (every member leaves at the same point) when the run ended or the group stopped together.
-            stack.push(lambda kind, exc, tb: group.close(
-                clean=kind is None or isinstance(exc, (PeerStopped, SettingsDisagree))))
+            stack.push(
+                lambda kind, exc, tb: group.close(
+                    clean=kind is None or isinstance(exc, (PeerStopped, SettingsDisagree))
+                )
+            )
             worker = Worker(config, planner=link, sink=link, group=group, compute=compute)
             ckpt_dir = run_dir / "checkpoint"
             if ckpt_dir.is_dir():
@@ -141,15 +183,23 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
                     # container's restart policy, with nobody to act in between: set it aside and start fresh,
                     # which in a training group means from the state of the member furthest along (join_group).
                     aside = checkpoint.set_aside(ckpt_dir)
-                    log.error("the checkpoint cannot be used: %s. Under torchrun this worker does not stop for it: "
-                              "the checkpoint is moved to %s and the worker starts fresh%s", exc, aside,
-                              " (it takes the group's state from the member furthest along)" if group.size > 1 else "")
+                    log.error(
+                        "the checkpoint cannot be used: %s. Under torchrun this worker does not stop for it: "
+                        "the checkpoint is moved to %s and the worker starts fresh%s",
+                        exc,
+                        aside,
+                        " (it takes the group's state from the member furthest along)" if group.size > 1 else "",
+                    )
                     worker = Worker(config, planner=link, sink=link, group=group)
             worker.join_group()
             aside = set_aside_rows_from(run_dir / "metrics.jsonl", worker.epoch)
             if aside is not None:
-                log.warning("metrics.jsonl held epochs from %d on, which this run writes again (its checkpoint "
-                            "is older, or gone); the file as it was is kept as %s", worker.epoch, aside)
+                log.warning(
+                    "metrics.jsonl held epochs from %d on, which this run writes again (its checkpoint "
+                    "is older, or gone); the file as it was is kept as %s",
+                    worker.epoch,
+                    aside,
+                )
             writer = MetricsWriter(run_dir, tensorboard=config.tensorboard)
             stack.callback(writer.close)
             if writer.tb_dir is not None:
@@ -159,7 +209,7 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
                 while worker.epoch < config.epochs:
                     bar = _progress(config, worker.epoch)
 
-                    def on_cycle(_cycle: int) -> None:
+                    def on_cycle(_cycle: int, bar=bar) -> None:
                         if bar is not None:
                             bar.update(1)
 
@@ -184,9 +234,11 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
                     # Another member was asked to stop (its container restarted, say), not this one: exit as a
                     # member of a group that lost one, so torchrun (or hp-run) restarts this worker and it waits
                     # at the rendezvous for the other; exiting 0 would tell torchrun this member is done.
-                    raise PeerStopped(f"another member of the training group was asked to stop at epoch {worker.epoch} "
-                                      f"cycle {worker.progress.cycle}; this worker stopped with it, checkpoint written "
-                                      f"to {ckpt_dir}")
+                    raise PeerStopped(
+                        f"another member of the training group was asked to stop at epoch {worker.epoch} "
+                        f"cycle {worker.progress.cycle}; this worker stopped with it, checkpoint written "
+                        f"to {ckpt_dir}"
+                    ) from None
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -226,14 +278,25 @@ def eval_worker_config(meta: dict, config: EvalConfig) -> WorkerConfig:
     """The worker that plays a checkpoint's policy: the env as it was trained on (an ant maze's gear, its end on
     a flip, the subgoal threshold), the evaluation's seed and planner, a replay too small to matter."""
     saved = meta["config"]
-    return tyro.cli(WorkerConfig, args=[], default=WorkerConfig(
-        env=meta["env"], ddpg=DDPGHyperParams(**saved["ddpg"]), seed=config.seed,
-        rollouts=min(config.episodes, 10), planner=config.planner, prefix=saved["prefix"],
-        connect=config.connect or saved["connect"], buffer_size=1000, tensorboard=False,
-        # .get: checkpoints written before these flags existed trained with their defaults.
-        ant_gear=saved.get("ant_gear"), end_on_flip=saved.get("end_on_flip", False),
-        subgoal_threshold_factor=saved.get("subgoal_threshold_factor", WorkerConfig.subgoal_threshold_factor),
-    ))
+    return tyro.cli(
+        WorkerConfig,
+        args=[],
+        default=WorkerConfig(
+            env=meta["env"],
+            ddpg=DDPGHyperParams(**saved["ddpg"]),
+            seed=config.seed,
+            rollouts=min(config.episodes, 10),
+            planner=config.planner,
+            prefix=saved["prefix"],
+            connect=config.connect or saved["connect"],
+            buffer_size=1000,
+            tensorboard=False,
+            # .get: checkpoints written before these flags existed trained with their defaults.
+            ant_gear=saved.get("ant_gear"),
+            end_on_flip=saved.get("end_on_flip", False),
+            subgoal_threshold_factor=saved.get("subgoal_threshold_factor", WorkerConfig.subgoal_threshold_factor),
+        ),
+    )
 
 
 def evaluate(config: EvalConfig, planner: SubgoalSource | None = None) -> dict:
@@ -259,8 +322,13 @@ def evaluate(config: EvalConfig, planner: SubgoalSource | None = None) -> dict:
             result["success_rate_direct"] = worker.evaluate(config.episodes, use_planner=False)["success_rate"]
         if config.video is not None:
             result["videos"] = [str(p) for p in record_videos(worker, config, planner)]
-    return {"env": meta["env"], "checkpoint": str(config.checkpoint), "trained_epochs": meta["epoch"],
-            "trained_episodes": meta["episodes"], **result}
+    return {
+        "env": meta["env"],
+        "checkpoint": str(config.checkpoint),
+        "trained_epochs": meta["epoch"],
+        "trained_episodes": meta["episodes"],
+        **result,
+    }
 
 
 def record_videos(worker: Worker, config: EvalConfig, planner: SubgoalSource | None) -> list[Path]:
@@ -281,16 +349,35 @@ def record_videos(worker: Worker, config: EvalConfig, planner: SubgoalSource | N
 
     paths = []
     for i in range(config.video_episodes):
-        env = make_env(wc.env, seed=config.seed + 20_000 + i, end_on_flip=wc.end_on_flip, ant_gear=wc.ant_gear,
-                       render_mode="rgb_array", width=width_height[0], height=width_height[1])
+        env = make_env(
+            wc.env,
+            seed=config.seed + 20_000 + i,
+            end_on_flip=wc.end_on_flip,
+            ant_gear=wc.ant_gear,
+            render_mode="rgb_array",
+            width=width_height[0],
+            height=width_height[1],
+        )
         try:
-            played = play_episode(env, act, plan if planner is not None else None, worker.info.geometry,
-                                  wc.subgoal_threshold_factor, render=True)
+            played = play_episode(
+                env,
+                act,
+                plan if planner is not None else None,
+                worker.info.geometry,
+                wc.subgoal_threshold_factor,
+                render=True,
+            )
         finally:
             env.close()
         path = write_video(played.frames, config.video / f"{wc.env}-episode-{i}.mp4")
-        log.info("%s: success %.0f, %d of %d subgoals reached, %d frames", path, played.success, played.reached,
-                 len(played.subgoals), len(played.frames))
+        log.info(
+            "%s: success %.0f, %d of %d subgoals reached, %d frames",
+            path,
+            played.success,
+            played.reached,
+            len(played.subgoals),
+            len(played.frames),
+        )
         paths.append(path)
     return paths
 
@@ -303,17 +390,46 @@ class RendezvousConfig:
     """TCP port; the members' torchrun gets --rdzv-endpoint <this host>:<port> --rdzv-conf is_host=false."""
 
 
-DESCRIPTION = ("Train a DDPG+HER agent worker. Settings: built-in default < the env's preset (presets/*.toml) < "
-               "--config FILE < flags (docs/presets.md). `hp-worker eval --help` evaluates a checkpoint; "
-               "`hp-worker rendezvous --help` hosts the meeting point of a training group's torchrun.")
+DESCRIPTION = (
+    "Train a DDPG+HER agent worker. Settings: built-in default < the env's preset (presets/*.toml) < "
+    "--config FILE < flags (docs/presets.md). `hp-worker eval --help` evaluates a checkpoint; "
+    "`hp-worker rendezvous --help` hosts the meeting point of a training group's torchrun."
+)
 
 # Settings that may differ when a run dir is resumed: how it is shown, logged, connected and how long it runs.
-COSMETIC = frozenset({"progress", "tensorboard", "epochs", "run_dir", "worker_id", "checkpoint_every", "save_replay",
-                      "connect", "prefix", "tls_ca", "tls_cert", "tls_key", "user", "password_file", "users_file",
-                      "access_control", "num_threads", "group_timeout_s", "group_rendezvous", "group_id",
-                      "plan_timeout_s", "insecure", "worker_identities", "group_identities", "controller_identities",
-                      # the learner's arithmetic and device: a checkpoint resumes on another device, in either precision
-                      "planner_identity", "precision", "device"})
+COSMETIC = frozenset(
+    {
+        "progress",
+        "tensorboard",
+        "epochs",
+        "run_dir",
+        "worker_id",
+        "checkpoint_every",
+        "save_replay",
+        "connect",
+        "prefix",
+        "tls_ca",
+        "tls_cert",
+        "tls_key",
+        "user",
+        "password_file",
+        "users_file",
+        "access_control",
+        "num_threads",
+        "group_timeout_s",
+        "group_rendezvous",
+        "group_id",
+        "plan_timeout_s",
+        "insecure",
+        "worker_identities",
+        "group_identities",
+        "controller_identities",
+        # the learner's arithmetic and device: a checkpoint resumes on another device, in either precision
+        "planner_identity",
+        "precision",
+        "device",
+    }
+)
 
 
 def env_is_registered(env_id: str) -> bool:
@@ -326,8 +442,9 @@ def env_is_registered(env_id: str) -> bool:
 
 
 def _tyro_parse(argv: list[str], default: WorkerConfig) -> WorkerConfig:
-    return tyro.cli(WorkerConfig, args=argv, default=default, prog="hp-worker", config=CLI_STYLE,
-                    description=DESCRIPTION)
+    return tyro.cli(
+        WorkerConfig, args=argv, default=default, prog="hp-worker", config=CLI_STYLE, description=DESCRIPTION
+    )
 
 
 def resolve_args(argv: list[str], file_data: dict | None = None, config_file: Path | None = None) -> settings.Resolved:
@@ -351,16 +468,23 @@ def main(argv: list[str] | None = None) -> None:
         from agent_worker.group import serve_rendezvous
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-        rc = tyro.cli(RendezvousConfig, args=argv[1:], prog="hp-worker rendezvous",
-                      description="Host the rendezvous of training groups whose members are identical replicas.")
+        rc = tyro.cli(
+            RendezvousConfig,
+            args=argv[1:],
+            prog="hp-worker rendezvous",
+            description="Host the rendezvous of training groups whose members are identical replicas.",
+        )
         serve_rendezvous(rc.host, rc.port)
         return
     if argv[:1] == ["eval"]:
         if any(a.split("=")[0] == "--planner-checkpoint" for a in argv):
             # The worker never loads planner code (the layering: agent_worker and planner_service share only
             # protocol/ and hp_common/); hp-eval, of the package above both, builds the planner and calls evaluate.
-            print("hp-worker: a planner checkpoint is read by hp-eval, which takes the flags of hp-worker eval and "
-                  "--planner-checkpoint: hp-eval " + " ".join(argv[1:]), file=sys.stderr)
+            print(
+                "hp-worker: a planner checkpoint is read by hp-eval, which takes the flags of hp-worker eval and "
+                "--planner-checkpoint: hp-eval " + " ".join(argv[1:]),
+                file=sys.stderr,
+            )
             sys.exit(2)
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
         try:
@@ -381,30 +505,50 @@ def main(argv: list[str] | None = None) -> None:
         return
     try:
         run(config, resolved)
-    except (EnvSpecError, GroupMismatch, RunDirInUse, settings.ConfigError, TensorBoardMissing, UnsupportedCompute,
-            checkpoint.CheckpointMismatch) as exc:  # a user error, not a crash: one clear line, exit code 2
+    except (
+        EnvSpecError,
+        GroupMismatch,
+        RunDirInUse,
+        settings.ConfigError,
+        TensorBoardMissing,
+        UnsupportedCompute,
+        checkpoint.CheckpointMismatch,
+    ) as exc:  # a user error, not a crash: one clear line, exit code 2
         print(f"hp-worker: {exc}", file=sys.stderr)
         sys.exit(2)
     except checkpoint.CorruptCheckpoint as exc:
         ckpt = exc.path.parent
         log.error("the checkpoint cannot be used: %s", exc)
-        print(f"hp-worker: the checkpoint cannot be used: {exc}\nhp-worker: nothing was trained. Restarting will not "
-              f"help: move {ckpt} aside (or delete it) to start this worker fresh (in a training group it then "
-              f"takes the group's state from the member furthest along), or put back a good copy. "
-              f"Exit code {checkpoint.EXIT_CORRUPT_CHECKPOINT}.", file=sys.stderr)
+        print(
+            f"hp-worker: the checkpoint cannot be used: {exc}\nhp-worker: nothing was trained. Restarting will not "
+            f"help: move {ckpt} aside (or delete it) to start this worker fresh (in a training group it then "
+            f"takes the group's state from the member furthest along), or put back a good copy. "
+            f"Exit code {checkpoint.EXIT_CORRUPT_CHECKPOINT}.",
+            file=sys.stderr,
+        )
         sys.exit(checkpoint.EXIT_CORRUPT_CHECKPOINT)
     except PeerStopped as exc:
         log.warning("%s", exc)
-        print(f"hp-worker: {exc}. Start the group again with the same flags and it resumes from there (torchrun and "
-              f"hp-run do this by themselves).", file=sys.stderr)
+        print(
+            f"hp-worker: {exc}. Start the group again with the same flags and it resumes from there (torchrun and "
+            f"hp-run do this by themselves).",
+            file=sys.stderr,
+        )
         sys.exit(EXIT_GROUP_LOST)
     except GroupLost as exc:
         ckpt = (config.run_dir or Path("<run dir>")) / "checkpoint"
-        at = f"epoch {checkpoint.checkpoint_epoch(ckpt)}" if checkpoint.has_checkpoint(ckpt) else "none yet: from scratch"
+        at = (
+            f"epoch {checkpoint.checkpoint_epoch(ckpt)}"
+            if checkpoint.has_checkpoint(ckpt)
+            else "none yet: from scratch"
+        )
         log.error("%s", exc)
-        print(f"hp-worker: {exc}\nhp-worker: the training group lost a member (or one never came), so this worker stopped without "
-              f"writing a checkpoint; its last one ({at}, in {ckpt}) is intact. Start the whole group again with "
-              f"the same flags and it resumes from there (hp-run does this by itself).", file=sys.stderr)
+        print(
+            f"hp-worker: {exc}\nhp-worker: the training group lost a member (or one never came), so this worker stopped without "
+            f"writing a checkpoint; its last one ({at}, in {ckpt}) is intact. Start the whole group again with "
+            f"the same flags and it resumes from there (hp-run does this by itself).",
+            file=sys.stderr,
+        )
         sys.exit(EXIT_GROUP_LOST)
 
 

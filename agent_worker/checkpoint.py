@@ -8,6 +8,7 @@ is renamed over its old self. A crash before the commit leaves the old checkpoin
 it is rolled forward by `finish_interrupted_save` (the worker calls it before it resumes). Without
 the journal a kill mid-save (a docker stop past its grace period, the OOM killer) would leave new
 weights beside an old replay and meta, which resumes silently as neither run."""
+
 from __future__ import annotations
 
 import contextlib
@@ -83,9 +84,11 @@ def save_checkpoint(
     if training_state is not None:
         stage(TRAINING_FILE, lambda p: torch.save(training_state, p))
     if replay_state is not None:
+
         def write_npz(p: Path) -> None:
             with open(p, "wb") as f:
                 np.savez(f, **replay_state)
+
         stage(REPLAY_FILE, write_npz)
     stage(META_FILE, lambda p: p.write_text(json.dumps(meta, indent=2, default=str)))
     atomic_write(directory / COMMIT_FILE, lambda p: p.write_text(json.dumps(staged)))
@@ -150,6 +153,7 @@ def load_replay(directory: Path) -> dict[str, np.ndarray] | None:
     def read(path: Path) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
+
     return _read_committed(directory, REPLAY_FILE, read)
 
 

@@ -1,5 +1,6 @@
 """The worker's one config dataclass. Field docstrings are the `hp-worker --help` text: what a flag does, in a line
 or two; what was measured is in docs/results.md, and the presets (presets/*.toml) say which section."""
+
 from __future__ import annotations
 
 import enum
@@ -10,7 +11,6 @@ from typing import Annotated
 import tyro
 
 from agent_worker.ddpg import DDPGHyperParams
-
 from agent_worker.her_buffer import GoalStrategy, Prioritize
 from hp_common.accel import Device, Precision
 from protocol.zenoh_config import FabricSecurity

@@ -9,6 +9,7 @@ Acting runs the same actor on the same device, in float32 (one or two observatio
 `update_many` runs the updates of a cycle with the same results and half the all-reduces of a
 training group.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -71,9 +72,17 @@ def polyak_update(target: nn.Module, source: nn.Module, polyak: float) -> None:
 
 
 class DDPGAgent:
-    def __init__(self, obs_dim: int, goal_dim: int, action_dim: int, max_u: float, hp: DDPGHyperParams,
-                 group: LoneGroup | None = None, reward_range: tuple[float, float] = (-1.0, 0.0),
-                 compute: Compute = FP32_CPU) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        goal_dim: int,
+        action_dim: int,
+        max_u: float,
+        hp: DDPGHyperParams,
+        group: LoneGroup | None = None,
+        reward_range: tuple[float, float] = (-1.0, 0.0),
+        compute: Compute = FP32_CPU,
+    ) -> None:
         if hp.gamma is None:
             raise ValueError("DDPGHyperParams.gamma is unset: resolve it from the env's episode length first")
         self.hp = hp
@@ -164,8 +173,9 @@ class DDPGAgent:
         self.critic_opt.step()
         while True:
             actor_loss = self._actor_backward(x)
-            results.append({"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
-                            "q_mean": q.mean().item()})
+            results.append(
+                {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q_mean": q.mean().item()}
+            )
             if batch is None:
                 self.group.average_gradients(self.actor.parameters())
                 self.actor_opt.step()
@@ -221,7 +231,7 @@ class DDPGAgent:
         goal_stats = self.goal_norm.batch_stats(np.clip(goals, -self.hp.clip_obs, self.hp.clip_obs))
         total = self.group.sum(np.concatenate([obs_stats, goal_stats]))
         self.obs_norm.add_stats(total[: len(obs_stats)])
-        self.goal_norm.add_stats(total[len(obs_stats):])
+        self.goal_norm.add_stats(total[len(obs_stats) :])
 
     # ---- state --------------------------------------------------------------------------
     def policy_state(self) -> dict:

@@ -12,6 +12,7 @@ An episode whose object never moves has energy 0, so the authors never replay it
 energy; we do the same, and while every stored episode has energy 0 (early in training, before the
 object has ever been touched) episodes are drawn uniformly instead of not at all.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,9 +24,15 @@ GRAVITY = 9.81
 MASS = 1.0
 
 
-def trajectory_energy(achieved_goals: np.ndarray, clip_energy: float, position_dims: int = 3,
-                      dt: float = DT, w_potential: float = 1.0, w_kinetic: float = 1.0,
-                      w_rotational: float = 1.0) -> float:
+def trajectory_energy(
+    achieved_goals: np.ndarray,
+    clip_energy: float,
+    position_dims: int = 3,
+    dt: float = DT,
+    w_potential: float = 1.0,
+    w_kinetic: float = 1.0,
+    w_rotational: float = 1.0,
+) -> float:
     """Energy of one episode from its (T+1, goal_dim) achieved goals. The goal's first `position_dims`
     numbers are the object's position (its last is the height, when there are 3); any numbers after them
     are a unit quaternion."""
@@ -35,10 +42,10 @@ def trajectory_energy(achieved_goals: np.ndarray, clip_energy: float, position_d
     pos = ag[:, :position_dims]
     height = pos[1:, 2] - pos[0, 2] if position_dims >= 3 else np.zeros(len(ag) - 1)
     velocity = np.diff(pos, axis=0) / dt
-    total = w_potential * MASS * GRAVITY * height + w_kinetic * 0.5 * MASS * np.sum(velocity ** 2, axis=1)
+    total = w_potential * MASS * GRAVITY * height + w_kinetic * 0.5 * MASS * np.sum(velocity**2, axis=1)
     if ag.shape[1] > position_dims:
         spin = rotation_angle(ag[1:, position_dims:], ag[:-1, position_dims:]) / dt
-        total = total + w_rotational * 0.5 * spin ** 2
+        total = total + w_rotational * 0.5 * spin**2
     per_step = np.concatenate([total[:1], np.diff(total)])  # each step's increase (the first: from rest)
     return float(np.clip(per_step, 0.0, clip_energy).sum())
 

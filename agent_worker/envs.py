@@ -1,12 +1,13 @@
 """Making goal-conditioned envs by id, and checking they really are goal-conditioned."""
+
 from __future__ import annotations
 
 import contextlib
 import io
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -56,8 +57,9 @@ class GoalEnvInfo:
 
     @property
     def geometry(self) -> GoalGeometry:
-        return GoalGeometry.for_goal_size(self.goal_dim, self.distance_threshold, self.rotation_threshold,
-                                          self.ignore_position)
+        return GoalGeometry.for_goal_size(
+            self.goal_dim, self.distance_threshold, self.rotation_threshold, self.ignore_position
+        )
 
     @property
     def reward_range(self) -> tuple[float, float]:
@@ -79,8 +81,9 @@ def is_maze_task(env_id: str) -> bool:
     return "Maze" in env_id
 
 
-def make_env(env_id: str, seed: int | None = None, end_on_flip: bool = False, ant_gear: float | None = None,
-             **kwargs) -> gym.Env:
+def make_env(
+    env_id: str, seed: int | None = None, end_on_flip: bool = False, ant_gear: float | None = None, **kwargs
+) -> gym.Env:
     """A goal env by id (gymnasium-robotics' or ours), checked. Ant mazes only, for any other env an error:
     ``end_on_flip``, the episode ends as a terminal state once the ant lies on its back (mazes.EndOnFlip);
     ``ant_gear``, the torque of the ant's motors per unit of action (mazes.set_ant_gear; None keeps the 150)."""
@@ -89,17 +92,23 @@ def make_env(env_id: str, seed: int | None = None, end_on_flip: bool = False, an
     if end_on_flip and not env_id.startswith("AntMaze"):
         raise EnvSpecError(f"{env_id}: --end-on-flip is for the ant mazes ({ants})")
     if ant_gear is not None and not (env_id.startswith("AntMaze") and np.isfinite(ant_gear) and ant_gear > 0):
-        raise EnvSpecError(f"{env_id}: --ant-gear {ant_gear} must be a positive torque and is for the ant mazes ({ants})")
+        raise EnvSpecError(
+            f"{env_id}: --ant-gear {ant_gear} must be a positive torque and is for the ant mazes ({ants})"
+        )
     if env_id.startswith("HandManipulatePen"):
         # Its batched reward overwrites a row instead of a column (a batch of 1-2 raises, a larger one gives
         # wrong rewards), and HER recomputes every reward in batches.
-        raise EnvSpecError(f"{env_id}: gymnasium-robotics 1.4.2's batched compute_reward for the Pen tasks is wrong "
-                           f"(HandManipulatePen*/_goal_distance indexes a batch as one goal), and HER needs it; the "
-                           f"Pen tasks are left out. The Block and Egg tasks work")
+        raise EnvSpecError(
+            f"{env_id}: gymnasium-robotics 1.4.2's batched compute_reward for the Pen tasks is wrong "
+            f"(HandManipulatePen*/_goal_distance indexes a batch as one goal), and HER needs it; the "
+            f"Pen tasks are left out. The Block and Egg tasks work"
+        )
     try:
         env = gym.make(env_id, **kwargs)
     except gym.error.Error as exc:  # NameNotFound, VersionNotFound, ... are all gym.error.Error
-        goal_envs = ", ".join(sorted(i for i in gym.registry if i.startswith(("Fetch", "Restricted")) and i.endswith("-v4")))
+        goal_envs = ", ".join(
+            sorted(i for i in gym.registry if i.startswith(("Fetch", "Restricted")) and i.endswith("-v4"))
+        )
         raise EnvSpecError(
             f"unknown env id {env_id!r} ({exc}). Expected a goal-conditioned gymnasium-robotics id such as "
             f"FetchReach-v4, FetchPush-v4, FetchSlide-v4, FetchPickAndPlace-v4; the Fetch ones registered here: {goal_envs}; "
@@ -160,11 +169,12 @@ def check_goal_env(env: gym.Env, env_id: str) -> None:
     needed = ("observation", "achieved_goal", "desired_goal")
     if not isinstance(space, gym.spaces.Dict) or any(k not in space.spaces for k in needed):
         raise EnvSpecError(
-            f"{env_id} is not goal-conditioned: expected a Dict observation space with keys {needed}, "
-            f"got {space}"
+            f"{env_id} is not goal-conditioned: expected a Dict observation space with keys {needed}, got {space}"
         )
     if not callable(getattr(env.unwrapped, "compute_reward", None)):
-        raise EnvSpecError(f"{env_id} is not goal-conditioned: env.unwrapped.compute_reward(achieved, desired, info) is missing")
+        raise EnvSpecError(
+            f"{env_id} is not goal-conditioned: env.unwrapped.compute_reward(achieved, desired, info) is missing"
+        )
     if not isinstance(env.action_space, gym.spaces.Box):
         raise EnvSpecError(f"{env_id}: DDPG needs a continuous (Box) action space, got {env.action_space}")
     if env.spec is None or env.spec.max_episode_steps is None:
@@ -179,8 +189,9 @@ def episode_success(info: dict) -> float:
     return 0.0
 
 
-def probe_rewards(compute_reward: Callable, goal: np.ndarray, other_goals: Callable[[], np.ndarray] | None = None,
-                  tries: int = 10) -> tuple[float, float]:
+def probe_rewards(
+    compute_reward: Callable, goal: np.ndarray, other_goals: Callable[[], np.ndarray] | None = None, tries: int = 10
+) -> tuple[float, float]:
     """(reward of reaching `goal`, reward of missing it), read from the env's reward function, so that nothing
     assumes Fetch's -1/0 (the mazes give 0/1). A miss is first looked for 1e3 away from the goal; where that is
     no miss (a Hand goal's quaternion part, shifted, is no orientation at all), among goals `other_goals()`
@@ -199,12 +210,15 @@ def probe_rewards(compute_reward: Callable, goal: np.ndarray, other_goals: Calla
         failure = reward(candidate() if callable(candidate) else candidate)
         if failure != success:
             return success, failure
-    raise EnvSpecError(f"the env's compute_reward gives {success} at the goal, 1e3 away from it and at {tries} other "
-                       f"goals: not a sparse goal reward")
+    raise EnvSpecError(
+        f"the env's compute_reward gives {success} at the goal, 1e3 away from it and at {tries} other "
+        f"goals: not a sparse goal reward"
+    )
 
 
-def probe_success_radius(compute_reward: Callable, goal: np.ndarray, reward_success: float,
-                         far: float = 1e3, iterations: int = 60) -> float:
+def probe_success_radius(
+    compute_reward: Callable, goal: np.ndarray, reward_success: float, far: float = 1e3, iterations: int = 60
+) -> float:
     """The largest distance from `goal`, along its first axis, that the reward still counts as reached
     (bisection; a reward that counts within a Euclidean radius gives that radius)."""
     goal = np.asarray(goal, np.float64)

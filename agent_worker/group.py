@@ -16,6 +16,7 @@ goes through `torch.distributed` (gloo, CPU), as the MPI workers of the DDPG+HER
 A lost member shows up as `GroupLost` from the next collective (gloo notices a closed
 connection at once; a member that hangs is noticed after `timeout_s`).
 """
+
 from __future__ import annotations
 
 import io
@@ -25,8 +26,8 @@ import logging
 import os
 import socket
 import time
+from collections.abc import Iterable
 from datetime import timedelta
-from typing import Iterable
 from urllib.parse import urlparse
 
 import numpy as np
@@ -102,8 +103,9 @@ class TorchGroup(LoneGroup):
     `env://` (torchrun's RANK, WORLD_SIZE, MASTER_ADDR and MASTER_PORT; rank and size then come
     from there)."""
 
-    def __init__(self, rendezvous: str, rank: int | None, size: int | None, timeout_s: float,
-                 backend: str = "gloo") -> None:
+    def __init__(
+        self, rendezvous: str, rank: int | None, size: int | None, timeout_s: float, backend: str = "gloo"
+    ) -> None:
         import torch.distributed as dist
 
         self._dist = dist
@@ -117,8 +119,9 @@ class TorchGroup(LoneGroup):
                 host, port = parse_tcp_rendezvous(rendezvous)
                 pin_gloo_to_loopback(host)
                 self._store = open_store(host, port, rank, size, timeout_s)
-                dist.init_process_group(backend, store=self._store, rank=rank, world_size=size,
-                                        timeout=timedelta(seconds=timeout_s))
+                dist.init_process_group(
+                    backend, store=self._store, rank=rank, world_size=size, timeout=timedelta(seconds=timeout_s)
+                )
         except GroupMismatch:
             raise
         except Exception as exc:  # a timeout (a member never came) or a refused connection
@@ -126,8 +129,14 @@ class TorchGroup(LoneGroup):
         self.rank = dist.get_rank()
         self.size = dist.get_world_size()
         self.sync_time_s = 0.0
-        log.info("joined training group at %s as rank %d of %d over %s (%.1f s)", rendezvous, self.rank, self.size,
-                 backend, time.monotonic() - started)
+        log.info(
+            "joined training group at %s as rank %d of %d over %s (%.1f s)",
+            rendezvous,
+            self.rank,
+            self.size,
+            backend,
+            time.monotonic() - started,
+        )
 
     def _collective(self, what: str, fn, *args, **kwargs) -> None:
         t0 = time.perf_counter()
@@ -165,8 +174,11 @@ class TorchGroup(LoneGroup):
     def broadcast_bytes(self, data: bytes | None, src: int) -> bytes:
         size = torch.tensor([len(data) if self.rank == src else 0], dtype=torch.int64)
         self._collective("broadcast", self._dist.broadcast, size, src=src)
-        buf = (torch.frombuffer(bytearray(data), dtype=torch.uint8) if self.rank == src
-               else torch.empty(int(size.item()), dtype=torch.uint8))
+        buf = (
+            torch.frombuffer(bytearray(data), dtype=torch.uint8)
+            if self.rank == src
+            else torch.empty(int(size.item()), dtype=torch.uint8)
+        )
         self._collective("broadcast", self._dist.broadcast, buf, src=src)
         return data if self.rank == src else buf.numpy().tobytes()
 
@@ -213,7 +225,7 @@ class _TorchAverage(GradientAverage):
         offset = 0
         for g in self.grads:
             n = g.numel()
-            g.copy_(self.flat[offset:offset + n].view_as(g))
+            g.copy_(self.flat[offset : offset + n].view_as(g))
             offset += n
 
 
@@ -226,10 +238,12 @@ def open_group(rendezvous: str | None, rank: int, size: int, timeout_s: float, b
     if rendezvous != "env://" and not 0 <= rank < size:
         raise GroupMismatch(f"--group-rank {rank} is outside a group of {size}")
     if rendezvous == "env://" and torchrun_store_outlives_restarts():
-        log.warning("torchrun shares its rendezvous store with the workers and keeps it across restarts, so a "
-                    "restarted group can read the addresses of the members it lost and fail to form again "
-                    "(pytorch/pytorch#135712); start torchrun with TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 in its "
-                    "environment (the compose file does)")
+        log.warning(
+            "torchrun shares its rendezvous store with the workers and keeps it across restarts, so a "
+            "restarted group can read the addresses of the members it lost and fail to form again "
+            "(pytorch/pytorch#135712); start torchrun with TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 in its "
+            "environment (the compose file does)"
+        )
     return TorchGroup(rendezvous, rank, size, timeout_s, backend)
 
 
@@ -252,8 +266,10 @@ def parse_tcp_rendezvous(rendezvous: str) -> tuple[str, int]:
 
 def is_loopback(host: str) -> bool:
     try:
-        return all(ipaddress.ip_address(info[4][0]).is_loopback
-                   for info in socket.getaddrinfo(host, None, type=socket.SOCK_STREAM))
+        return all(
+            ipaddress.ip_address(info[4][0]).is_loopback
+            for info in socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+        )
     except (socket.gaierror, ValueError):
         return False
 
@@ -274,8 +290,15 @@ def open_store(host: str, port: int, rank: int, size: int, timeout_s: float):
     timeout = timedelta(seconds=timeout_s)
     if rank != 0:
         return TCPStore(host, port, size, is_master=False, timeout=timeout)
-    return TCPStore(host, port, size, is_master=True, timeout=timeout, wait_for_workers=False,
-                    master_listen_fd=listen_on(host, port, "the training group"))
+    return TCPStore(
+        host,
+        port,
+        size,
+        is_master=True,
+        timeout=timeout,
+        wait_for_workers=False,
+        master_listen_fd=listen_on(host, port, "the training group"),
+    )
 
 
 def listen_on(host: str, port: int, what: str) -> int:
@@ -289,16 +312,20 @@ def listen_on(host: str, port: int, what: str) -> int:
         listener.listen(128)
     except OSError as exc:
         listener.close()
-        raise GroupLost(f"cannot listen on {host}:{port} for {what} ({exc}): the host must be an address of this "
-                        f"machine (rank 0's, for a group), the port a free one") from exc
+        raise GroupLost(
+            f"cannot listen on {host}:{port} for {what} ({exc}): the host must be an address of this "
+            f"machine (rank 0's, for a group), the port a free one"
+        ) from exc
     return listener.detach()
 
 
 def torchrun_store_outlives_restarts() -> bool:
     """Whether this torchrun worker's env:// store is the agent's own, which lives on across restarts
     with the keys of the group that came before (torch's default when restarts are allowed)."""
-    return (os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"
-            and int(os.environ.get("TORCHELASTIC_MAX_RESTARTS", "0")) > 0)
+    return (
+        os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"
+        and int(os.environ.get("TORCHELASTIC_MAX_RESTARTS", "0")) > 0
+    )
 
 
 # ---- forming the group: agree on settings, then on one training state ----------------------
@@ -310,9 +337,14 @@ def check_settings_agree(group: LoneGroup, settings: dict) -> None:
     if group.any(theirs != mine):
         ref = json.loads(theirs)
         diff = {k: (ref.get(k), v) for k, v in settings.items() if ref.get(k) != v}
-        raise SettingsDisagree("training group members disagree on settings: " + (
-            f"rank 0's and this member's (rank 0's value, this one's): {diff}" if diff else
-            "another member's differ from rank 0's (this one's); that member's log names the fields"))
+        raise SettingsDisagree(
+            "training group members disagree on settings: "
+            + (
+                f"rank 0's and this member's (rank 0's value, this one's): {diff}"
+                if diff
+                else "another member's differ from rank 0's (this one's); that member's log names the fields"
+            )
+        )
 
 
 def state_to_bytes(state: dict) -> bytes:
@@ -343,8 +375,14 @@ def serve_rendezvous(host: str, port: int) -> None:
 
     from torch.distributed import TCPStore
 
-    store = TCPStore(host, port, is_master=True, wait_for_workers=False, multi_tenant=True,
-                     master_listen_fd=listen_on(host, port, "the rendezvous"))
+    store = TCPStore(
+        host,
+        port,
+        is_master=True,
+        wait_for_workers=False,
+        multi_tenant=True,
+        master_listen_fd=listen_on(host, port, "the rendezvous"),
+    )
     done = threading.Event()
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: done.set())

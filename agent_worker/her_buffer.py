@@ -5,11 +5,12 @@ length. Overwriting a row replaces the episode completely, so a sample never mix
 episodes. Rewards are not stored: they are recomputed for every sampled batch in one
 vectorised `compute_reward` call, after relabelling.
 """
+
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -194,9 +195,12 @@ class HerReplayBuffer:
     def state_dict(self) -> dict[str, np.ndarray]:
         n = self.n_episodes
         return {
-            "obs": self.obs[:n], "achieved_goals": self.achieved_goals[:n],
-            "desired_goals": self.desired_goals[:n], "actions": self.actions[:n],
-            "lengths": self.lengths[:n], "terminal": self.terminal[:n],
+            "obs": self.obs[:n],
+            "achieved_goals": self.achieved_goals[:n],
+            "desired_goals": self.desired_goals[:n],
+            "actions": self.actions[:n],
+            "lengths": self.lengths[:n],
+            "terminal": self.terminal[:n],
             "counters": np.array([self.next_row, self.n_episodes, self.episodes_stored], np.int64),
         }
 

@@ -5,16 +5,18 @@ epoch = `cycles` x (collect `rollouts` episodes -> store -> update normalisers -
 `Worker.train_epoch()` returns that epoch's metrics as a dict; printing, files and
 progress bars are the caller's business (`run`).
 """
+
 from __future__ import annotations
 
 import logging
 import os
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -23,7 +25,14 @@ from agent_worker import checkpoint
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGAgent
 from agent_worker.envs import env_info, env_state, is_hand_task, is_maze_task, make_env, restore_env_state
-from agent_worker.group import GroupMismatch, LoneGroup, check_settings_agree, pick_source, state_from_bytes, state_to_bytes
+from agent_worker.group import (
+    GroupMismatch,
+    LoneGroup,
+    check_settings_agree,
+    pick_source,
+    state_from_bytes,
+    state_to_bytes,
+)
 from agent_worker.her_buffer import HerReplayBuffer
 from agent_worker.rollout import RolloutBatch, SubgoalSource, run_episodes
 from hp_common.accel import Compute, resolve_compute
@@ -75,6 +84,7 @@ class EpochProgress:
     """What the current epoch has done so far. It is checkpointed, so a run stopped mid-epoch
     resumes inside that epoch: every epoch keeps exactly `cycles` x `rollouts` episodes, and
     its metrics still cover all of them."""
+
     cycle: int = 0
     env_steps: int = 0
     train_time_s: float = 0.0
@@ -105,25 +115,40 @@ class Worker:
         self.group = group if group is not None else LoneGroup()
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
-        self.envs = [make_env(config.env, seed=config.seed + i, end_on_flip=config.end_on_flip,
-                              ant_gear=config.ant_gear)
-                     for i in range(config.rollouts)]
-        self.test_envs = [make_env(config.env, seed=config.seed + 10_000 + i, end_on_flip=config.end_on_flip,
-                                   ant_gear=config.ant_gear)
-                          for i in range(config.rollouts)]
+        self.envs = [
+            make_env(config.env, seed=config.seed + i, end_on_flip=config.end_on_flip, ant_gear=config.ant_gear)
+            for i in range(config.rollouts)
+        ]
+        self.test_envs = [
+            make_env(
+                config.env, seed=config.seed + 10_000 + i, end_on_flip=config.end_on_flip, ant_gear=config.ant_gear
+            )
+            for i in range(config.rollouts)
+        ]
         self.info = env_info(self.envs[0])
         i = self.info
         # gamma unset: 1 - 1/T of this env (0.98 for Fetch's 50 steps).
         self.hyper = config.ddpg if config.ddpg.gamma is not None else replace(config.ddpg, gamma=i.default_gamma)
-        self.agent = DDPGAgent(i.obs_dim, i.goal_dim, i.action_dim, i.max_u, self.hyper, self.group, i.reward_range,
-                               compute=self.compute)
+        self.agent = DDPGAgent(
+            i.obs_dim, i.goal_dim, i.action_dim, i.max_u, self.hyper, self.group, i.reward_range, compute=self.compute
+        )
         self.target_every = config.target_every if config.target_every is not None else int(is_maze_task(config.env))
-        self.clip_energy = config.clip_energy if config.clip_energy is not None else (
-            2.5 if is_hand_task(config.env) else 0.5)
+        self.clip_energy = (
+            config.clip_energy if config.clip_energy is not None else (2.5 if is_hand_task(config.env) else 0.5)
+        )
         self.buffer = HerReplayBuffer(
-            config.buffer_size, i.max_episode_steps, i.obs_dim, i.goal_dim, i.action_dim,
-            i.compute_reward, config.replay_k, config.goal_strategy, seed=config.seed,
-            prioritize=config.prioritize, clip_energy=self.clip_energy, energy_temperature=config.energy_temperature,
+            config.buffer_size,
+            i.max_episode_steps,
+            i.obs_dim,
+            i.goal_dim,
+            i.action_dim,
+            i.compute_reward,
+            config.replay_k,
+            config.goal_strategy,
+            seed=config.seed,
+            prioritize=config.prioritize,
+            clip_energy=self.clip_energy,
+            energy_temperature=config.energy_temperature,
             position_dims=i.geometry.position_dims,
         )
         self.epoch = 0
@@ -138,11 +163,14 @@ class Worker:
     def collect(self, explore: bool = True, use_planner: bool = True, envs=None) -> RolloutBatch:
         c = self.config
         return run_episodes(
-            envs if envs is not None else self.envs, self.agent, self.rng,
+            envs if envs is not None else self.envs,
+            self.agent,
+            self.rng,
             noise_eps=c.noise_eps if explore else 0.0,
             random_eps=c.random_eps if explore else 0.0,
             planner=self.planner if use_planner else None,
-            subgoal_geometry=self.info.geometry, subgoal_factor=c.subgoal_threshold_factor,
+            subgoal_geometry=self.info.geometry,
+            subgoal_factor=c.subgoal_threshold_factor,
             stored_goal=c.stored_goal,
         )
 
@@ -158,13 +186,19 @@ class Worker:
                 batch.episodes, batch.final_goals, batch.successes, batch.subgoals_reached, batch.had_plan
             ):
                 self.sink.publish_episode(
-                    episode.achieved_goals, goal, bool(success),
-                    had_plan=bool(planned), subgoals_reached=int(reached), **self.geometry_info(), **self.group_info(),
+                    episode.achieved_goals,
+                    goal,
+                    bool(success),
+                    had_plan=bool(planned),
+                    subgoals_reached=int(reached),
+                    **self.geometry_info(),
+                    **self.group_info(),
                 )
                 self.published += 1
 
-    def train_epoch(self, on_cycle: Callable[[int], None] | None = None,
-                    stop_requested: Callable[[], bool] | None = None) -> dict:
+    def train_epoch(
+        self, on_cycle: Callable[[int], None] | None = None, stop_requested: Callable[[], bool] | None = None
+    ) -> dict:
         """Runs the rest of the current epoch and returns its metrics. `on_cycle(cycle)` is called
         after every cycle; if it raises, the epoch stops there with its progress kept in
         `self.progress`, so a checkpoint written then resumes inside the epoch. After every cycle
@@ -263,15 +297,29 @@ class Worker:
         """The epoch as the whole group saw it: test success over every member's test episodes,
         episodes and env steps summed over members, the group's env steps per second of training."""
         direct = 0.0 if direct_success is None else direct_success * test["episodes"]
-        total = self.group.sum(np.array([test["success_rate"] * test["episodes"], test["episodes"], direct,
-                                         p.env_steps, self.episodes, self.env_steps]))
+        total = self.group.sum(
+            np.array(
+                [
+                    test["success_rate"] * test["episodes"],
+                    test["episodes"],
+                    direct,
+                    p.env_steps,
+                    self.episodes,
+                    self.env_steps,
+                ]
+            )
+        )
         slowest = self.group.max(np.array([p.train_time_s]))[0]
         out = {
-            "group_size": self.group.size, "group_rank": self.group.rank,
-            "group_test_success": total[0] / total[1], "group_test_episodes": int(total[1]),
-            "group_episodes": int(total[4]), "group_env_steps": int(total[5]),
+            "group_size": self.group.size,
+            "group_rank": self.group.rank,
+            "group_test_success": total[0] / total[1],
+            "group_test_episodes": int(total[1]),
+            "group_episodes": int(total[4]),
+            "group_env_steps": int(total[5]),
             "group_env_steps_per_s": total[3] / slowest,
-            "sync_time_s": p.sync_time_s, "sync_share": p.sync_time_s / p.train_time_s,
+            "sync_time_s": p.sync_time_s,
+            "sync_share": p.sync_time_s / p.train_time_s,
         }
         if direct_success is not None:
             out["group_test_success_direct"] = total[2] / total[1]
@@ -295,14 +343,29 @@ class Worker:
         """What every member of a group must share: anything that changes the order or the shapes of
         the collectives (cycles, updates, networks), or what one policy is trained for."""
         c = self.config
-        return {"env": c.env, "epochs": c.epochs, "cycles": c.cycles, "updates": c.updates,
-                "target_every": self.target_every, "rollouts": c.rollouts,
-                "batch_size": c.batch_size, "replay_k": c.replay_k, "goal_strategy": c.goal_strategy.value,
-                "prioritize": c.prioritize.value, "clip_energy": self.clip_energy, "energy_temperature": c.energy_temperature,
-                "ddpg": asdict(self.hyper), "planner": c.planner.value, "stored_goal": c.stored_goal.value,
-                "noise_eps": c.noise_eps, "random_eps": c.random_eps, "group_size": self.group.size,
-                # One policy, one arithmetic: a bf16 member beside an fp32 one would make neither run's figures.
-                "precision": self.compute.precision, "device_type": self.compute.device_type}
+        return {
+            "env": c.env,
+            "epochs": c.epochs,
+            "cycles": c.cycles,
+            "updates": c.updates,
+            "target_every": self.target_every,
+            "rollouts": c.rollouts,
+            "batch_size": c.batch_size,
+            "replay_k": c.replay_k,
+            "goal_strategy": c.goal_strategy.value,
+            "prioritize": c.prioritize.value,
+            "clip_energy": self.clip_energy,
+            "energy_temperature": c.energy_temperature,
+            "ddpg": asdict(self.hyper),
+            "planner": c.planner.value,
+            "stored_goal": c.stored_goal.value,
+            "noise_eps": c.noise_eps,
+            "random_eps": c.random_eps,
+            "group_size": self.group.size,
+            # One policy, one arithmetic: a bf16 member beside an fp32 one would make neither run's figures.
+            "precision": self.compute.precision,
+            "device_type": self.compute.device_type,
+        }
 
     def join_group(self) -> int:
         """Call once the worker has restored its own checkpoint (if any): the members check their settings
@@ -313,8 +376,9 @@ class Worker:
             return 0
         check_settings_agree(g, self.group_settings())
         # Rank 0 names the group: every member then sends the same name with its episodes.
-        name = self.config.group_id or (os.environ["TORCHELASTIC_RUN_ID"] if started_by_torchrun() else
-                                        self.config.worker_id or default_worker_id())
+        name = self.config.group_id or (
+            os.environ["TORCHELASTIC_RUN_ID"] if started_by_torchrun() else self.config.worker_id or default_worker_id()
+        )
         self.group_id = g.broadcast_bytes(as_name(name).encode() if g.rank == 0 else None, src=0).decode()
         mine = (self.epoch, self.progress.cycle)
         source = pick_source(g, mine)
@@ -326,8 +390,14 @@ class Worker:
         if g.rank != source:
             self.agent.load_state(state)
             if position != mine:
-                log.warning("this member's checkpoint is at epoch %d cycle %d, the group's at epoch %d cycle %d "
-                            "(rank %d's): it takes rank %d's weights and position", *mine, *position, source, source)
+                log.warning(
+                    "this member's checkpoint is at epoch %d cycle %d, the group's at epoch %d cycle %d "
+                    "(rank %d's): it takes rank %d's weights and position",
+                    *mine,
+                    *position,
+                    source,
+                    source,
+                )
                 self.epoch = position[0]
                 self.progress = EpochProgress(cycle=position[1])
         log.info("group of %d formed: training state from rank %d, at epoch %d cycle %d", g.size, source, *position)
@@ -341,28 +411,40 @@ class Worker:
             batch = self.collect(explore=False, use_planner=use_planner, envs=envs)
             successes += batch.successes.tolist()
             had_plan += batch.had_plan.tolist()
-        return {"success_rate": float(np.mean(successes)), "plan_share": float(np.mean(had_plan)), "episodes": len(successes)}
+        return {
+            "success_rate": float(np.mean(successes)),
+            "plan_share": float(np.mean(had_plan)),
+            "episodes": len(successes),
+        }
 
     # ---- checkpoints --------------------------------------------------------------------
     def meta(self) -> dict:
         return {
             "env": self.config.env,
-            "epoch": self.epoch, "episodes": self.episodes, "env_steps": self.env_steps,
-            "wall_time_s": self.wall_time, "published": self.published,
-            "obs_dim": self.info.obs_dim, "goal_dim": self.info.goal_dim, "action_dim": self.info.action_dim,
+            "epoch": self.epoch,
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "wall_time_s": self.wall_time,
+            "published": self.published,
+            "obs_dim": self.info.obs_dim,
+            "goal_dim": self.info.goal_dim,
+            "action_dim": self.info.action_dim,
             "max_u": self.info.max_u,  # what the actor's tanh is scaled by (hindsight_planner.load_policy)
             "config": asdict(self.config),
             "rng": self.rng.bit_generator.state,
             "buffer_rng": self.buffer.rng.bit_generator.state,
             "epoch_progress": asdict(self.progress),
-            "group_size": self.group.size, "group_rank": self.group.rank,
+            "group_size": self.group.size,
+            "group_rank": self.group.rank,
             # Written between episodes: the next reset of every env is the one the run would have made.
             "env_states": {"train": [env_state(e) for e in self.envs], "test": [env_state(e) for e in self.test_envs]},
         }
 
     def save(self, directory: Path) -> None:
         checkpoint.save_checkpoint(
-            directory, self.meta(), self.agent.policy_state(),
+            directory,
+            self.meta(),
+            self.agent.policy_state(),
             {**self.agent.training_state(), "torch_rng": torch.get_rng_state()},
             self.buffer.state_dict() if self.config.save_replay else None,
         )
@@ -376,12 +458,16 @@ class Worker:
         with checkpoint.reading(meta_file):
             env, group_size = meta["env"], meta.get("group_size", 1)
         if env != self.config.env:
-            raise checkpoint.CheckpointMismatch(f"the checkpoint in {directory} is for {env}, not {self.config.env} "
-                                                f"(another --run-dir, or the same --env)")
+            raise checkpoint.CheckpointMismatch(
+                f"the checkpoint in {directory} is for {env}, not {self.config.env} "
+                f"(another --run-dir, or the same --env)"
+            )
         if group_size != self.group.size:
-            raise GroupMismatch(f"the checkpoint in {directory} was written by a training group of {group_size}, "
-                                f"and this group has {self.group.size}: a group resumes with the size it had (or start "
-                                f"a new run directory)")
+            raise GroupMismatch(
+                f"the checkpoint in {directory} was written by a training group of {group_size}, "
+                f"and this group has {self.group.size}: a group resumes with the size it had (or start "
+                f"a new run directory)"
+            )
         # The policy is read even where the training state (a superset) is what resumes: it is what `hp-worker
         # eval` plays, and a broken one is better found now than at the end of the run.
         policy, training = checkpoint.load_policy(directory), checkpoint.load_training(directory)
@@ -411,7 +497,11 @@ class Worker:
             for env, state in zip([*self.envs, *self.test_envs], [*states["train"], *states["test"]]):
                 restore_env_state(env, state)
         else:  # a checkpoint from before env states were kept, or of another --rollouts: deterministic, not the same run
-            log.warning("the checkpoint in %s has no env states for %d rollouts: the envs are reseeded, so the resumed "
-                        "run is not the one that was stopped", directory, len(self.envs))
+            log.warning(
+                "the checkpoint in %s has no env states for %d rollouts: the envs are reseeded, so the resumed "
+                "run is not the one that was stopped",
+                directory,
+                len(self.envs),
+            )
             for i, env in enumerate(self.envs):
                 env.reset(seed=self.config.seed + 1000 * self.epoch + i)

@@ -21,6 +21,7 @@ the middle, a short bar inwards), 13 cells of corridor from the start to the far
 U's 6. Its time limits grow with the corridor: 650 steps for the point (300 on the U), 1,500 for the
 ant (700 on the U).
 """
+
 from __future__ import annotations
 
 import gymnasium as gym
@@ -64,8 +65,12 @@ MAZES = {
 def register_mazes() -> None:
     for env_id, (entry_point, maze_map, steps, extra) in MAZES.items():
         if env_id not in gym.registry:
-            gym.register(env_id, entry_point=entry_point, max_episode_steps=steps,
-                         kwargs={"maze_map": maze_map, **_EPISODE, **extra})
+            gym.register(
+                env_id,
+                entry_point=entry_point,
+                max_episode_steps=steps,
+                kwargs={"maze_map": maze_map, **_EPISODE, **extra},
+            )
 
 
 # AntMaze's observation: [torso height, torso orientation as a unit quaternion (w, x, y, z), joint angles, velocities].
@@ -103,11 +108,16 @@ class AntPositionInObservation(gym.ObservationWrapper):
         super().__init__(env)
         space = env.observation_space
         inner, position = space["observation"], space["achieved_goal"]
-        self.observation_space = gym.spaces.Dict({
-            **space.spaces,
-            "observation": gym.spaces.Box(np.concatenate([inner.low, position.low]),
-                                          np.concatenate([inner.high, position.high]), dtype=inner.dtype),
-        })
+        self.observation_space = gym.spaces.Dict(
+            {
+                **space.spaces,
+                "observation": gym.spaces.Box(
+                    np.concatenate([inner.low, position.low]),
+                    np.concatenate([inner.high, position.high]),
+                    dtype=inner.dtype,
+                ),
+            }
+        )
 
     def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {**obs, "observation": np.concatenate([obs["observation"], obs["achieved_goal"]])}

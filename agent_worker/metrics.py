@@ -1,4 +1,5 @@
 """Per-epoch metrics to JSONL and CSV in the run directory, and to TensorBoard (run_dir/tb) as each epoch ends."""
+
 from __future__ import annotations
 
 import csv
@@ -22,8 +23,10 @@ class MetricsWriter:
             try:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError as exc:  # a dependency of the project: a broken install, said so, not skipped
-                raise TensorBoardMissing(f"--tensorboard: the tensorboard package does not import ({exc}); install "
-                                         f"the project's dependencies (pip install -e .), or pass --no-tensorboard") from None
+                raise TensorBoardMissing(
+                    f"--tensorboard: the tensorboard package does not import ({exc}); install "
+                    f"the project's dependencies (pip install -e .), or pass --no-tensorboard"
+                ) from None
             self.tb_dir = run_dir / "tb"
             self._tb = SummaryWriter(str(self.tb_dir))
 

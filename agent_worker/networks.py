@@ -3,6 +3,7 @@
 Under bf16 autocast the hidden layers multiply in bfloat16 and the output layer (256 -> 1 for Q, 256 -> 4 for the
 action: a negligible share of the work) in float32, so Q values, TD targets and actions are never rounded to
 bf16's 8 significant bits (Q near -10 would be off by up to 0.04)."""
+
 from __future__ import annotations
 
 import torch

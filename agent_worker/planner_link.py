@@ -1,10 +1,11 @@
 """The worker's Zenoh edge: one session, one PlannerClient, used as SubgoalSource and
 EpisodeSink by the loop. Everything the loop sees is numpy in, numpy (or None) out."""
+
 from __future__ import annotations
 
 import contextlib
 import logging
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import zenoh
@@ -58,7 +59,9 @@ def open_planner_link(config: WorkerConfig, worker_id: str) -> Iterator[PlannerL
     # ride out planner restarts; until connected, queries simply get no reply.
     settings = ZenohSettings(mode="peer", connect=list(config.connect), retry_connect=True, security=config.security)
     with zenoh.open(make_zenoh_config(settings)) as session:
-        client = PlannerClient(session, config.env, prefix=config.prefix, worker_id=worker_id, timeout_s=config.plan_timeout_s)
+        client = PlannerClient(
+            session, config.env, prefix=config.prefix, worker_id=worker_id, timeout_s=config.plan_timeout_s
+        )
         try:
             yield PlannerLink(client, config.subgoals, config.plan_timeout_s)
         finally:

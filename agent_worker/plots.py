@@ -1,4 +1,5 @@
 """Learning-curve PNGs from metrics.jsonl files (used by hp-run and the bench scripts)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,8 +7,12 @@ from pathlib import Path
 from agent_worker.metrics import read_metrics
 
 
-def plot_learning_curves(metric_files: dict[str, Path], path: Path, title: str,
-                         keys: tuple[str, ...] = ("test_success", "test_success_direct", "train_success")) -> bool:
+def plot_learning_curves(
+    metric_files: dict[str, Path],
+    path: Path,
+    title: str,
+    keys: tuple[str, ...] = ("test_success", "test_success_direct", "train_success"),
+) -> bool:
     """One line per (run, key); x = training episodes. Returns False if nothing to plot."""
     import matplotlib
 

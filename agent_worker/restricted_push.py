@@ -16,6 +16,7 @@ The paper does not say where the gripper starts relative to the object, and it m
 
 A scripted pusher (`bench/scripted_push.py`) reaches the goals of both within 50 steps.
 """
+
 from __future__ import annotations
 
 import gymnasium as gym

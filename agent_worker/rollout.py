@@ -4,11 +4,13 @@ The planner enters only through `SubgoalSource`: something that, for a batch of
 (start achieved goal, final goal) pairs, returns a plan or None per pair. None (no planner,
 not ready, too slow) means the episode acts on g alone, on exactly the same code path.
 """
+
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import gymnasium as gym
 import numpy as np

@@ -6,6 +6,7 @@ own success test, within delta, judges it). Subgoals count as reached within `fa
 thresholds: the paper loosens delta to 2 x delta for them (position, and for the Hand's quaternion goals
 orientation too, q and -q being one orientation; hp_common.goal_geometry).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,8 +23,9 @@ def goal_sequence(subgoals: np.ndarray | None, final_goal: np.ndarray) -> np.nda
     return np.concatenate([subgoals, final_goal], axis=0)
 
 
-def advance_subgoal(index: int, achieved_goal: np.ndarray, goals: np.ndarray, geometry: GoalGeometry,
-                    factor: float = 2.0) -> int:
+def advance_subgoal(
+    index: int, achieved_goal: np.ndarray, goals: np.ndarray, geometry: GoalGeometry, factor: float = 2.0
+) -> int:
     """Index of the goal to pursue after observing `achieved_goal`: index or index + 1."""
     last = len(goals) - 1
     if index >= last:

@@ -8,6 +8,7 @@ drawn large and opaque, the others small and faint. Fetch: spheres at the goal p
 maze from above, spheres at the (x, y) goals. Hand: boxes in each planned pose beside the env's own
 target block (which shows g); on tasks that ignore position they stand in a column above it.
 """
+
 from __future__ import annotations
 
 import os
@@ -41,8 +42,15 @@ class PlayedEpisode:
     frames: list[np.ndarray] = field(default_factory=list)  # (H, W, 3) uint8, one per step and one at the reset
 
 
-def play_episode(env: gym.Env, act: Act, plan: Plan | None, geometry: GoalGeometry, factor: float = 2.0,
-                 seed: int | None = None, render: bool = False) -> PlayedEpisode:
+def play_episode(
+    env: gym.Env,
+    act: Act,
+    plan: Plan | None,
+    geometry: GoalGeometry,
+    factor: float = 2.0,
+    seed: int | None = None,
+    render: bool = False,
+) -> PlayedEpisode:
     """One deterministic episode as the workers' rollouts play it (subgoal switch before each action)."""
     obs, _ = env.reset(seed=seed)
     goal = np.asarray(obs["desired_goal"], np.float32).copy()
@@ -106,8 +114,13 @@ def render_with_goals(env: gym.Env, desired_goal: np.ndarray, subgoals: np.ndarr
         scale = maze.maze_size_scaling
         for j, (g, color) in enumerate(zip(goals, colors)):
             big = j == active
-            viewer.add_marker(pos=np.array([g[0], g[1], 0.25 * scale]), size=np.full(3, (0.16 if big else 0.08) * scale),
-                              rgba=_rgba(color, 1.0 if big else 0.45), type=mujoco.mjtGeom.mjGEOM_SPHERE, label="")
+            viewer.add_marker(
+                pos=np.array([g[0], g[1], 0.25 * scale]),
+                size=np.full(3, (0.16 if big else 0.08) * scale),
+                rgba=_rgba(color, 1.0 if big else 0.45),
+                type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                label="",
+            )
     elif len(desired_goal) == 7:  # the Hand: position + quaternion (w, x, y, z)
         viewer = unwrapped.mujoco_renderer._get_viewer("rgb_array")
         ignore_position = getattr(unwrapped, "target_position", None) == "ignore"
@@ -121,8 +134,14 @@ def render_with_goals(env: gym.Env, desired_goal: np.ndarray, subgoals: np.ndarr
             quat = np.asarray(g[3:], np.float64)
             mujoco.mju_quat2Mat(mat, quat / max(np.linalg.norm(quat), 1e-8))
             big = j == active
-            viewer.add_marker(pos=position, size=np.full(3, 0.025 if big else 0.018), mat=mat,
-                              rgba=_rgba(color, 1.0 if big else 0.45), type=mujoco.mjtGeom.mjGEOM_BOX, label="")
+            viewer.add_marker(
+                pos=position,
+                size=np.full(3, 0.025 if big else 0.018),
+                mat=mat,
+                rgba=_rgba(color, 1.0 if big else 0.45),
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                label="",
+            )
     else:  # Fetch and other 3-D position goals
         viewer = unwrapped.mujoco_renderer._get_viewer("rgb_array")
         centre = getattr(unwrapped, "initial_gripper_xpos", None)
@@ -132,8 +151,13 @@ def render_with_goals(env: gym.Env, desired_goal: np.ndarray, subgoals: np.ndarr
             unwrapped._hp_video_camera = True
         for j, (g, color) in enumerate(zip(goals, colors)):
             big = j == active
-            viewer.add_marker(pos=np.asarray(g[:3], np.float64), size=np.full(3, 0.03 if big else 0.015),
-                              rgba=_rgba(color, 0.9 if big else 0.4), type=mujoco.mjtGeom.mjGEOM_SPHERE, label="")
+            viewer.add_marker(
+                pos=np.asarray(g[:3], np.float64),
+                size=np.full(3, 0.03 if big else 0.015),
+                rgba=_rgba(color, 0.9 if big else 0.4),
+                type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                label="",
+            )
     return np.asarray(env.render(), np.uint8).copy()
 
 
@@ -145,8 +169,9 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 25) -> Path:
         raise ValueError(f"{path}: no frames to write")
     path.parent.mkdir(parents=True, exist_ok=True)
     # macro_block_size=1: the frames' own size, not rounded up to a multiple of 16.
-    with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1, quality=7,
-                            ffmpeg_log_level="error") as writer:
+    with imageio.get_writer(
+        path, fps=fps, codec="libx264", macro_block_size=1, quality=7, ffmpeg_log_level="error"
+    ) as writer:
         for frame in frames:
             writer.append_data(frame)
     return path

@@ -7,6 +7,7 @@ member. Prints one markdown row per group size.
 
     python bench/allreduce_latency.py --groups 2 3
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -63,12 +64,26 @@ def member(rank: int, size: int, port: int, args: Args) -> None:
 def main(args: Args) -> None:
     from launcher.hp_run import free_port
 
-    print("| group | floats | bare all-reduce, ms | after ~%.0f ms of matmuls, ms |" % args.compute_ms)
+    print(f"| group | floats | bare all-reduce, ms | after ~{args.compute_ms:.0f} ms of matmuls, ms |")
     print("| --- | --- | --- | --- |", flush=True)
     for size in args.groups:
         port = free_port()
-        procs = [subprocess.Popen([sys.executable, __file__, "--member", str(r), str(size), str(port),
-                                   str(args.floats), str(args.repeats), str(args.compute_ms)]) for r in range(size)]
+        procs = [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    __file__,
+                    "--member",
+                    str(r),
+                    str(size),
+                    str(port),
+                    str(args.floats),
+                    str(args.repeats),
+                    str(args.compute_ms),
+                ]
+            )
+            for r in range(size)
+        ]
         for p in procs:
             p.wait()
 

@@ -13,6 +13,7 @@ std noise_eps around zero), which says how much of the flipping the exploration 
     python bench/ant_flips.py --exploration 1.0 0.2 0.3 0.2 0.1 0.2 0.0 0.2 --episodes 10
     python bench/ant_flips.py --exploration 1.0 0.2 0.3 0.2 --episodes 10 --ant-gear 60
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -20,12 +21,11 @@ from pathlib import Path
 
 import numpy as np
 import tyro
+from planner_start import kept_episodes_in_order
 
 from agent_worker.checkpoint import load_replay
 from agent_worker.mazes import ANT_TORSO_QUATERNION as QUATERNION
-from agent_worker.mazes import GYMNASIUM_ANT_GEAR
-from agent_worker.mazes import upside_down
-from planner_start import kept_episodes_in_order
+from agent_worker.mazes import GYMNASIUM_ANT_GEAR, upside_down
 
 
 @dataclass
@@ -50,11 +50,13 @@ def flip_stats(flipped: np.ndarray, lengths: np.ndarray) -> dict[str, float]:
     steps = np.arange(flipped.shape[1])[None, :] <= lengths[:, None]
     flipped = flipped & steps
     ever = flipped.any(axis=1)
-    return {"episodes": int(len(lengths)),
-            "ended_upside_down": float(flipped[np.arange(len(lengths)), lengths].mean()),
-            "ever_flipped": float(ever.mean()),
-            "median_first_flip_step": float(np.median(flipped.argmax(axis=1)[ever])) if ever.any() else float("nan"),
-            "steps_upside_down": float(flipped.sum() / steps.sum())}
+    return {
+        "episodes": int(len(lengths)),
+        "ended_upside_down": float(flipped[np.arange(len(lengths)), lengths].mean()),
+        "ever_flipped": float(ever.mean()),
+        "median_first_flip_step": float(np.median(flipped.argmax(axis=1)[ever])) if ever.any() else float("nan"),
+        "steps_upside_down": float(flipped.sum() / steps.sum()),
+    }
 
 
 def from_replay(run: Path, window: int) -> list[dict]:
@@ -63,13 +65,18 @@ def from_replay(run: Path, window: int) -> list[dict]:
         raise SystemExit(f"{run}: no checkpoint/replay.npz")
     gone, kept = kept_episodes_in_order(replay)
     flipped, lengths = upside_down(replay["obs"][kept][..., QUATERNION]), replay["lengths"][kept]
-    return [{"first_episode": gone + first + 1,
-             **flip_stats(flipped[first:first + window], lengths[first:first + window])}
-            for first in range(0, len(kept), window)]
+    return [
+        {
+            "first_episode": gone + first + 1,
+            **flip_stats(flipped[first : first + window], lengths[first : first + window]),
+        }
+        for first in range(0, len(kept), window)
+    ]
 
 
-def from_exploration(env_id: str, random_eps: float, noise_eps: float, episodes: int, seed: int,
-                     ant_gear: float | None = None) -> dict[str, float]:
+def from_exploration(
+    env_id: str, random_eps: float, noise_eps: float, episodes: int, seed: int, ant_gear: float | None = None
+) -> dict[str, float]:
     from agent_worker.envs import make_env
 
     env = make_env(env_id, seed=seed, ant_gear=ant_gear)
@@ -98,18 +105,25 @@ def main(args: Args) -> dict:
     report: dict = {}
     for run in args.runs:
         rows = report[str(run)] = from_replay(run, args.window)
-        print(f"\n{run}\n\n| episodes | ended upside down | flipped at some step | median step of the first flip | "
-              "steps upside down |\n| --- | --- | --- | --- | --- |")
+        print(
+            f"\n{run}\n\n| episodes | ended upside down | flipped at some step | median step of the first flip | "
+            "steps upside down |\n| --- | --- | --- | --- | --- |"
+        )
         for r in rows:
-            print(f"| {r['first_episode']:,}-{r['first_episode'] + r['episodes'] - 1:,} | {r['ended_upside_down']:.0%} | "
-                  f"{r['ever_flipped']:.0%} | {r['median_first_flip_step']:.0f} | {r['steps_upside_down']:.0%} |")
+            print(
+                f"| {r['first_episode']:,}-{r['first_episode'] + r['episodes'] - 1:,} | {r['ended_upside_down']:.0%} | "
+                f"{r['ever_flipped']:.0%} | {r['median_first_flip_step']:.0f} | {r['steps_upside_down']:.0%} |"
+            )
     if args.exploration:
         gear = args.ant_gear or GYMNASIUM_ANT_GEAR
-        print(f"\nExploration alone on {args.env}, gear {gear:g}, {args.episodes} episodes each:\n\n"
-              "| random_eps | noise_eps | ended upside down | median step of the first flip |\n| --- | --- | --- | --- |")
+        print(
+            f"\nExploration alone on {args.env}, gear {gear:g}, {args.episodes} episodes each:\n\n"
+            "| random_eps | noise_eps | ended upside down | median step of the first flip |\n| --- | --- | --- | --- |"
+        )
     for random_eps, noise_eps in args.exploration:
-        r = report[f"exploration {random_eps} {noise_eps}"] = from_exploration(args.env, random_eps, noise_eps,
-                                                                             args.episodes, args.seed, args.ant_gear)
+        r = report[f"exploration {random_eps} {noise_eps}"] = from_exploration(
+            args.env, random_eps, noise_eps, args.episodes, args.seed, args.ant_gear
+        )
         print(f"| {random_eps} | {noise_eps} | {r['ended_upside_down']:.0%} | {r['median_first_flip_step']:.0f} |")
     return report
 

@@ -18,12 +18,13 @@ The same command again resumes unfinished runs from their checkpoints and skips 
 to a folder later (`--seeds 3 --report-seeds 0 1 2 3`) leaves its report covering every seed. A run
 with the planner on keeps its planner's snapshots every 2,000 train steps, for bench/visualize_subgoals.py.
 """
+
 from __future__ import annotations
 
 import json
 import os
-import signal
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -118,10 +119,28 @@ def run_command(args: Args, group: int, seed: int, run_dir: Path) -> list[str]:
     them with any --planner-args of --run-args)."""
     per_member = max(1, round(args.test_episodes / group))
     snapshots = [PLANNER_SNAPSHOT_FLAGS] if args.planner == "on" else []
-    return [sys.executable, "-m", "launcher", "--env", args.env, "--workers", str(group), "--planner", args.planner,
-            "--epochs", str(epochs_for(args, group)), "--seed", str(seed), "--port", "0", "--run-dir", str(run_dir),
-            f"--worker-args=--test-episodes {per_member} --no-tensorboard", *snapshots,
-            *[a for x in args.run_args for a in shlex.split(x)]]
+    return [
+        sys.executable,
+        "-m",
+        "launcher",
+        "--env",
+        args.env,
+        "--workers",
+        str(group),
+        "--planner",
+        args.planner,
+        "--epochs",
+        str(epochs_for(args, group)),
+        "--seed",
+        str(seed),
+        "--port",
+        "0",
+        "--run-dir",
+        str(run_dir),
+        f"--worker-args=--test-episodes {per_member} --no-tensorboard",
+        *snapshots,
+        *[a for x in args.run_args for a in shlex.split(x)],
+    ]
 
 
 def run_one(args: Args, group: int, seed: int, run_dir: Path) -> None:
@@ -141,7 +160,9 @@ def run_one(args: Args, group: int, seed: int, run_dir: Path) -> None:
                 success = [r["group_test_success"] for r in group_rows(run_dir)]
                 if held_at_least(success, args.stop_at, args.stop_patience):
                     last = group_rows(run_dir)[-1]
-                    (run_dir / STOPPED).write_text(json.dumps({"epoch": last["epoch"], "group_episodes": last["group_episodes"]}))
+                    (run_dir / STOPPED).write_text(
+                        json.dumps({"epoch": last["epoch"], "group_episodes": last["group_episodes"]})
+                    )
                     proc.send_signal(signal.SIGTERM)
                     proc.wait()
         except KeyboardInterrupt:
@@ -165,7 +186,9 @@ def summarise(run_dir: Path, budget: int | None = None) -> dict | None:
         return None
     at_half, at_top = first_reach(rows, 0.5), first_reach(rows, 0.9)
     return {
-        "run": run_dir.name, "epochs": len(rows), "episodes": rows[-1]["group_episodes"],
+        "run": run_dir.name,
+        "epochs": len(rows),
+        "episodes": rows[-1]["group_episodes"],
         "stopped_by_rule": (run_dir / STOPPED).is_file(),
         "episodes_to_0.5": at_half["group_episodes"] if at_half else None,
         "episodes_to_0.9": at_top["group_episodes"] if at_top else None,
@@ -185,9 +208,12 @@ def _cell(x, fmt: str = "{:,.0f}") -> str:
 
 
 def report(args: Args, out: Path) -> str:
-    lines = [f"# Training groups on {args.env}, planner {args.planner}", "",
-             "| group | seed | episodes run | to 0.5 | to 0.9 | minutes to 0.9 | final (last 3) | sync share | group env steps/s |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"# Training groups on {args.env}, planner {args.planner}",
+        "",
+        "| group | seed | episodes run | to 0.5 | to 0.9 | minutes to 0.9 | final (last 3) | sync share | group env steps/s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     summaries: dict[int, list[dict]] = {}
     for group in args.groups:
         runs = method_runs(args, out, group)
@@ -196,13 +222,20 @@ def report(args: Args, out: Path) -> str:
             if s is None:
                 continue
             summaries.setdefault(group, []).append(s)
-            state = (" (stopped: held 0.9)" if s["stopped_by_rule"] else
-                     " (unfinished: running, or stopped short)" if s["episodes"] < budget_for(args, group) else "")
+            state = (
+                " (stopped: held 0.9)"
+                if s["stopped_by_rule"]
+                else " (unfinished: running, or stopped short)"
+                if s["episodes"] < budget_for(args, group)
+                else ""
+            )
             where = "" if runs[seed].parent == out else f" (in {runs[seed].parent})"
-            lines.append(f"| {group} | {seed}{where} | {s['episodes']:,}{state} | "
-                         f"{_cell(s['episodes_to_0.5'])} | {_cell(s['episodes_to_0.9'])} | "
-                         f"{_cell(s['minutes_to_0.9'], '{:.0f}')} | {s['final_success']:.2f} | {100 * s['sync_share']:.1f} % | "
-                         f"{s['group_env_steps_per_s']:.0f} |")
+            lines.append(
+                f"| {group} | {seed}{where} | {s['episodes']:,}{state} | "
+                f"{_cell(s['episodes_to_0.5'])} | {_cell(s['episodes_to_0.9'])} | "
+                f"{_cell(s['minutes_to_0.9'], '{:.0f}')} | {s['final_success']:.2f} | {100 * s['sync_share']:.1f} % | "
+                f"{s['group_env_steps_per_s']:.0f} |"
+            )
     dest = args.report_dir or out
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "summary.json").write_text(json.dumps(summaries, indent=2))
@@ -244,21 +277,30 @@ def paired_against(args: Args, out: Path, controls: list[Path], dest: Path) -> s
     for group in args.groups:
         runs = {method: method_runs(args, out, group), control: control_runs(controls, group, reported_seeds(args))}
         budget = budget_for(args, group)
-        summaries = {label: {seed: summarise(d, budget) for seed, d in by_seed.items()} for label, by_seed in runs.items()}
-        summary = {label: {"runs": [d.name for d in by_seed.values()],
-                           "reach_0.5": [s["episodes_to_0.5"] for s in summaries[label].values()],
-                           "reach_0.9": [s["episodes_to_0.9"] for s in summaries[label].values()],
-                           "episodes_per_run": [s["episodes"] for s in summaries[label].values()]}
-                   for label, by_seed in runs.items()}
+        summaries = {
+            label: {seed: summarise(d, budget) for seed, d in by_seed.items()} for label, by_seed in runs.items()
+        }
+        summary = {
+            label: {
+                "runs": [d.name for d in by_seed.values()],
+                "reach_0.5": [s["episodes_to_0.5"] for s in summaries[label].values()],
+                "reach_0.9": [s["episodes_to_0.9"] for s in summaries[label].values()],
+                "episodes_per_run": [s["episodes"] for s in summaries[label].values()],
+            }
+            for label, by_seed in runs.items()
+        }
         table = paired_table(summary, control=control, budget=budget_for(args, group))
         if not (table and runs[method] and runs[control]):  # nothing to pair on this group size
             continue
         sources = "; ".join(f"seed {seed}: {d.parent}" for seed, d in sorted(runs[control].items()))
         picture = f"paired-g{group}.png"
         _plot_pair(group, method, control, summaries, dest / picture, f"{args.env}, groups of {group}, paired seeds")
-        parts.append(f"Group of {group}, paired by seed with {control} ({sources}):\n\n{table}\n\n"
-                     + budget_mean_table(args, group, method, control, summaries)
-                     + evaluations_table(args, group, method, control, summaries) + f"\n\n![paired]({picture})")
+        parts.append(
+            f"Group of {group}, paired by seed with {control} ({sources}):\n\n{table}\n\n"
+            + budget_mean_table(args, group, method, control, summaries)
+            + evaluations_table(args, group, method, control, summaries)
+            + f"\n\n![paired]({picture})"
+        )
     return "\n\n".join(parts)
 
 
@@ -272,31 +314,46 @@ def budget_mean_table(args: Args, group: int, method: str, control: str, summari
 
     means = {label: {seed: budget_mean(s) for seed, s in by_seed.items()} for label, by_seed in summaries.items()}
     seeds, unfinished, d = pair_by_seed(means[method], means[control])
-    lines = [f"Mean test success over the budget ({budget_for(args, group):,} episodes; a run stopped by the rule "
-             f"held at its last {args.stop_patience} epochs' level):", "",
-             f"| seed | {method} | {control} | difference |", "| --- | --- | --- | --- |"]
-    lines += [f"| {seed} | {means[method][seed]:.3f} | {means[control][seed]:.3f} | "
-              f"{means[method][seed] - means[control][seed]:+.3f} |" for seed in seeds]
+    lines = [
+        f"Mean test success over the budget ({budget_for(args, group):,} episodes; a run stopped by the rule "
+        f"held at its last {args.stop_patience} epochs' level):",
+        "",
+        f"| seed | {method} | {control} | difference |",
+        "| --- | --- | --- | --- |",
+    ]
+    lines += [
+        f"| {seed} | {means[method][seed]:.3f} | {means[control][seed]:.3f} | "
+        f"{means[method][seed] - means[control][seed]:+.3f} |"
+        for seed in seeds
+    ]
     if d is not None:
-        lines.append(f"| mean over {len(seeds)} | {np.mean([means[method][s] for s in seeds]):.3f} | "
-                     f"{np.mean([means[control][s] for s in seeds]):.3f} | {d['mean']:+.3f} (95 % bootstrap interval "
-                     f"{d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f}; ahead on {d['ahead']}, behind on {d['behind']}) |")
+        lines.append(
+            f"| mean over {len(seeds)} | {np.mean([means[method][s] for s in seeds]):.3f} | "
+            f"{np.mean([means[control][s] for s in seeds]):.3f} | {d['mean']:+.3f} (95 % bootstrap interval "
+            f"{d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f}; ahead on {d['ahead']}, behind on {d['behind']}) |"
+        )
     if unfinished:
-        lines += ["", f"Left out, unfinished: seed{'s' if len(unfinished) > 1 else ''} {', '.join(map(str, unfinished))}."]
+        lines += [
+            "",
+            f"Left out, unfinished: seed{'s' if len(unfinished) > 1 else ''} {', '.join(map(str, unfinished))}.",
+        ]
     return "\n".join(lines)
 
 
-def evaluations_table(args: Args, group: int, method: str, control: str,
-                      summaries: dict[str, dict[int, dict]]) -> str:
+def evaluations_table(args: Args, group: int, method: str, control: str, summaries: dict[str, dict[int, dict]]) -> str:
     """Where the method planned: at each evaluation from its first epoch with plans, above / equal / below the
     control, per seed and on the seed mean, single evaluations and windows of 5 (curves.paired_evaluations).
     Empty for a method that never planned (a HER variant against HER)."""
     if all(s["plans_from_epoch"] is None for s in summaries[method].values()):
         return ""
-    summary = {label: {"runs": [f"g{group}-s{seed}" for seed in by_seed],
-                       "success_per_run": [[y for _, y in s["curve"]] for s in by_seed.values()],
-                       "plans_from_epoch": [s["plans_from_epoch"] for s in by_seed.values()]}
-               for label, by_seed in summaries.items()}
+    summary = {
+        label: {
+            "runs": [f"g{group}-s{seed}" for seed in by_seed],
+            "success_per_run": [[y for _, y in s["curve"]] for s in by_seed.values()],
+            "plans_from_epoch": [s["plans_from_epoch"] for s in by_seed.values()],
+        }
+        for label, by_seed in summaries.items()
+    }
     return "\n\n" + paired_evaluations(summary, control=control, budget_epochs=epochs_for(args, group))
 
 
@@ -307,8 +364,9 @@ def _draw_runs(ax, runs: list[dict], step: int, color: str, label: str) -> None:
         x, y = zip(*r["curve"])
         ax.plot(x, y, color=color, lw=0.7, alpha=0.5)
     grid = np.arange(step, max(x for r in runs for x, _ in r["curve"]) + 1, step)
-    ys = np.array([np.interp(grid, *zip(*r["curve"]), right=r["final_success"] if r["stopped_by_rule"] else np.nan)
-                   for r in runs])
+    ys = np.array(
+        [np.interp(grid, *zip(*r["curve"]), right=r["final_success"] if r["stopped_by_rule"] else np.nan) for r in runs]
+    )
     mean, std = np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
     ax.plot(grid, mean, color=color, lw=2, label=f"{label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
     ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.15)
@@ -342,14 +400,22 @@ def _plot(summaries: dict[int, list[dict]], lone: dict[int, list[tuple[int, floa
     plt, fig, ax = _figure(title)
     for seed, curve in sorted(lone.items()):
         x, y = zip(*curve)
-        ax.plot(x, y, color="0.55", lw=0.9, ls="--", label="lone worker, same seeds (10 test episodes)" if seed == min(lone) else None)
+        ax.plot(
+            x,
+            y,
+            color="0.55",
+            lw=0.9,
+            ls="--",
+            label="lone worker, same seeds (10 test episodes)" if seed == min(lone) else None,
+        )
     for (group, runs), color in zip(sorted(summaries.items()), ("C0", "C1", "C2", "C3")):
         _draw_runs(ax, runs, 100 * group, color, f"group of {group}, 50 test episodes")
     _save(plt, fig, ax, path)
 
 
-def _plot_pair(group: int, method: str, control: str, summaries: dict[str, dict[int, dict]], path: Path,
-               title: str) -> None:
+def _plot_pair(
+    group: int, method: str, control: str, summaries: dict[str, dict[int, dict]], path: Path, title: str
+) -> None:
     """The method's and the control's runs of one group size on the same axes."""
     plt, fig, ax = _figure(title)
     for label, color in ((control, "C7"), (method, "C3")):

@@ -50,18 +50,22 @@ class BenchConfig:
 
 def free_port() -> int:
     from launcher.hp_run import free_port as free  # imported when called: it brings torch, which clients do not need
+
     return free()
 
 
 def echo_main(port: int) -> None:
     import zenoh
+
     from protocol.zenoh_config import ZenohSettings, make_zenoh_config
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     with zenoh.open(make_zenoh_config(ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]))) as s:
+
         def cb(q):
             q.reply(q.key_expr, q.payload.to_bytes() if q.payload is not None else b"")
+
         qa = s.declare_queryable("hp/*/subgoals", cb)
         print("echo ready", flush=True)
         stop.wait()
@@ -79,6 +83,7 @@ def fake_episode(rng, T=50):
 
 def make_checkpoint(root: str, steps: int) -> None:
     import torch
+
     torch.set_num_threads(1)
     from planner_service import checkpoint as ckpt
     from planner_service.planner import PlannerSettings, TaskPlanner
@@ -92,12 +97,23 @@ def make_checkpoint(root: str, steps: int) -> None:
     for _ in range(steps):
         p.train_step()
     p.budget = 0  # the latency runs measure an idle-trained planner; the ingest run trains as episodes arrive
-    ckpt.save(root, TASK, {"planner": p.state_dict(), "tracker": SeqTracker().state(), "received": n,
-                           "duplicates": 0, "rejected": {}, "task": TASK})
+    ckpt.save(
+        root,
+        TASK,
+        {
+            "planner": p.state_dict(),
+            "tracker": SeqTracker().state(),
+            "received": n,
+            "duplicates": 0,
+            "rejected": {},
+            "task": TASK,
+        },
+    )
 
 
 def wait_listening(port: int, timeout=60.0):
     import socket
+
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         try:
@@ -110,6 +126,7 @@ def wait_listening(port: int, timeout=60.0):
 
 def latency_and_throughput(session, payload: bytes, cfg: BenchConfig, check) -> dict:
     import zenoh
+
     key = f"hp/{TASK}/subgoals"
     for _ in range(200):
         for r in session.get(key, payload=payload, timeout=2.0):
@@ -150,21 +167,28 @@ def latency_and_throughput(session, payload: bytes, cfg: BenchConfig, check) -> 
     for _ in range(cfg.window):
         sem.acquire()
     elapsed = time.perf_counter() - t0
-    return {"p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
-            "mean_ms": float(lat_ms.mean()), "max_ms": float(lat_ms.max()), "n": len(lat),
-            "throughput_qps": done[0] / elapsed, "window": cfg.window, "throughput_errors": errors[0]}
+    return {
+        "p50_ms": float(np.percentile(lat_ms, 50)),
+        "p99_ms": float(np.percentile(lat_ms, 99)),
+        "mean_ms": float(lat_ms.mean()),
+        "max_ms": float(lat_ms.max()),
+        "n": len(lat),
+        "throughput_qps": done[0] / elapsed,
+        "window": cfg.window,
+        "throughput_errors": errors[0],
+    }
 
 
 def main(cfg: BenchConfig) -> dict:
     import zenoh
+
     from protocol import codec
     from protocol import messages as m
     from protocol.client import PlannerClient
     from protocol.zenoh_config import ZenohSettings, make_zenoh_config
 
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    result: dict = {"machine": os.uname().nodename, "cpus": os.cpu_count(),
-                    "loadavg_start": os.getloadavg()}
+    result: dict = {"machine": os.uname().nodename, "cpus": os.cpu_count(), "loadavg_start": os.getloadavg()}
     req = codec.encode(m.SubgoalRequest(TASK, np.array([1.3, 0.75, 0.42]), np.array([1.4, 0.9, 0.42])))
 
     # ---- echo
@@ -184,10 +208,27 @@ def main(cfg: BenchConfig) -> dict:
     with tempfile.TemporaryDirectory() as ck:
         make_checkpoint(ck, cfg.train_steps)
         pp = free_port()
-        planner = subprocess.Popen([sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{pp}",
-                                    "--checkpoint-dir", ck, "--warmup-episodes", "1", "--min-train-steps", "1",
-                                    "--log-level", "WARNING",
-                                    "--max-backlog", "20000"], env=env, cwd=str(ROOT))
+        planner = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "planner_service",
+                "--listen",
+                f"tcp/127.0.0.1:{pp}",
+                "--checkpoint-dir",
+                ck,
+                "--warmup-episodes",
+                "1",
+                "--min-train-steps",
+                "1",
+                "--log-level",
+                "WARNING",
+                "--max-backlog",
+                "20000",
+            ],
+            env=env,
+            cwd=str(ROOT),
+        )
         try:
             wait_listening(pp)
             with zenoh.open(make_zenoh_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{pp}"]))) as s:
@@ -227,12 +268,20 @@ def main(cfg: BenchConfig) -> dict:
                     time.sleep(0.01)
                 t_all = time.perf_counter() - t0
                 st = client.status()["tasks"][TASK]
-                result["ingest"] = {"episodes": cfg.episodes, "publish_s": t_pub, "all_ingested_s": t_all,
-                                    "episodes_per_s": cfg.episodes / t_all if final else None,
-                                    "ingested": st["episodes_received"] - base, "missing": st["missing"],
-                                    "duplicates": st["duplicates"], "rejected": st["rejected_total"],
-                                    "train_steps_at_end": st["train_steps"], "pending_updates": st["pending_updates"],
-                                    "T": 50, "payload_bytes": len(codec.encode(m.EpisodeMsg(TASK, "bench", 0, eps[0], eps[0][-1], False, 50)))}
+                result["ingest"] = {
+                    "episodes": cfg.episodes,
+                    "publish_s": t_pub,
+                    "all_ingested_s": t_all,
+                    "episodes_per_s": cfg.episodes / t_all if final else None,
+                    "ingested": st["episodes_received"] - base,
+                    "missing": st["missing"],
+                    "duplicates": st["duplicates"],
+                    "rejected": st["rejected_total"],
+                    "train_steps_at_end": st["train_steps"],
+                    "pending_updates": st["pending_updates"],
+                    "T": 50,
+                    "payload_bytes": len(codec.encode(m.EpisodeMsg(TASK, "bench", 0, eps[0], eps[0][-1], False, 50))),
+                }
                 w.close()
                 client.close()
         finally:
@@ -244,8 +293,11 @@ def main(cfg: BenchConfig) -> dict:
         "p50_le_1.5x_echo": p["p50_ms"] <= 1.5 * e["p50_ms"],
         "p99_le_2ms": p["p99_ms"] <= 2.0,
         "ge_2000_qps": p["throughput_qps"] >= 2000,
-        "ge_5000_eps_none_lost": bool(result["ingest"]["episodes_per_s"] and result["ingest"]["episodes_per_s"] >= 5000
-                                      and result["ingest"]["ingested"] == cfg.episodes),
+        "ge_5000_eps_none_lost": bool(
+            result["ingest"]["episodes_per_s"]
+            and result["ingest"]["episodes_per_s"] >= 5000
+            and result["ingest"]["ingested"] == cfg.episodes
+        ),
     }
     out = ROOT / cfg.out
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ success, final success, and training throughput (env steps/s including the updat
 Running the same command again resumes unfinished runs from their checkpoints (replay
 buffer included) and extends finished ones when --epochs is raised.
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -54,11 +55,27 @@ def main(args: Args) -> None:
                 seed = pending.pop(0)
                 # Checkpoints keep the replay buffer, so an interrupted run resumes exactly
                 # where it stopped when the same command is run again.
-                cmd = [sys.executable, "-m", "agent_worker", "--env", args.env, "--seed", str(seed),
-                       "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--no-progress",
-                       "--run-dir", str(out / f"seed{seed}"), *args.extra]
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "agent_worker",
+                    "--env",
+                    args.env,
+                    "--seed",
+                    str(seed),
+                    "--epochs",
+                    str(args.epochs),
+                    "--cycles",
+                    str(args.cycles),
+                    "--no-progress",
+                    "--run-dir",
+                    str(out / f"seed{seed}"),
+                    *args.extra,
+                ]
                 print("running:", " ".join(cmd), flush=True)
-                running.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / f"seed{seed}.log", "a")))
+                running.append(
+                    subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(out / f"seed{seed}.log", "a"))
+                )
             running[0].wait()
             running = [p for p in running if p.poll() is None]
     runs = {"HER": sorted(out.glob("seed*/metrics.jsonl"))}

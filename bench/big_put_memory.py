@@ -1,6 +1,7 @@
 """Peak RSS (VmHWM) of a planner process that is sent one oversized put on an episodes key, with Zenoh's
 receive limit from the default payload limit (1 MiB) and with a payload limit above the put's size (so the
 put is reassembled and copied, then refused by our own check). docs/security.md, docs/results.md."""
+
 from __future__ import annotations
 
 import subprocess
@@ -35,9 +36,22 @@ def peak_kib(pid: int) -> int:
 
 def measure(put_mib: int, planner_flags: list[str]) -> tuple[float, dict]:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}",
-                             "--trainer", "thread", "--heap-trim-interval-s", "0", *planner_flags],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "planner_service",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--trainer",
+            "thread",
+            "--heap-trim-interval-s",
+            "0",
+            *planner_flags,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         end = time.monotonic() + 120
         while True:
@@ -64,7 +78,9 @@ def measure(put_mib: int, planner_flags: list[str]) -> tuple[float, dict]:
             while received() < 1:
                 time.sleep(0.2)
             before = peak_kib(proc.pid)
-            session.put(keys.episodes_key("hp", TASK), bytes(put_mib << 20), congestion_control=zenoh.CongestionControl.BLOCK)
+            session.put(
+                keys.episodes_key("hp", TASK), bytes(put_mib << 20), congestion_control=zenoh.CongestionControl.BLOCK
+            )
             episode()
             while received() < 2:
                 time.sleep(0.2)
@@ -79,8 +95,10 @@ def measure(put_mib: int, planner_flags: list[str]) -> tuple[float, dict]:
 
 def main() -> None:
     c = tyro.cli(BigPutConfig)
-    for label, flags in (("default (1 MiB payload limit)", []),
-                         (f"--max-payload-bytes {c.wide_payload_mib} MiB", ["--max-payload-bytes", str(c.wide_payload_mib << 20)])):
+    for label, flags in (
+        ("default (1 MiB payload limit)", []),
+        (f"--max-payload-bytes {c.wide_payload_mib} MiB", ["--max-payload-bytes", str(c.wide_payload_mib << 20)]),
+    ):
         grown, rejected = measure(c.put_mib, flags)
         print(f"{label}: {c.put_mib} MiB put -> planner peak RSS +{grown:.1f} MiB, rejected {rejected}", flush=True)
 

@@ -10,6 +10,7 @@ their episodes to a level, with a bootstrap confidence interval over the seeds
 (`paired_ratio`), and their mean success over a budget by the paired difference
 (`paired_difference`).
 """
+
 from __future__ import annotations
 
 import json
@@ -22,7 +23,7 @@ FINAL_WINDOW = 3
 
 
 def load_metrics(path: Path) -> list[dict]:
-    return [json.loads(l) for l in Path(path).read_text().splitlines() if l.strip()]
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
 
 def episodes_to_reach(episodes: np.ndarray, success: np.ndarray, level: float) -> float | None:
@@ -30,8 +31,12 @@ def episodes_to_reach(episodes: np.ndarray, success: np.ndarray, level: float) -
     return float(episodes[hit[0]]) if len(hit) else None
 
 
-def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_epochs: int | None = None,
-                   fallback_key: str | None = None) -> dict:
+def aggregate_runs(
+    runs: dict[str, list[Path]],
+    key: str = "test_success",
+    max_epochs: int | None = None,
+    fallback_key: str | None = None,
+) -> dict:
     """Per method: the mean +- std curve over seeds, and per seed the episodes to 0.5 / 0.9 and the final success.
 
     Runs may differ in length (one stopped early, one still going): each seed's figures come from its own whole
@@ -48,26 +53,33 @@ def aggregate_runs(runs: dict[str, list[Path]], key: str = "test_success", max_e
         longest = max((c for _, c in curves), key=len)
         episodes = np.array([r["episodes"] for r in longest], float)
         for p, c in curves:  # same epoch size for every seed, or the curves cannot be averaged
-            if [r["episodes"] for r in c] != episodes[:len(c)].tolist():
+            if [r["episodes"] for r in c] != episodes[: len(c)].tolist():
                 raise ValueError(f"{p}: its epochs do not match the other runs' episode counts")
-        per_seed = [np.array([r[key] if key in r or fallback_key is None else r[fallback_key] for r in c], float)
-                    for _, c in curves]
+        per_seed = [
+            np.array([r[key] if key in r or fallback_key is None else r[fallback_key] for r in c], float)
+            for _, c in curves
+        ]
         at = [np.array([s[i] for s in per_seed if len(s) > i]) for i in range(len(episodes))]
         final = np.array([s[-FINAL_WINDOW:].mean() for s in per_seed])
         # The first epoch whose training episodes had plans (a HER run, or a planner never ready: None).
         plans_from = [next((i for i, r in enumerate(c) if r.get("plan_share", 0) > 0), None) for _, c in curves]
         speed = [np.mean([r["env_steps_per_s"] for r in c]) for _, c in curves]
         summary[method] = {
-            "runs": [str(p) for p, _ in curves], "epochs": len(episodes), "episodes": episodes.tolist(),
+            "runs": [str(p) for p, _ in curves],
+            "epochs": len(episodes),
+            "episodes": episodes.tolist(),
             "episodes_per_run": [float(episodes[len(s) - 1]) for s in per_seed],
             "seeds_per_epoch": [len(a) for a in at],
             "success_per_run": [x.tolist() for x in per_seed],
-            "success_mean": [float(a.mean()) for a in at], "success_std": [float(a.std()) for a in at],
-            "reach_0.5": [episodes_to_reach(episodes[:len(s)], s, 0.5) for s in per_seed],
-            "reach_0.9": [episodes_to_reach(episodes[:len(s)], s, 0.9) for s in per_seed],
+            "success_mean": [float(a.mean()) for a in at],
+            "success_std": [float(a.std()) for a in at],
+            "reach_0.5": [episodes_to_reach(episodes[: len(s)], s, 0.5) for s in per_seed],
+            "reach_0.9": [episodes_to_reach(episodes[: len(s)], s, 0.9) for s in per_seed],
             "plans_from_epoch": plans_from,
-            "final_mean": float(final.mean()), "final_std": float(final.std()),
-            "steps_per_s_mean": float(np.mean(speed)), "steps_per_s_std": float(np.std(speed)),
+            "final_mean": float(final.mean()),
+            "final_std": float(final.std()),
+            "steps_per_s_mean": float(np.mean(speed)),
+            "steps_per_s_std": float(np.std(speed)),
         }
     return summary
 
@@ -77,8 +89,9 @@ def held_at_least(success, level: float, epochs: int) -> bool:
     return len(success) >= epochs and all(s >= level for s in success[-epochs:])
 
 
-def mean_success_over_budget(success: np.ndarray, budget_epochs: int, held_level: float | None,
-                             held_epochs: int) -> float | None:
+def mean_success_over_budget(
+    success: np.ndarray, budget_epochs: int, held_level: float | None, held_epochs: int
+) -> float | None:
     """The paper's Fig. 8 measure: a run's mean test success over the first ``budget_epochs`` epochs.
 
     A run that ended sooner counts only if a success rule stopped it (its last ``held_epochs`` epochs all at
@@ -114,8 +127,15 @@ def _resampled_pairs(n: int, n_boot: int, rng_seed: int) -> np.ndarray:
     return np.random.default_rng(rng_seed).integers(0, n, size=(n_boot, n))
 
 
-def paired_ratio(summary: dict, method: str, control: str, level: float, budget: float | None = None,
-                 n_boot: int = 20_000, rng_seed: int = 0) -> dict | None:
+def paired_ratio(
+    summary: dict,
+    method: str,
+    control: str,
+    level: float,
+    budget: float | None = None,
+    n_boot: int = 20_000,
+    rng_seed: int = 0,
+) -> dict | None:
     """``method``'s episodes to ``level`` over ``control``'s, on the seeds both ran, with a 95 % percentile
     bootstrap interval over those seeds (pairs resampled together).
 
@@ -132,8 +152,11 @@ def paired_ratio(summary: dict, method: str, control: str, level: float, budget:
         return None
 
     def by_seed(s: dict) -> dict[str, tuple[float | None, float]]:
-        return {seed_of(r): (reach, ran) for r, reach, ran in zip(s["runs"], s[f"reach_{level}"], s["episodes_per_run"])
-                if seed_of(r) is not None}
+        return {
+            seed_of(r): (reach, ran)
+            for r, reach, ran in zip(s["runs"], s[f"reach_{level}"], s["episodes_per_run"])
+            if seed_of(r) is not None
+        }
 
     def finished(reach: float | None, ran: float) -> bool:
         return reach is not None or budget is None or ran >= budget
@@ -149,10 +172,17 @@ def paired_ratio(summary: dict, method: str, control: str, level: float, budget:
     idx = _resampled_pairs(len(pairs), n_boot, rng_seed)
     boot = x[idx].sum(axis=1) / y[idx].sum(axis=1)
     lo, hi = np.percentile(boot, [2.5, 97.5])
-    return {"seeds": pairs, "method": x.tolist(), "control": y.tolist(),
-            "method_reached": [tb[s][0] is not None for s in pairs], "control_reached": [cb[s][0] is not None for s in pairs],
-            "neither": len(common) - len(pairs), "unfinished": len(both) - len(common),
-            "ratio": float(x.sum() / y.sum()), "ci95": [float(lo), float(hi)]}
+    return {
+        "seeds": pairs,
+        "method": x.tolist(),
+        "control": y.tolist(),
+        "method_reached": [tb[s][0] is not None for s in pairs],
+        "control_reached": [cb[s][0] is not None for s in pairs],
+        "neither": len(common) - len(pairs),
+        "unfinished": len(both) - len(common),
+        "ratio": float(x.sum() / y.sum()),
+        "ci95": [float(lo), float(hi)],
+    }
 
 
 def paired_difference(method: list[float], control: list[float], n_boot: int = 20_000, rng_seed: int = 0) -> dict:
@@ -163,21 +193,28 @@ def paired_difference(method: list[float], control: list[float], n_boot: int = 2
     if diff.size == 0:
         raise ValueError("no pairs")
     lo, hi = np.percentile(diff[_resampled_pairs(diff.size, n_boot, rng_seed)].mean(axis=1), [2.5, 97.5])
-    return {"mean": float(diff.mean()), "ci95": [float(lo), float(hi)], "ahead": int((diff > 0).sum()),
-            "behind": int((diff < 0).sum())}
+    return {
+        "mean": float(diff.mean()),
+        "ci95": [float(lo), float(hi)],
+        "ahead": int((diff > 0).sum()),
+        "behind": int((diff < 0).sum()),
+    }
 
 
-def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] = (0.5, 0.9),
-                 budget: float | None = None) -> str:
+def paired_table(
+    summary: dict, control: str = "her", levels: tuple[float, ...] = (0.5, 0.9), budget: float | None = None
+) -> str:
     """Markdown: every other method against ``control`` on their common seeds (empty if there is no control).
     ``budget``: as in paired_ratio; by default the most episodes any run of the summary ran."""
     if control not in summary:
         return ""
     if budget is None:
         budget = max(max(s["episodes_per_run"], default=0) for s in summary.values())
-    lines = [f"| method / {control} | level | paired seeds | episodes per seed (method / {control}; > : did not "
-             "reach it in the episodes shown) | ratio of totals | 95 % bootstrap interval |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"| method / {control} | level | paired seeds | episodes per seed (method / {control}; > : did not "
+        "reach it in the episodes shown) | ratio of totals | 95 % bootstrap interval |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for method in summary:
         if method == control:
             continue
@@ -190,12 +227,17 @@ def paired_table(summary: dict, control: str = "her", levels: tuple[float, ...] 
                 neither = f" (neither reached it on {r['neither']})" if r["neither"] else ""
                 lines.append(f"| {method} | {level} | 0{neither}{unfinished} | | | |")
                 continue
-            cells = [f"seed {s}: {'' if ra else '>'}{a:.0f} / {'' if rb else '>'}{b:.0f}"
-                     for s, a, b, ra, rb in zip(r["seeds"], r["method"], r["control"], r["method_reached"],
-                                                r["control_reached"])]
+            cells = [
+                f"seed {s}: {'' if ra else '>'}{a:.0f} / {'' if rb else '>'}{b:.0f}"
+                for s, a, b, ra, rb in zip(
+                    r["seeds"], r["method"], r["control"], r["method_reached"], r["control_reached"]
+                )
+            ]
             neither = f" (+{r['neither']} where neither reached it)" if r["neither"] else ""
-            lines.append(f"| {method} | {level} | {len(r['seeds'])}{neither}{unfinished} | {'; '.join(cells)} | {r['ratio']:.2f} | "
-                         f"{r['ci95'][0]:.2f}-{r['ci95'][1]:.2f} |")
+            lines.append(
+                f"| {method} | {level} | {len(r['seeds'])}{neither}{unfinished} | {'; '.join(cells)} | {r['ratio']:.2f} | "
+                f"{r['ci95'][0]:.2f}-{r['ci95'][1]:.2f} |"
+            )
     return "\n".join(lines)
 
 
@@ -206,12 +248,20 @@ def pair_by_seed(method: dict, control: dict) -> tuple[list, list, dict | None]:
     both = sorted(set(method) & set(control), key=int)
     seeds = [k for k in both if method[k] is not None and control[k] is not None]
     unfinished = [k for k in both if k not in seeds]
-    return seeds, unfinished, (paired_difference([method[k] for k in seeds], [control[k] for k in seeds])
-                               if seeds else None)
+    return (
+        seeds,
+        unfinished,
+        (paired_difference([method[k] for k in seeds], [control[k] for k in seeds]) if seeds else None),
+    )
 
 
-def paired_budget_means(summary: dict, control: str = "her", budget_epochs: int | None = None,
-                        held_level: float | None = None, held_epochs: int = 3) -> str:
+def paired_budget_means(
+    summary: dict,
+    control: str = "her",
+    budget_epochs: int | None = None,
+    held_level: float | None = None,
+    held_epochs: int = 3,
+) -> str:
     """Markdown: Fig. 8's measure paired by seed, every other method against ``control``: each seed's mean test
     success over the first ``budget_epochs`` epochs (by default the longest run's; a run a success rule stopped
     is held at its level, mean_success_over_budget), and the mean difference with its bootstrap interval. A seed
@@ -223,13 +273,20 @@ def paired_budget_means(summary: dict, control: str = "her", budget_epochs: int 
 
     def means(method: str) -> dict[str, float | None]:
         s = summary[method]
-        return {seed_of(r): mean_success_over_budget(c, budget_epochs, held_level, held_epochs)
-                for r, c in zip(s["runs"], s["success_per_run"]) if seed_of(r) is not None}
+        return {
+            seed_of(r): mean_success_over_budget(c, budget_epochs, held_level, held_epochs)
+            for r, c in zip(s["runs"], s["success_per_run"])
+            if seed_of(r) is not None
+        }
 
     ctrl = means(control)
-    lines = [f"Mean test success over the first {budget_epochs} epochs, paired by seed against {control}:", "",
-             f"| method | paired seeds | per seed (method / {control}) | mean difference | 95 % bootstrap interval | "
-             "ahead / behind |", "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"Mean test success over the first {budget_epochs} epochs, paired by seed against {control}:",
+        "",
+        f"| method | paired seeds | per seed (method / {control}) | mean difference | 95 % bootstrap interval | "
+        "ahead / behind |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for method in summary:
         if method == control:
             continue
@@ -240,13 +297,16 @@ def paired_budget_means(summary: dict, control: str = "her", budget_epochs: int 
             lines.append(f"| {method} | 0{unfinished} | | | | |")
             continue
         cells = "; ".join(f"seed {k}: {ours[k]:.3f} / {ctrl[k]:.3f}" for k in seeds)
-        lines.append(f"| {method} | {len(seeds)}{unfinished} | {cells} | {d['mean']:+.3f} | "
-                     f"{d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f} | {d['ahead']} / {d['behind']} |")
+        lines.append(
+            f"| {method} | {len(seeds)}{unfinished} | {cells} | {d['mean']:+.3f} | "
+            f"{d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f} | {d['ahead']} / {d['behind']} |"
+        )
     return "\n".join(lines)
 
 
-def paired_evaluations(summary: dict, control: str = "her", budget_epochs: int | None = None,
-                       windows: tuple[int, ...] = (1, 5)) -> str:
+def paired_evaluations(
+    summary: dict, control: str = "her", budget_epochs: int | None = None, windows: tuple[int, ...] = (1, 5)
+) -> str:
     """Markdown: at each evaluation (epoch) from the first one whose training episodes had plans, whether a
     method's test success was above, equal to or below ``control``'s, per seed and on the mean over the paired
     seeds; also on the means of consecutive windows of evaluations (``windows``; at 20 test episodes an epoch a
@@ -262,8 +322,11 @@ def paired_evaluations(summary: dict, control: str = "her", budget_epochs: int |
     def curves(method: str) -> dict[str, tuple[np.ndarray, int | None]]:
         s = summary[method]
         starts = s.get("plans_from_epoch", [0] * len(s["runs"]))
-        return {seed_of(r): (np.asarray(c, float)[:budget_epochs], start)
-                for r, c, start in zip(s["runs"], s["success_per_run"], starts) if seed_of(r) is not None}
+        return {
+            seed_of(r): (np.asarray(c, float)[:budget_epochs], start)
+            for r, c, start in zip(s["runs"], s["success_per_run"], starts)
+            if seed_of(r) is not None
+        }
 
     def window_means(x: np.ndarray, w: int) -> np.ndarray:
         n = len(x) // w * w
@@ -275,10 +338,13 @@ def paired_evaluations(summary: dict, control: str = "her", budget_epochs: int |
         return int((a > b).sum()), int((a == b).sum()), int((a < b).sum())
 
     ctrl = curves(control)
-    lines = [f"Test success at each evaluation from the first epoch with plans (within {budget_epochs} epochs), "
-             f"paired by seed against {control}: above / equal / below", "",
-             "| method | window (epochs) | per seed | mean over the paired seeds | above at every one |",
-             "| --- | --- | --- | --- | --- |"]
+    lines = [
+        f"Test success at each evaluation from the first epoch with plans (within {budget_epochs} epochs), "
+        f"paired by seed against {control}: above / equal / below",
+        "",
+        "| method | window (epochs) | per seed | mean over the paired seeds | above at every one |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for method in summary:
         if method == control:
             continue
@@ -323,8 +389,10 @@ def _reach_cell(values: list[float | None]) -> str:
 
 
 def markdown_table(summary: dict) -> str:
-    lines = ["| method | seeds | episodes | episodes to 0.5 | episodes to 0.9 | final success | env steps/s |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| method | seeds | episodes | episodes to 0.5 | episodes to 0.9 | final success | env steps/s |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for method, s in summary.items():
         lo, hi = min(s["episodes_per_run"]), max(s["episodes_per_run"])
         episodes = f"{hi:.0f}" if lo == hi else f"{lo:.0f}-{hi:.0f}"
@@ -354,7 +422,7 @@ def plot(summary: dict, path: Path, title: str, ylabel: str = "test success rate
         (line,) = ax.plot(x[:n], m, label=f"{method} ({len(s['runs'])} seeds)")
         ax.fill_between(x[:n], np.clip(m - sd, 0, 1), np.clip(m + sd, 0, 1), alpha=0.2, color=line.get_color())
         for run in s.get("success_per_run", []):  # thin lines: a mean over 3 seeds can hide a seed that fails
-            ax.plot(x[:len(run)], run, lw=0.6, alpha=0.45, color=line.get_color())
+            ax.plot(x[: len(run)], run, lw=0.6, alpha=0.45, color=line.get_color())
         reached_ax.step(x, share_of_seeds_reached(s, 0.9), where="post", color=line.get_color(), label=method)
     ax.set_xlabel("training episodes")
     ax.set_ylabel(ylabel)
@@ -372,8 +440,15 @@ def plot(summary: dict, path: Path, title: str, ylabel: str = "test success rate
     plt.close(fig)
 
 
-def write_report(summary: dict, out: Path, title: str, ylabel: str = "test success rate",
-                 budget_epochs: int | None = None, held_level: float | None = None, held_epochs: int = 3) -> None:
+def write_report(
+    summary: dict,
+    out: Path,
+    title: str,
+    ylabel: str = "test success rate",
+    budget_epochs: int | None = None,
+    held_level: float | None = None,
+    held_epochs: int = 3,
+) -> None:
     """summary.json, curve.png and report.md: the table over seeds and, where there is a HER arm, each method
     paired with it by seed (episodes to 0.5 / 0.9, and the mean success over the budget; the budget and the stop
     rule as in paired_budget_means)."""
@@ -382,7 +457,9 @@ def write_report(summary: dict, out: Path, title: str, ylabel: str = "test succe
     plot(summary, out / "curve.png", title, ylabel)
     paired = paired_table(summary)
     if paired:
-        means = paired_budget_means(summary, budget_epochs=budget_epochs, held_level=held_level, held_epochs=held_epochs)
+        means = paired_budget_means(
+            summary, budget_epochs=budget_epochs, held_level=held_level, held_epochs=held_epochs
+        )
         evaluations = paired_evaluations(summary, budget_epochs=budget_epochs)
         paired = f"\n\nPaired by seed against HER:\n\n{paired}\n\n{means}\n\n{evaluations}"
     (out / "report.md").write_text(f"## {title}\n\n{markdown_table(summary)}{paired}\n\n![curve](curve.png)\n")

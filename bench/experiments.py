@@ -20,6 +20,7 @@ against k (`k_ablation.png`); a run stopped by --stop-at-success counts at the l
     python bench/experiments.py --tasks FetchPush-v4 --methods hp-time --warmup-episodes 50 --stop-at-success 0.9
     python bench/experiments.py --aggregate-only
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -49,14 +50,16 @@ from curves import aggregate_runs, held_at_least, mean_success_over_budget, writ
 
 class ReportedSuccess(enum.Enum):
     """Which test success the report aggregates for the HP methods."""
+
     PLANNED = "planned"  # test episodes played with the planner's subgoals (the HP method as a whole)
     DIRECT = "direct"  # the same policy on the final goal alone; a HER run's one test success is this
 
 
 @dataclass
 class Args:
-    tasks: list[str] = field(default_factory=lambda: ["RestrictedFetchPush-v4", "FetchPush-v4", "FetchReach-v4",
-                                                      "FetchPickAndPlace-v4"])
+    tasks: list[str] = field(
+        default_factory=lambda: ["RestrictedFetchPush-v4", "FetchPush-v4", "FetchReach-v4", "FetchPickAndPlace-v4"]
+    )
     """Tasks, run in this order."""
     methods: list[str] = field(default_factory=lambda: ["her", "hp-time", "hp-route"])
     """Methods: her, her-ebp (HER with energy-based prioritisation, the paper's other baseline), hp-time,
@@ -147,6 +150,7 @@ def method_flags(method: str, k: int, stored_goal: StoredGoal = StoredGoal.FINAL
 @dataclass(frozen=True)
 class Run:
     """One (task, method, seed) of the plan."""
+
     task: str
     label: str  # the method as the report names it
     seed: int
@@ -167,13 +171,25 @@ def runs_for(args: Args) -> list[Run]:
             # k = 0 is exactly the her arm's command and k = --k the hp-time arm's, so they are those
             # runs, not second copies.
             same_as = {0: "her", args.k: "hp-time"}
-            methods = [(method_label(f"k{k}", args.warmup_episodes, args.stored_goal),
-                        method_label(same_as.get(k, f"k{k}"), args.warmup_episodes, args.stored_goal),
-                        method_flags("hp-time", k, args.stored_goal), k == 0) for k in range(6)]
+            methods = [
+                (
+                    method_label(f"k{k}", args.warmup_episodes, args.stored_goal),
+                    method_label(same_as.get(k, f"k{k}"), args.warmup_episodes, args.stored_goal),
+                    method_flags("hp-time", k, args.stored_goal),
+                    k == 0,
+                )
+                for k in range(6)
+            ]
         else:
-            methods = [(method_label(m, args.warmup_episodes, args.stored_goal),
-                        method_label(m, args.warmup_episodes, args.stored_goal),
-                        method_flags(m, args.k, args.stored_goal), m == "her") for m in args.methods]
+            methods = [
+                (
+                    method_label(m, args.warmup_episodes, args.stored_goal),
+                    method_label(m, args.warmup_episodes, args.stored_goal),
+                    method_flags(m, args.k, args.stored_goal),
+                    m == "her",
+                )
+                for m in args.methods
+            ]
         # Seed-major: the methods of one seed run side by side, so a command stopped part-way leaves
         # whole pairs (same seed, every method) rather than one method's seeds without their partners.
         for seed in args.seeds:
@@ -203,9 +219,28 @@ def run_command(args: Args, task: str, seed: int, flags: list[str], run_dir: Pat
     if args.ant_gear is not None:
         flags = [*flags, f"--worker-args=--ant-gear {args.ant_gear:g}"]
     # --port 0: every run gets its own free router port, so runs can share the machine.
-    return [sys.executable, "-m", "launcher", "--env", task, "--workers", str(args.workers),
-            "--epochs", str(args.epochs), "--cycles", str(args.cycles), "--seed", str(seed),
-            "--warmup-episodes", str(args.warmup_episodes), "--port", "0", "--run-dir", str(run_dir), *flags]
+    return [
+        sys.executable,
+        "-m",
+        "launcher",
+        "--env",
+        task,
+        "--workers",
+        str(args.workers),
+        "--epochs",
+        str(args.epochs),
+        "--cycles",
+        str(args.cycles),
+        "--seed",
+        str(seed),
+        "--warmup-episodes",
+        str(args.warmup_episodes),
+        "--port",
+        "0",
+        "--run-dir",
+        str(run_dir),
+        *flags,
+    ]
 
 
 def met_stop_rule(run_dir: Path, workers: int, threshold: float, patience: int) -> dict | None:
@@ -257,8 +292,12 @@ class RunPool:
             # run keeps its own logs in its run directory anyway. Its own session: a Ctrl-C in the
             # terminal reaches this script only, which stops the runs in order.
             # No presets: the command names every setting it varies, as docs/results.md records it.
-            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL if args.parallel > 1 else None,
-                                    start_new_session=True, env={**os.environ, "HP_PRESETS": "off"})
+            proc = subprocess.Popen(
+                cmd,
+                stdout=subprocess.DEVNULL if args.parallel > 1 else None,
+                start_new_session=True,
+                env={**os.environ, "HP_PRESETS": "off"},
+            )
             self.procs.add(proc)
         try:
             while proc.poll() is None:
@@ -269,9 +308,16 @@ class RunPool:
                 if met is not None:
                     proc.send_signal(signal.SIGTERM)
                     rc = proc.wait()
-                    (run_dir / STOPPED_EARLY).write_text(json.dumps(
-                        {"rule": f"test_success >= {args.stop_at_success} for {args.stop_patience} epochs in a row",
-                         "met_at": met, "exit_code": rc}, indent=1))
+                    (run_dir / STOPPED_EARLY).write_text(
+                        json.dumps(
+                            {
+                                "rule": f"test_success >= {args.stop_at_success} for {args.stop_patience} epochs in a row",
+                                "met_at": met,
+                                "exit_code": rc,
+                            },
+                            indent=1,
+                        )
+                    )
                     return rc
             return proc.returncode
         finally:
@@ -309,13 +355,16 @@ def log_line(line: str) -> None:
 
 def main(args: Args) -> None:
     # Settings that change every method, HER included: the runs they make are a variant of the default ones.
-    variant = [(flag, value) for flag, value in (("gamma", args.gamma), ("ant-gear", args.ant_gear))
-               if value is not None]
+    variant = [
+        (flag, value) for flag, value in (("gamma", args.gamma), ("ant-gear", args.ant_gear)) if value is not None
+    ]
     flags = " ".join(f"--{flag} {value:g}" for flag, value in variant)
     if variant and args.out == Args.out:
         # The default folder holds the default runs: resuming them with another setting would mix the two.
-        raise SystemExit(f"{flags}: give these runs a folder of their own, e.g. --out "
-                         f"runs/experiments-{'-'.join(f'{flag}{value:g}' for flag, value in variant)}")
+        raise SystemExit(
+            f"{flags}: give these runs a folder of their own, e.g. --out "
+            f"runs/experiments-{'-'.join(f'{flag}{value:g}' for flag, value in variant)}"
+        )
     if variant and args.her_runs_from is not None:
         raise SystemExit(f"{flags} with --her-runs-from: those HER runs have the default settings")
     if args.ant_gear is not None and not all(task.startswith("AntMaze") for task in args.tasks):
@@ -372,21 +421,32 @@ def main(args: Args) -> None:
         others = sorted(others)
         if others and not args.aggregate_only:
             # A command for some of the seeds or methods must not replace the report of all of them with its own.
-            print(f"{task}: report not written, because {len(others)} runs on disk are not in this command "
-                  f"({', '.join(str(p.relative_to(args.out / task)) for p in others)}); write it with "
-                  f"--aggregate-only and the seeds and methods it should have", flush=True)
+            print(
+                f"{task}: report not written, because {len(others)} runs on disk are not in this command "
+                f"({', '.join(str(p.relative_to(args.out / task)) for p in others)}); write it with "
+                f"--aggregate-only and the seeds and methods it should have",
+                flush=True,
+            )
             continue
         direct = args.report_success is ReportedSuccess.DIRECT
         # HER runs have no planner: their one test success is already on the final goal alone.
-        summary = aggregate_runs(runs, key="test_success_direct" if direct else "test_success",
-                                 max_epochs=args.epochs,  # the budget of this command, for every seed
-                                 fallback_key="test_success" if direct else None)
+        summary = aggregate_runs(
+            runs,
+            key="test_success_direct" if direct else "test_success",
+            max_epochs=args.epochs,  # the budget of this command, for every seed
+            fallback_key="test_success" if direct else None,
+        )
         name = f"{task}-k-ablation" if args.ablation_k else task
         name += "-direct" if direct else ""
-        write_report(summary, args.out / name,
-                     title=f"{name}: test success{' without subgoals' if direct else ''} (mean +- std over seeds)",
-                     ylabel="test success rate, final goal only" if direct else "test success rate",
-                     budget_epochs=args.epochs, held_level=args.stop_at_success, held_epochs=args.stop_patience)
+        write_report(
+            summary,
+            args.out / name,
+            title=f"{name}: test success{' without subgoals' if direct else ''} (mean +- std over seeds)",
+            ylabel="test success rate, final goal only" if direct else "test success rate",
+            budget_epochs=args.epochs,
+            held_level=args.stop_at_success,
+            held_epochs=args.stop_patience,
+        )
         if args.ablation_k:
             write_k_ablation(summary, args.out / name, args.epochs, args.stop_at_success, args.stop_patience)
         if not args.aggregate_only:  # keep the record of the command that ran the runs
@@ -403,14 +463,15 @@ def k_ablation_rows(summary: dict, budget_epochs: int, held_level: float | None,
         seeds = {}
         for path, success in zip(s["runs"], s["success_per_run"]):
             seed = re.search(r"seed(\d+)", path).group(1)
-            seeds[seed] = (mean_success_over_budget(success, budget_epochs, held_level, held_epochs),
-                           len(success) * per_epoch)
+            seeds[seed] = (
+                mean_success_over_budget(success, budget_epochs, held_level, held_epochs),
+                len(success) * per_epoch,
+            )
         rows.append({"k": k, "method": method, "budget_episodes": budget_epochs * per_epoch, "seeds": seeds})
     return sorted(rows, key=lambda r: r["k"])
 
 
-def write_k_ablation(summary: dict, out: Path, budget_epochs: int, held_level: float | None,
-                     held_epochs: int) -> None:
+def write_k_ablation(summary: dict, out: Path, budget_epochs: int, held_level: float | None, held_epochs: int) -> None:
     """Fig. 8: mean test success over training against k, as a table appended to report.md and k_ablation.png.
 
     Averaging over a fixed budget needs every run to have reached it, or to have been stopped by the success rule
@@ -423,15 +484,23 @@ def write_k_ablation(summary: dict, out: Path, budget_epochs: int, held_level: f
 
     rows = k_ablation_rows(summary, budget_epochs, held_level, held_epochs)
     budget = rows[0]["budget_episodes"] if rows else 0
-    lines = ["", f"### Mean test success over the first {budget:.0f} episodes, against k (Fig. 8)", "",
-             "A run stopped by the success rule is held at its last epochs' level for the episodes it skipped; "
-             "a run that is short of the budget otherwise has no figure yet.", "",
-             "| k | method | seeds with a figure | per seed | mean +- std |", "| --- | --- | --- | --- | --- |"]
+    lines = [
+        "",
+        f"### Mean test success over the first {budget:.0f} episodes, against k (Fig. 8)",
+        "",
+        "A run stopped by the success rule is held at its last epochs' level for the episodes it skipped; "
+        "a run that is short of the budget otherwise has no figure yet.",
+        "",
+        "| k | method | seeds with a figure | per seed | mean +- std |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     fig, ax = plt.subplots(figsize=(5.2, 3.8), dpi=120)
     for r in rows:
         done = {seed: v for seed, (v, _) in r["seeds"].items() if v is not None}
-        cells = [f"seed {seed}: {v:.2f}" if v is not None else f"seed {seed}: - (at {ep:.0f} episodes)"
-                 for seed, (v, ep) in sorted(r["seeds"].items())]
+        cells = [
+            f"seed {seed}: {v:.2f}" if v is not None else f"seed {seed}: - (at {ep:.0f} episodes)"
+            for seed, (v, ep) in sorted(r["seeds"].items())
+        ]
         mean = f"{np.mean(list(done.values())):.2f} +- {np.std(list(done.values())):.2f}" if done else "-"
         lines.append(f"| {r['k']} | {r['method']} | {len(done)} of {len(r['seeds'])} | {', '.join(cells)} | {mean} |")
         if done:

@@ -17,6 +17,7 @@ and plans as before. Prints markdown for docs/results.md.
 
     python bench/fuzz_planner.py --per-kind 2000
 """
+
 from __future__ import annotations
 
 import collections
@@ -133,12 +134,14 @@ def episode_junk(rng: np.random.Generator, n: int) -> dict[str, list[bytes]]:
         out["field missing"].append(with_(**{str(rng.choice(["task", "seq", "achieved_goals", "length"])): ...}))
         wrong = str(rng.choice(["seq", "success", "length", "task"]))
         out["field of wrong type"].append(with_(**{wrong: random_value(rng, 1)}))
-        out["shape != data"].append(with_(achieved_goals={"dtype": "<f4", "shape": [51, GOAL_DIM],
-                                                          "data": rng.bytes(100)}))
+        out["shape != data"].append(
+            with_(achieved_goals={"dtype": "<f4", "shape": [51, GOAL_DIM], "data": rng.bytes(100)})
+        )
         out["length != steps"].append(with_(length=int(rng.integers(0, 10_000))))
         dtype = str(rng.choice(["|O", "<U4", "<c8", "<M8"]))
-        out["dtype not allowed"].append(with_(achieved_goals={"dtype": dtype, "shape": [51, GOAL_DIM],
-                                                              "data": ag.astype("<f4").tobytes()}))
+        out["dtype not allowed"].append(
+            with_(achieved_goals={"dtype": dtype, "shape": [51, GOAL_DIM], "data": ag.astype("<f4").tobytes()})
+        )
         bad = ag.copy()
         bad[int(rng.integers(0, 51)), int(rng.integers(0, GOAL_DIM))] = rng.choice([np.nan, np.inf, -np.inf])
         out["NaN / inf"].append(with_(achieved_goals=arr(bad)))
@@ -148,8 +151,9 @@ def episode_junk(rng: np.random.Generator, n: int) -> dict[str, list[bytes]]:
         name = rng.choice(["..", ".", "a/b", "\x00", "\u202e", "x" * 200, "", "*", "**", "$*", "@x"])
         out["bad names"].append(with_(**{str(rng.choice(["task", "worker_id", "stream"])): str(name)}))
         out["huge info"].append(with_(info={f"k{j}": "v" * 200 for j in range(int(rng.integers(65, 500)))}))
-        out["oversized payload"].append(with_(achieved_goals=arr(rng.uniform(0, 1, (int(rng.integers(100_001, 200_000)),
-                                                                                    GOAL_DIM)))))
+        out["oversized payload"].append(
+            with_(achieved_goals=arr(rng.uniform(0, 1, (int(rng.integers(100_001, 200_000)), GOAL_DIM))))
+        )
     return out
 
 
@@ -160,7 +164,7 @@ def random_value(rng: np.random.Generator, depth: int):
     if kind == 1:
         return bool(rng.integers(0, 2))
     if kind == 2:
-        return int(rng.integers(-2**63, 2**63 - 1, dtype=np.int64))
+        return int(rng.integers(-(2**63), 2**63 - 1, dtype=np.int64))
     if kind == 3:
         return float(rng.choice([rng.normal(), np.nan, np.inf, 1e308]))
     if kind == 4:
@@ -169,8 +173,12 @@ def random_value(rng: np.random.Generator, depth: int):
         return rng.bytes(int(rng.integers(0, 64)))
     if kind == 6:
         return [random_value(rng, depth - 1) for _ in range(int(rng.integers(0, 6)))]
-    return {str(random_value(rng, 0)) if rng.random() < 0.5 else rng.choice(["v", "type", "task", "seq"]):
-            random_value(rng, depth - 1) for _ in range(int(rng.integers(0, 6)))}
+    return {
+        str(random_value(rng, 0)) if rng.random() < 0.5 else rng.choice(["v", "type", "task", "seq"]): random_value(
+            rng, depth - 1
+        )
+        for _ in range(int(rng.integers(0, 6)))
+    }
 
 
 def query_junk(rng: np.random.Generator, n: int) -> dict[str, list[bytes]]:
@@ -188,10 +196,18 @@ def query_junk(rng: np.random.Generator, n: int) -> dict[str, list[bytes]]:
         flipped[int(rng.integers(0, len(flipped)))] = int(rng.integers(0, 256))
         out["valid request, a byte flipped"].append(bytes(flipped))
         out["k out of range"].append(with_(k=int(rng.choice([-1, 0, 33, 2**40]))))
-        out["wrong goal size"].append(with_(goal={"dtype": "<f4", "shape": [int(rng.integers(4, 64))],
-                                                  "data": bytes(4 * 64)[: 4 * int(rng.integers(4, 64))]}))
-        out["NaN goal"].append(with_(goal={"dtype": "<f4", "shape": [GOAL_DIM],
-                                           "data": np.array([np.nan, 0, 0], "<f4").tobytes()}))
+        out["wrong goal size"].append(
+            with_(
+                goal={
+                    "dtype": "<f4",
+                    "shape": [int(rng.integers(4, 64))],
+                    "data": bytes(4 * 64)[: 4 * int(rng.integers(4, 64))],
+                }
+            )
+        )
+        out["NaN goal"].append(
+            with_(goal={"dtype": "<f4", "shape": [GOAL_DIM], "data": np.array([np.nan, 0, 0], "<f4").tobytes()})
+        )
         out["unknown task"].append(with_(task=f"NoSuchTask{int(rng.integers(0, 10**6))}-v0"))
         out["wrong version"].append(with_(v=int(rng.integers(2, 1000))))
     return out
@@ -203,9 +219,23 @@ def main(args: Args) -> None:
     work = Path(tempfile.mkdtemp(prefix="hp-fuzz-"))
     log_path = work / "planner.log"
     planner = subprocess.Popen(
-        [sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}", "--warmup-episodes", "20",
-         "--min-train-steps", "200", "--checkpoint-dir", str(work / "ckpt"), *shlex.split(args.planner_args)],
-        stdout=open(log_path, "wb"), stderr=subprocess.STDOUT)
+        [
+            sys.executable,
+            "-m",
+            "planner_service",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--warmup-episodes",
+            "20",
+            "--min-train-steps",
+            "200",
+            "--checkpoint-dir",
+            str(work / "ckpt"),
+            *shlex.split(args.planner_args),
+        ],
+        stdout=open(log_path, "wb"),
+        stderr=subprocess.STDOUT,
+    )
     settings = ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
     heap: list[dict[str, float]] = []
     try:
@@ -234,6 +264,7 @@ def main(args: Args) -> None:
                 while not sampling.is_set():
                     rss_max = max(rss_max, rss_mib(planner.pid))
                     time.sleep(0.2)
+
             threading.Thread(target=sample, daemon=True).start()
 
             # A fake worker: announces itself and answers every replay request with junk.
@@ -243,10 +274,23 @@ def main(args: Args) -> None:
             def answer_replay(query: zenoh.Query) -> None:
                 kind = int(rng.integers(0, 3))
                 replay_answers[("random bytes", "msgpack value", "other task's episode")[kind]] += 1
-                payload = (rng.bytes(200), msgpack.packb(random_value(rng, 2), use_bin_type=True),
-                           codec.encode(m.EpisodeMsg("OtherTask-v0", fake, 1, np.zeros((3, GOAL_DIM), np.float32),
-                                                     np.zeros(GOAL_DIM, np.float32), False, 2)))[kind]
+                payload = (
+                    rng.bytes(200),
+                    msgpack.packb(random_value(rng, 2), use_bin_type=True),
+                    codec.encode(
+                        m.EpisodeMsg(
+                            "OtherTask-v0",
+                            fake,
+                            1,
+                            np.zeros((3, GOAL_DIM), np.float32),
+                            np.zeros(GOAL_DIM, np.float32),
+                            False,
+                            2,
+                        )
+                    ),
+                )[kind]
                 query.reply(query.key_expr, payload)
+
             token = session.liveliness().declare_token(keys.worker_presence_key("hp", TASK, fake))
             replay_q = session.declare_queryable(keys.replay_key("hp", TASK, fake), answer_replay)
             # seqs with holes from the fake worker: the planner asks it to replay them
@@ -280,19 +324,42 @@ def main(args: Args) -> None:
         planner.terminate()
         planner.wait(timeout=60)
     log_bytes = log_path.stat().st_size - log_before
-    report(args, sent, query_outcomes, status_before, status_after, rss, rss_max, log_bytes, elapsed,
-           plan_before, plan_after, replay_answers, planner.returncode)
+    report(
+        args,
+        sent,
+        query_outcomes,
+        status_before,
+        status_after,
+        rss,
+        rss_max,
+        log_bytes,
+        elapsed,
+        plan_before,
+        plan_after,
+        replay_answers,
+        planner.returncode,
+    )
     if heap:
-        print("\n### The planner's heap (glibc malloc_stats, MiB)\n\n| when | RSS | heap held | heap in use |\n"
-              "| --- | --- | --- | --- |")
+        print(
+            "\n### The planner's heap (glibc malloc_stats, MiB)\n\n| when | RSS | heap held | heap in use |\n"
+            "| --- | --- | --- | --- |"
+        )
         labels = ["before"] + [f"after round {i + 1}" for i in range(args.rounds)] + ["after malloc_trim(0)"]
         for label, fig in zip(labels, heap):
-            print(f"| {label} | {fig['rss']:.0f} | {fig.get('heap', float('nan')):.0f} | "
-                  f"{fig.get('in_use', float('nan')):.0f} |")
+            print(
+                f"| {label} | {fig['rss']:.0f} | {fig.get('heap', float('nan')):.0f} | "
+                f"{fig.get('in_use', float('nan')):.0f} |"
+            )
 
 
-def campaign(session: zenoh.Session, rng: np.random.Generator, per_kind: int, sent: collections.Counter,
-             query_outcomes: dict, only: list[str]) -> None:
+def campaign(
+    session: zenoh.Session,
+    rng: np.random.Generator,
+    per_kind: int,
+    sent: collections.Counter,
+    query_outcomes: dict,
+    only: list[str],
+) -> None:
     """One round: every kind of junk on every key."""
     for kind, payloads in episode_junk(rng, per_kind).items():
         if only and kind not in only:
@@ -314,11 +381,17 @@ def campaign(session: zenoh.Session, rng: np.random.Generator, per_kind: int, se
                     outcome = f"status ({len(codec.decode_status(body).tasks)} task)"
                 else:
                     rep = codec.decode_reply(body)
-                    outcome = (f"error `{rep.code}`" if isinstance(rep, m.ErrorReply) else
-                               "plan" if isinstance(rep, m.SubgoalReply) and rep.ready else type(rep).__name__)
+                    outcome = (
+                        f"error `{rep.code}`"
+                        if isinstance(rep, m.ErrorReply)
+                        else "plan"
+                        if isinstance(rep, m.SubgoalReply) and rep.ready
+                        else type(rep).__name__
+                    )
             except Exception as e:  # noqa: BLE001 - the tally is what we want
                 outcome = f"undecodable reply ({type(e).__name__})"
             query_outcomes[(label, kind)][outcome] += 1
+
     n_queries = max(1, per_kind // 10)  # queries wait for their replies: fewer of them
     for kind, payloads in query_junk(rng, n_queries).items():
         for p in payloads:
@@ -327,8 +400,10 @@ def campaign(session: zenoh.Session, rng: np.random.Generator, per_kind: int, se
     for _ in range(n_queries):
         ask(keys.status_key("hp"), rng.bytes(int(rng.integers(0, 256))), "random payload", "status")
     for _ in range(n_queries):
-        junk_key = "hp/" + "/".join(str(rng.choice(["a", "@x", "-", "_", "x" * 130, "v1", "episodes", "subgoals"]))
-                                    for _ in range(int(rng.integers(1, 6))))
+        junk_key = "hp/" + "/".join(
+            str(rng.choice(["a", "@x", "-", "_", "x" * 130, "v1", "episodes", "subgoals"]))
+            for _ in range(int(rng.integers(1, 6)))
+        )
         try:
             session.put(junk_key, rng.bytes(64))
             sent[("other keys (puts)", "junk keys")] += 1
@@ -337,19 +412,39 @@ def campaign(session: zenoh.Session, rng: np.random.Generator, per_kind: int, se
             sent[("other keys (puts)", "refused by zenoh itself")] += 1
 
 
-def report(args, sent, query_outcomes, before, after, rss, rss_max, log_bytes, elapsed, plan_before, plan_after,
-           replay_answers, exit_code) -> None:
+def report(
+    args,
+    sent,
+    query_outcomes,
+    before,
+    after,
+    rss,
+    rss_max,
+    log_bytes,
+    elapsed,
+    plan_before,
+    plan_after,
+    replay_answers,
+    exit_code,
+) -> None:
     t0, t1 = before["tasks"][TASK], after["tasks"][TASK]
     rejected = collections.Counter(t1["rejected"]) - collections.Counter(t0["rejected"])
     invalid = collections.Counter(after["invalid"]) - collections.Counter(before["invalid"])
-    replay_invalid = (collections.Counter(t1.get("replay_invalid", {}))
-                      - collections.Counter(t0.get("replay_invalid", {})))
+    replay_invalid = collections.Counter(t1.get("replay_invalid", {})) - collections.Counter(
+        t0.get("replay_invalid", {})
+    )
     puts = sum(v for (key, _), v in sent.items() if key == "episodes")
-    print(f"## Fuzz campaign: `python bench/fuzz_planner.py --per-kind {args.per_kind} --seed {args.seed} "
-          f"--rounds {args.rounds}" + (f" --planner-args='{args.planner_args}'" if args.planner_args else "")
-          + (" --heap-probe" if args.heap_probe else "") + "`\n")
-    print(f"{puts:,} junk puts on the episodes key in {elapsed:.0f} s (with the queries); "
-          f"{sum(sum(c.values()) for c in query_outcomes.values()):,} query replies tallied.\n")
+    print(
+        f"## Fuzz campaign: `python bench/fuzz_planner.py --per-kind {args.per_kind} --seed {args.seed} "
+        f"--rounds {args.rounds}"
+        + (f" --planner-args='{args.planner_args}'" if args.planner_args else "")
+        + (" --heap-probe" if args.heap_probe else "")
+        + "`\n"
+    )
+    print(
+        f"{puts:,} junk puts on the episodes key in {elapsed:.0f} s (with the queries); "
+        f"{sum(sum(c.values()) for c in query_outcomes.values()):,} query replies tallied.\n"
+    )
     print("### Puts on `hp/<task>/episodes`: payloads sent per kind\n\n| kind | sent |\n| --- | --- |")
     for (key, kind), n in sent.items():
         if key == "episodes":
@@ -360,30 +455,41 @@ def report(args, sent, query_outcomes, before, after, rss, rss_max, log_bytes, e
     for code, n in sorted(invalid.items(), key=lambda kv: -kv[1]):
         print(f"| invalid | `{code}` | {n:,} |")
     accepted = t1["episodes_received"] - t0["episodes_received"]
-    print(f"| tasks.{TASK}.episodes_received | (accepted: valid episodes among the flips and jumps, the fake "
-          f"worker's) | {accepted:,} |")
+    print(
+        f"| tasks.{TASK}.episodes_received | (accepted: valid episodes among the flips and jumps, the fake "
+        f"worker's) | {accepted:,} |"
+    )
     print(f"| tasks.{TASK}.duplicates | | {t1['duplicates'] - t0['duplicates']:,} |")
     print(f"| tasks.{TASK}.seq_jumps | | {t1.get('seq_jumps', 0) - t0.get('seq_jumps', 0):,} |")
     for code, n in replay_invalid.items():
         print(f"| tasks.{TASK}.replay_invalid | `{code}` | {n:,} |")
     counted = sum(rejected.values()) + sum(invalid.values()) + accepted + t1["duplicates"] - t0["duplicates"]
-    print(f"\nCounted {counted:,} for {puts + 4:,} puts (4 of them the fake worker's valid episodes) and "
-          f"{sum(replay_answers.values())} junk replay replies (a reply that decodes as an episode counts as one).\n")
+    print(
+        f"\nCounted {counted:,} for {puts + 4:,} puts (4 of them the fake worker's valid episodes) and "
+        f"{sum(replay_answers.values())} junk replay replies (a reply that decodes as an episode counts as one).\n"
+    )
     print("### Queries: replies by outcome\n\n| key | kind | outcomes |\n| --- | --- | --- |")
     for (label, kind), c in query_outcomes.items():
         print(f"| {label} | {kind} | {', '.join(f'{o}: {n}' for o, n in c.most_common())} |")
-    print(f"\nReplay requests the fake worker answered with junk: {dict(replay_answers)}; tasks after: "
-          f"{sorted(after['tasks'])}.\n")
-    moved = (float(np.abs(plan_before.subgoals - plan_after.subgoals).max())
-             if plan_before is not None and plan_after is not None else float("nan"))
-    print(f"Planner RSS: {rss['before']:.0f} MiB before, after each round "
-          f"{', '.join(f'{r:.0f}' for r in rss['after each round'])}, {rss['after']:.0f} at the end, "
-          f"{rss_max:.0f} max; "
-          f"its log grew "
-          f"{log_bytes:,} bytes; it answered status and plans to the end (a plan before and after: "
-          f"subgoals moved by at most {moved:.3f} in a unit cube, having trained on the accepted episodes; "
-          f"model v{plan_before.model_version if plan_before else '-'}"
-          f" -> v{plan_after.model_version if plan_after else '-'}); exit code after SIGTERM {exit_code}.")
+    print(
+        f"\nReplay requests the fake worker answered with junk: {dict(replay_answers)}; tasks after: "
+        f"{sorted(after['tasks'])}.\n"
+    )
+    moved = (
+        float(np.abs(plan_before.subgoals - plan_after.subgoals).max())
+        if plan_before is not None and plan_after is not None
+        else float("nan")
+    )
+    print(
+        f"Planner RSS: {rss['before']:.0f} MiB before, after each round "
+        f"{', '.join(f'{r:.0f}' for r in rss['after each round'])}, {rss['after']:.0f} at the end, "
+        f"{rss_max:.0f} max; "
+        f"its log grew "
+        f"{log_bytes:,} bytes; it answered status and plans to the end (a plan before and after: "
+        f"subgoals moved by at most {moved:.3f} in a unit cube, having trained on the accepted episodes; "
+        f"model v{plan_before.model_version if plan_before else '-'}"
+        f" -> v{plan_after.model_version if plan_after else '-'}); exit code after SIGTERM {exit_code}."
+    )
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ checkout (e.g. a `git worktree` of the commit before a change) gives a before/af
 
 Prints a markdown table for docs/results.md and writes the rows as JSON to --out.
 """
+
 from __future__ import annotations
 
 import json
@@ -47,17 +48,45 @@ def one_run(root: Path, args: Args) -> dict:
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="hp-sync-") as tmp:
         run_dir = Path(tmp)
-        subprocess.run([sys.executable, "-m", "launcher", "--env", args.env, "--workers", str(args.workers),
-                        "--planner", "off", "--epochs", "1", "--cycles", str(args.cycles), "--seed", str(args.seed),
-                        "--port", "0", "--run-dir", str(run_dir), "--worker-args=--test-episodes 2 --no-tensorboard"],
-                       cwd=root, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        rows = [json.loads((d / "metrics.jsonl").read_text().splitlines()[-1])
-                for d in sorted(run_dir.glob("worker-*"))]
-    return {"root": str(root), "wall_s": time.monotonic() - started,
-            "sync_share": [r["sync_share"] for r in rows],
-            "env_steps_per_s": [r["env_steps_per_s"] for r in rows],
-            "group_env_steps_per_s": rows[0].get("group_env_steps_per_s", float("nan")),
-            "critic_loss": [r["critic_loss"] for r in rows]}
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "launcher",
+                "--env",
+                args.env,
+                "--workers",
+                str(args.workers),
+                "--planner",
+                "off",
+                "--epochs",
+                "1",
+                "--cycles",
+                str(args.cycles),
+                "--seed",
+                str(args.seed),
+                "--port",
+                "0",
+                "--run-dir",
+                str(run_dir),
+                "--worker-args=--test-episodes 2 --no-tensorboard",
+            ],
+            cwd=root,
+            check=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        rows = [
+            json.loads((d / "metrics.jsonl").read_text().splitlines()[-1]) for d in sorted(run_dir.glob("worker-*"))
+        ]
+    return {
+        "root": str(root),
+        "wall_s": time.monotonic() - started,
+        "sync_share": [r["sync_share"] for r in rows],
+        "env_steps_per_s": [r["env_steps_per_s"] for r in rows],
+        "group_env_steps_per_s": rows[0].get("group_env_steps_per_s", float("nan")),
+        "critic_loss": [r["critic_loss"] for r in rows],
+    }
 
 
 def main(args: Args) -> None:
@@ -67,21 +96,28 @@ def main(args: Args) -> None:
             r = one_run(root.resolve(), args)
             r["round"] = i
             results.append(r)
-            print(f"round {i} {root}: sync {[f'{100 * s:.1f}%' for s in r['sync_share']]}, group "
-                  f"{r['group_env_steps_per_s']:.0f} env steps/s", flush=True)
+            print(
+                f"round {i} {root}: sync {[f'{100 * s:.1f}%' for s in r['sync_share']]}, group "
+                f"{r['group_env_steps_per_s']:.0f} env steps/s",
+                flush=True,
+            )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
-    print(f"\n`python bench/group_sync.py --root {' '.join(map(str, args.root))} --env {args.env} --workers "
-          f"{args.workers} --cycles {args.cycles} --rounds {args.rounds}`\n")
+    print(
+        f"\n`python bench/group_sync.py --root {' '.join(map(str, args.root))} --env {args.env} --workers "
+        f"{args.workers} --cycles {args.cycles} --rounds {args.rounds}`\n"
+    )
     print("| checkout | sync share, median of members x rounds | all (per run, members) | group env steps/s, median |")
     print("| --- | --- | --- | --- |")
     for root in args.root:
         mine = [r for r in results if r["root"] == str(root.resolve())]
         shares = [s for r in mine for s in r["sync_share"]]
-        print(f"| {root} | {100 * statistics.median(shares):.1f} % | "
-              f"{'; '.join(', '.join(f'{100 * s:.1f}' for s in r['sync_share']) for r in mine)} | "
-              f"{statistics.median(r['group_env_steps_per_s'] for r in mine):.0f} |")
+        print(
+            f"| {root} | {100 * statistics.median(shares):.1f} % | "
+            f"{'; '.join(', '.join(f'{100 * s:.1f}' for s in r['sync_share']) for r in mine)} | "
+            f"{statistics.median(r['group_env_steps_per_s'] for r in mine):.0f} |"
+        )
 
 
 if __name__ == "__main__":

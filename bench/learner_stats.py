@@ -5,6 +5,7 @@ learning (e.g. bf16 against fp32): the Q values a critic settles on and its TD l
     python bench/learner_stats.py --method results/group-FetchPush-v4-off-bf16 \
         --control results/group-FetchPush-v4-off-epyc --seeds 0 1 --window 5 --label bf16 --control-label fp32
 """
+
 from __future__ import annotations
 
 import sys
@@ -42,7 +43,9 @@ def rows_of(folder: Path, group: int, seed: int) -> list[dict]:
 
 def main(args: Args) -> None:
     a, c = args.label, args.control_label
-    print(f"| seed | epochs | group episodes | Q {a} | Q {c} | critic loss {a} | critic loss {c} | test {a} | test {c} |")
+    print(
+        f"| seed | epochs | group episodes | Q {a} | Q {c} | critic loss {a} | critic loss {c} | test {a} | test {c} |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for seed in args.seeds:
         method, control = rows_of(args.method, args.group, seed), rows_of(args.control, args.group, seed)
@@ -54,9 +57,11 @@ def main(args: Args) -> None:
             def mean(rows: list[dict], key: str) -> float:
                 return float(np.mean([r[key] for r in rows]))
 
-            print(f"| {seed} | {start}-{start + len(m) - 1} | {m[-1]['group_episodes']:,} | {mean(m, 'q_mean'):.2f} | "
-                  f"{mean(k, 'q_mean'):.2f} | {mean(m, 'critic_loss'):.4f} | {mean(k, 'critic_loss'):.4f} | "
-                  f"{mean(m, 'group_test_success'):.2f} | {mean(k, 'group_test_success'):.2f} |")
+            print(
+                f"| {seed} | {start}-{start + len(m) - 1} | {m[-1]['group_episodes']:,} | {mean(m, 'q_mean'):.2f} | "
+                f"{mean(k, 'q_mean'):.2f} | {mean(m, 'critic_loss'):.4f} | {mean(k, 'critic_loss'):.4f} | "
+                f"{mean(m, 'group_test_success'):.2f} | {mean(k, 'group_test_success'):.2f} |"
+            )
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ last step, the closest approach and the final distance to the goal.
     python bench/maze_reach.py results/experiments-gamma0.98-ant-gear60/AntMazeU-v5/her/seed0/worker-0/checkpoint \\
         --distances 1 2 4 8 --episodes 10
 """
+
 from __future__ import annotations
 
 import json
@@ -46,7 +47,7 @@ def start_corridor(maze_map: list[list]) -> tuple[np.ndarray, int]:
     """The world direction (x east, y north: gymnasium-robotics' maze rows run north to south) of the longest
     straight run of free cells leaving the reset cell, and its length in cells beyond the reset cell."""
     grid = np.array([[cell != 1 for cell in row] for row in maze_map])
-    (row, col), = [(r, c) for r, line in enumerate(maze_map) for c, cell in enumerate(line) if cell == RESET]
+    ((row, col),) = [(r, c) for r, line in enumerate(maze_map) for c, cell in enumerate(line) if cell == RESET]
     best, best_run = None, 0
     for d_row, d_col in ((0, 1), (0, -1), (-1, 0), (1, 0)):
         run = 0
@@ -62,9 +63,13 @@ def start_corridor(maze_map: list[list]) -> tuple[np.ndarray, int]:
 def reach_stats(distances_to_goal: np.ndarray, successes: np.ndarray) -> dict[str, float]:
     """distances_to_goal (episodes, steps + 1) from the reset on; successes (episodes,) at the last step."""
     closest = distances_to_goal.min(axis=1)
-    return {"episodes": int(len(successes)), "success": float(np.mean(successes)),
-            "closest_m_median": float(np.median(closest)), "final_m_median": float(np.median(distances_to_goal[:, -1])),
-            "start_m": float(np.median(distances_to_goal[:, 0]))}
+    return {
+        "episodes": int(len(successes)),
+        "success": float(np.mean(successes)),
+        "closest_m_median": float(np.median(closest)),
+        "final_m_median": float(np.median(distances_to_goal[:, -1])),
+        "start_m": float(np.median(distances_to_goal[:, 0])),
+    }
 
 
 def play(worker: Worker, distance: float, direction: np.ndarray, episodes: int) -> dict[str, float]:
@@ -99,14 +104,21 @@ def main(args: Args) -> dict:
     direction, cells = start_corridor(MAZES[meta["env"]][1])
     cell_m = worker.test_envs[0].unwrapped.maze.maze_size_scaling
     if max(args.distances) > cells * cell_m:
-        raise SystemExit(f"--distances: the start's corridor is {cells} cells of {cell_m:g} m; goals past "
-                         f"{cells * cell_m:g} m would lie in a wall or round a corner")
+        raise SystemExit(
+            f"--distances: the start's corridor is {cells} cells of {cell_m:g} m; goals past "
+            f"{cells * cell_m:g} m would lie in a wall or round a corner"
+        )
     rows = []
     for d in args.distances:
         rows.append({"distance_m": d, **play(worker, d, direction, args.episodes)})
         print(json.dumps(rows[-1]), file=sys.stderr)
-    result = {"checkpoint": str(args.checkpoint), "env": meta["env"], "trained_episodes": meta["episodes"],
-              "ant_gear": meta["config"].get("ant_gear"), "rows": rows}
+    result = {
+        "checkpoint": str(args.checkpoint),
+        "env": meta["env"],
+        "trained_episodes": meta["episodes"],
+        "ant_gear": meta["config"].get("ant_gear"),
+        "rows": rows,
+    }
     print("| distance (m) | success | closest approach, median (m) | final distance, median (m) |")
     print("| --- | --- | --- | --- |")
     for r in rows:

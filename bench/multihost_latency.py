@@ -13,6 +13,7 @@ docs/multi-host.md without the workers' training runs:
     python bench/multihost_latency.py --rounds 2 --out results/multihost-latency.json
 
 Prints a markdown table for docs/results.md."""
+
 from __future__ import annotations
 
 import json
@@ -99,11 +100,39 @@ def group_run(hosts, work: Path, across: bool, args: Args, seq: int) -> list[flo
     procs = []
     for rank, host in enumerate(placement):
         run = work / f"group{seq}-r{rank}"
-        argv = [sys.executable, "-m", "agent_worker", "--env", "FetchPush-v4", "--planner", "off", "--epochs", "1",
-                "--cycles", str(args.cycles), "--updates", str(args.updates), "--hidden", str(args.hidden),
-                "--test-episodes", "1", "--no-tensorboard", "--no-progress", "--seed", str(rank), "--run-dir", str(run),
-                "--group-size", "2", "--group-rank", str(rank), "--group-rendezvous", rendezvous,
-                "--group-timeout-s", "300"]
+        argv = [
+            sys.executable,
+            "-m",
+            "agent_worker",
+            "--env",
+            "FetchPush-v4",
+            "--planner",
+            "off",
+            "--epochs",
+            "1",
+            "--cycles",
+            str(args.cycles),
+            "--updates",
+            str(args.updates),
+            "--hidden",
+            str(args.hidden),
+            "--test-episodes",
+            "1",
+            "--no-tensorboard",
+            "--no-progress",
+            "--seed",
+            str(rank),
+            "--run-dir",
+            str(run),
+            "--group-size",
+            "2",
+            "--group-rank",
+            str(rank),
+            "--group-rendezvous",
+            rendezvous,
+            "--group-timeout-s",
+            "300",
+        ]
         env = {"GLOO_SOCKET_IFNAME": IFNAME} if across else {}
         procs.append((run, hosts.popen(host, argv, work / f"group{seq}-r{rank}.log", **env)))
     shares = []
@@ -123,30 +152,66 @@ def main(args: Args) -> None:
     if reason:
         sys.exit(f"multihost_latency: {reason}")
     sweep_stale()
-    rows: dict[str, list[float]] = {"query: one host (a to its own router)": [],
-                                    "query: b to a's address (veth, no router between)": [],
-                                    "query: b through b's router to a (the layout)": []}
+    rows: dict[str, list[float]] = {
+        "query: one host (a to its own router)": [],
+        "query: b to a's address (veth, no router between)": [],
+        "query: b through b's router to a (the layout)": [],
+    }
     shares: dict[str, list[float]] = {"group: one host (b, loopback)": [], "group: across hosts (b and c, veth)": []}
     with Hosts(3) as hosts, tempfile.TemporaryDirectory(prefix="hp-mh-bench-") as tmp:
         work = Path(tmp)
         a_addr = f"tcp/{hosts['a'].address}:7447"
-        hosts.popen("a", [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", a_addr,
-                          "--warmup-episodes", "10", "--min-train-steps", "50", "--trainer", "thread"], work / "planner.log")
+        hosts.popen(
+            "a",
+            [
+                sys.executable,
+                "-m",
+                "planner_service",
+                "--mode",
+                "router",
+                "--listen",
+                a_addr,
+                "--warmup-episodes",
+                "10",
+                "--min-train-steps",
+                "50",
+                "--trainer",
+                "thread",
+            ],
+            work / "planner.log",
+        )
         assert wait_listening(hosts, "a", 7447), (work / "planner.log").read_text()[-2000:]
-        hosts.popen("b", [sys.executable, "-m", "protocol.router", "--listen", "tcp/127.0.0.1:7447", "--connect", a_addr],
-                    work / "router-b.log")
+        hosts.popen(
+            "b",
+            [sys.executable, "-m", "protocol.router", "--listen", "tcp/127.0.0.1:7447", "--connect", a_addr],
+            work / "router-b.log",
+        )
         assert wait_listening(hosts, "b", 7447)
         probes = [("a", a_addr), ("b", a_addr), ("b", "tcp/127.0.0.1:7447")]
         for r in range(args.rounds):
             for (host, endpoint), name in zip(probes, rows):
-                out = hosts.run(host, [sys.executable, str(Path(__file__).resolve()), "probe", "--connect", endpoint,
-                                       "--queries", str(args.queries), *(["--warm"] if r == 0 and host == "a" else [])],
-                                timeout_s=600)
+                out = hosts.run(
+                    host,
+                    [
+                        sys.executable,
+                        str(Path(__file__).resolve()),
+                        "probe",
+                        "--connect",
+                        endpoint,
+                        "--queries",
+                        str(args.queries),
+                        *(["--warm"] if r == 0 and host == "a" else []),
+                    ],
+                    timeout_s=600,
+                )
                 if out.returncode != 0:
                     raise RuntimeError(out.stderr[-2000:])
                 rows[name] += json.loads(out.stdout.strip().splitlines()[-1])["ms"]
             if not args.skip_group:
-                for across, name in ((False, "group: one host (b, loopback)"), (True, "group: across hosts (b and c, veth)")):
+                for across, name in (
+                    (False, "group: one host (b, loopback)"),
+                    (True, "group: across hosts (b and c, veth)"),
+                ):
                     shares[name] += group_run(hosts, work, across, args, seq=len(shares[name]) + 10 * across)
     print("| measurement | n | median | p90 |\n|---|---|---|---|")
     for name, ms in rows.items():
@@ -154,12 +219,17 @@ def main(args: Args) -> None:
         print(f"| {name} | {len(ms)} | {statistics.median(ms):.2f} ms | {ms[int(0.9 * (len(ms) - 1))]:.2f} ms |")
     for name, values in shares.items():
         if values:
-            print(f"| {name}: sync share per member | {len(values)} | {statistics.median(values):.3f} | "
-                  f"{min(values):.3f}-{max(values):.3f} (range) |")
+            print(
+                f"| {name}: sync share per member | {len(values)} | {statistics.median(values):.3f} | "
+                f"{min(values):.3f}-{max(values):.3f} (range) |"
+            )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"queries_ms": rows, "sync_share": shares, "args": {
-            k: str(v) for k, v in vars(args).items()}}, indent=1))
+        args.out.write_text(
+            json.dumps(
+                {"queries_ms": rows, "sync_share": shares, "args": {k: str(v) for k, v in vars(args).items()}}, indent=1
+            )
+        )
 
 
 if __name__ == "__main__":

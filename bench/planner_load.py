@@ -19,6 +19,7 @@ used; their RSS.
 
 Writes runs/planner_load.json (and prints a table).
 """
+
 from __future__ import annotations
 
 import json
@@ -84,6 +85,7 @@ class LoadConfig:
 # ---- one client process ---------------------------------------------------------------------------
 def sim_main(cfg: LoadConfig) -> None:
     import zenoh
+
     from protocol import codec, keys
     from protocol import messages as m
     from protocol.client import PlannerClient
@@ -99,8 +101,10 @@ def sim_main(cfg: LoadConfig) -> None:
     twice: dict[str, int] = {}  # the outcomes of queries that got more than one reply
 
     with zenoh.open(make_zenoh_config(ZenohSettings(connect=[f"tcp/127.0.0.1:{cfg.port}"]))) as s:
-        clients = [PlannerClient(s, TASK, worker_id=f"sim-{cfg.first_worker + i}", timeout_s=deadline)
-                   for i in range(cfg.n_workers)]
+        clients = [
+            PlannerClient(s, TASK, worker_id=f"sim-{cfg.first_worker + i}", timeout_s=deadline)
+            for i in range(cfg.n_workers)
+        ]
         reqs = [codec.encode(m.SubgoalRequest(TASK, e[0], e[-1], deadline_ms=cfg.deadline_ms)) for e in episodes[:50]]
         # Ready: the bench answers with the load's start, the measurement's start and the load's end (time.time()).
         print(json.dumps({"ready": True}), flush=True)
@@ -128,15 +132,20 @@ def sim_main(cfg: LoadConfig) -> None:
                         twice[f"{rec[2]} then {outcome}"] = twice.get(f"{rec[2]} then {outcome}", 0) + 1
                         return
                     rec[1], rec[2] = t, outcome
+
             return on_reply
 
         # One schedule for all this process's workers: (due time, worker, what), phases spread evenly.
         events = []
         for i in range(cfg.n_workers):
             ph = rng.uniform(0, 1)
-            events += [(t0 + (ph + j) / cfg.episode_rate, i, "ep") for j in range(int((stop_at - t0) * cfg.episode_rate) + 1)]
+            events += [
+                (t0 + (ph + j) / cfg.episode_rate, i, "ep") for j in range(int((stop_at - t0) * cfg.episode_rate) + 1)
+            ]
             ph = rng.uniform(0, 1)
-            events += [(t0 + (ph + j) / cfg.query_rate, i, "q") for j in range(int((stop_at - t0) * cfg.query_rate) + 1)]
+            events += [
+                (t0 + (ph + j) / cfg.query_rate, i, "q") for j in range(int((stop_at - t0) * cfg.query_rate) + 1)
+            ]
         events.sort()
         qid = 0
         late = []
@@ -158,8 +167,12 @@ def sim_main(cfg: LoadConfig) -> None:
                 qid += 1
                 with lock:
                     replies[qid] = [time.perf_counter(), None, None, 0, measured]
-                s.get(key, zenoh.handlers.Callback(make_callbacks(qid), lambda: None), payload=reqs[qid % len(reqs)],
-                      timeout=deadline)
+                s.get(
+                    key,
+                    zenoh.handlers.Callback(make_callbacks(qid), lambda: None),
+                    payload=reqs[qid % len(reqs)],
+                    timeout=deadline,
+                )
         time.sleep(deadline + 1.0)  # the last queries' deadlines
         # Keep the workers (and their replay caches) up while the bench drains the planner.
         print(json.dumps({"published": published[0]}), flush=True)
@@ -172,10 +185,21 @@ def sim_main(cfg: LoadConfig) -> None:
     outcomes: dict[str, int] = {}
     for r in recs:
         outcomes[r[2] or "unanswered"] = outcomes.get(r[2] or "unanswered", 0) + 1
-    print(json.dumps({"queries": len(recs), "latencies_ms": lat, "outcomes": outcomes,
-                      "answered_twice": sum(r[3] > 1 for r in recs), "twice": twice, "published": published[0],
-                      "published_measured": published[1],
-                      "schedule_late_p99_ms": float(np.percentile(late, 99) * 1e3) if late else 0.0}), flush=True)
+    print(
+        json.dumps(
+            {
+                "queries": len(recs),
+                "latencies_ms": lat,
+                "outcomes": outcomes,
+                "answered_twice": sum(r[3] > 1 for r in recs),
+                "twice": twice,
+                "published": published[0],
+                "published_measured": published[1],
+                "schedule_late_p99_ms": float(np.percentile(late, 99) * 1e3) if late else 0.0,
+            }
+        ),
+        flush=True,
+    )
 
 
 # ---- the bench --------------------------------------------------------------------------------------
@@ -199,6 +223,7 @@ def _rss_mib(pid: int) -> float:
 
 def run_level(cfg: LoadConfig, trainer: str, n_workers: int, env: dict) -> dict:
     import zenoh
+
     from protocol import codec, keys
     from protocol import messages as m
     from protocol.client import PlannerClient
@@ -210,10 +235,28 @@ def run_level(cfg: LoadConfig, trainer: str, n_workers: int, env: dict) -> dict:
         make_checkpoint(ck, 300)
         port = free_port()
         planner = subprocess.Popen(
-            [sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}", "--checkpoint-dir", ck,
-             "--warmup-episodes", "1", "--min-train-steps", "1", "--updates-per-episode", str(cfg.updates_per_episode),
-             *(["--trainer", trainer] if trainer != "default" else []), "--log-level", "WARNING",
-             *cfg.planner_args.split()], env=planner_env, cwd=str(planner_root))
+            [
+                sys.executable,
+                "-m",
+                "planner_service",
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+                "--checkpoint-dir",
+                ck,
+                "--warmup-episodes",
+                "1",
+                "--min-train-steps",
+                "1",
+                "--updates-per-episode",
+                str(cfg.updates_per_episode),
+                *(["--trainer", trainer] if trainer != "default" else []),
+                "--log-level",
+                "WARNING",
+                *cfg.planner_args.split(),
+            ],
+            env=planner_env,
+            cwd=str(planner_root),
+        )
         sims = []
         try:
             wait_listening(port)
@@ -225,11 +268,33 @@ def run_level(cfg: LoadConfig, trainer: str, n_workers: int, env: dict) -> dict:
                 for n in per:
                     if n == 0:
                         continue
-                    sims.append(subprocess.Popen(
-                        [sys.executable, __file__, "--role", "sim", "--port", str(port), "--first-worker", str(first),
-                         "--n-workers", str(n), "--episode-rate", str(cfg.episode_rate), "--query-rate", str(cfg.query_rate),
-                         "--deadline-ms", str(cfg.deadline_ms)],
-                        env=env, cwd=str(ROOT), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
+                    sims.append(
+                        subprocess.Popen(
+                            [
+                                sys.executable,
+                                __file__,
+                                "--role",
+                                "sim",
+                                "--port",
+                                str(port),
+                                "--first-worker",
+                                str(first),
+                                "--n-workers",
+                                str(n),
+                                "--episode-rate",
+                                str(cfg.episode_rate),
+                                "--query-rate",
+                                str(cfg.query_rate),
+                                "--deadline-ms",
+                                str(cfg.deadline_ms),
+                            ],
+                            env=env,
+                            cwd=str(ROOT),
+                            stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE,
+                            text=True,
+                        )
+                    )
                     first += n
                 for p in sims:
                     assert json.loads(p.stdout.readline()).get("ready")
@@ -251,12 +316,18 @@ def run_level(cfg: LoadConfig, trainer: str, n_workers: int, env: dict) -> dict:
                 probe, next_rss = [], 0.0
                 while time.time() < stop_at:
                     t = time.perf_counter()
-                    ok = [r for r in s.get(keys.subgoals_key("hp", TASK), payload=probe_req, timeout=1.0) if r.ok is not None]
+                    ok = [
+                        r
+                        for r in s.get(keys.subgoals_key("hp", TASK), payload=probe_req, timeout=1.0)
+                        if r.ok is not None
+                    ]
                     probe.append((time.perf_counter() - t) * 1e3 if ok else float("inf"))
                     if time.time() >= next_rss:
                         next_rss = time.time() + 1.0
-                        rss_max = [max(rss_max[0], _rss_mib(planner.pid)),
-                                   max(rss_max[1], _rss_mib(trainer_pid) if trainer_pid else 0.0)]
+                        rss_max = [
+                            max(rss_max[0], _rss_mib(planner.pid)),
+                            max(rss_max[1], _rss_mib(trainer_pid) if trainer_pid else 0.0),
+                        ]
                     time.sleep(max(0.0, 0.05 - (time.perf_counter() - t)))
                 st1, t1 = ctl.status()["tasks"][TASK], time.monotonic()
                 cpu1 = (_cpu_s(planner.pid), _cpu_s(trainer_pid) if trainer_pid else 0.0)
@@ -299,27 +370,44 @@ def run_level(cfg: LoadConfig, trainer: str, n_workers: int, env: dict) -> dict:
     steps = st1["train_steps"] - st0["train_steps"]
     qualified = st1["qualified"] - st0["qualified"]
     return {
-        "trainer": trainer, "workers": n_workers, "planner_root": str(planner_root),
-        "offered": {"episodes_per_s": n_workers * cfg.episode_rate, "queries_per_s": n_workers * cfg.query_rate,
-                    "updates_per_s": n_workers * cfg.episode_rate * cfg.updates_per_episode},
-        "queries": n_q, "outcomes": outcomes,
+        "trainer": trainer,
+        "workers": n_workers,
+        "planner_root": str(planner_root),
+        "offered": {
+            "episodes_per_s": n_workers * cfg.episode_rate,
+            "queries_per_s": n_workers * cfg.query_rate,
+            "updates_per_s": n_workers * cfg.episode_rate * cfg.updates_per_episode,
+        },
+        "queries": n_q,
+        "outcomes": outcomes,
         "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
         "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
         "max_ms": float(lat.max()) if lat.size else None,
         "answered_within_deadline": within / n_q if n_q else None,
         "answered": answered / n_q if n_q else None,
-        "probe_p50_ms": float(np.percentile(probe, 50)), "probe_p99_ms": float(np.percentile(probe, 99)),
-        "probe_queries": len(probe), "probe_unanswered": int(np.isinf(probe).sum()),
+        "probe_p50_ms": float(np.percentile(probe, 50)),
+        "probe_p99_ms": float(np.percentile(probe, 99)),
+        "probe_queries": len(probe),
+        "probe_unanswered": int(np.isinf(probe).sum()),
         "answered_twice": sum(o["answered_twice"] for o in outs),
-        "answered_twice_as": {k: sum(o["twice"].get(k, 0) for o in outs) for k in {k for o in outs for k in o["twice"]}},
-        "episodes_published": published_total, "episodes_received": received,
-        "episodes_lost": published_total - received, "duplicates": drained["duplicates"], "missing": drained["missing"],
-        "train_steps_per_s": steps / dt, "qualified_per_s": qualified / dt,
+        "answered_twice_as": {
+            k: sum(o["twice"].get(k, 0) for o in outs) for k in {k for o in outs for k in o["twice"]}
+        },
+        "episodes_published": published_total,
+        "episodes_received": received,
+        "episodes_lost": published_total - received,
+        "duplicates": drained["duplicates"],
+        "missing": drained["missing"],
+        "train_steps_per_s": steps / dt,
+        "qualified_per_s": qualified / dt,
         "updates_per_episode_made": steps / qualified if qualified else None,
         "updates_dropped": tr1["updates_dropped"] - tr0["updates_dropped"],
-        "updates_pending_at_end": tr1["updates_pending"], "weights_age_s_at_end": tr1["weights_age_s"],
-        "planner_cores": (cpu1[0] - cpu0[0]) / dt, "trainer_cores": (cpu1[1] - cpu0[1]) / dt,
-        "planner_rss_mib": rss_max[0], "trainer_rss_mib": rss_max[1],
+        "updates_pending_at_end": tr1["updates_pending"],
+        "weights_age_s_at_end": tr1["weights_age_s"],
+        "planner_cores": (cpu1[0] - cpu0[0]) / dt,
+        "trainer_cores": (cpu1[1] - cpu0[1]) / dt,
+        "planner_rss_mib": rss_max[0],
+        "trainer_rss_mib": rss_max[1],
         "schedule_late_p99_ms": max(o["schedule_late_p99_ms"] for o in outs),
         "loadavg": os.getloadavg(),
     }
@@ -347,23 +435,40 @@ def main(cfg: LoadConfig) -> list[dict]:
             print(json.dumps({k: v for k, v in r.items() if k != "loadavg"}), flush=True)
     out = ROOT / cfg.out
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"machine": os.uname().nodename, "cpus": os.cpu_count(), "config": {
-        k: v for k, v in vars(cfg).items() if k not in ("role", "port", "first_worker", "n_workers", "start_at",
-                                                         "stop_at")}, "levels": rows}, indent=2))
+    out.write_text(
+        json.dumps(
+            {
+                "machine": os.uname().nodename,
+                "cpus": os.cpu_count(),
+                "config": {
+                    k: v
+                    for k, v in vars(cfg).items()
+                    if k not in ("role", "port", "first_worker", "n_workers", "start_at", "stop_at")
+                },
+                "levels": rows,
+            },
+            indent=2,
+        )
+    )
+
     def f(x, spec: str) -> str:
         return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
 
-    print("| trainer | workers | p50 ms | p99 ms | probe p50 / p99 ms | answered in deadline | refused | unanswered | twice "
-          "| lost | train steps/s | made/episode | planner cores | trainer cores | RSS MiB |")
+    print(
+        "| trainer | workers | p50 ms | p99 ms | probe p50 / p99 ms | answered in deadline | refused | unanswered | twice "
+        "| lost | train steps/s | made/episode | planner cores | trainer cores | RSS MiB |"
+    )
     for r in rows:
         un = (r["outcomes"].get("timeout", 0) + r["outcomes"].get("unanswered", 0)) / max(1, r["queries"])
         refused = r["outcomes"].get("error:overloaded", 0) / max(1, r["queries"])
-        print(f"| {r['trainer']} | {r['workers']} | {f(r['p50_ms'], '.2f')} | {f(r['p99_ms'], '.2f')} | "
-              f"{f(r['probe_p50_ms'], '.2f')} / {f(r['probe_p99_ms'], '.2f')} | "
-              f"{f(r['answered_within_deadline'], '.3f')} | {refused:.3f} | {un:.3f} | {r['answered_twice']} | "
-              f"{r['episodes_lost']} | {f(r['train_steps_per_s'], '.0f')} | {f(r['updates_per_episode_made'], '.1f')} | "
-              f"{f(r['planner_cores'], '.2f')} | {f(r['trainer_cores'], '.2f')} | "
-              f"{f(r['planner_rss_mib'], '.0f')} + {f(r['trainer_rss_mib'], '.0f')} |")
+        print(
+            f"| {r['trainer']} | {r['workers']} | {f(r['p50_ms'], '.2f')} | {f(r['p99_ms'], '.2f')} | "
+            f"{f(r['probe_p50_ms'], '.2f')} / {f(r['probe_p99_ms'], '.2f')} | "
+            f"{f(r['answered_within_deadline'], '.3f')} | {refused:.3f} | {un:.3f} | {r['answered_twice']} | "
+            f"{r['episodes_lost']} | {f(r['train_steps_per_s'], '.0f')} | {f(r['updates_per_episode_made'], '.1f')} | "
+            f"{f(r['planner_cores'], '.2f')} | {f(r['trainer_cores'], '.2f')} | "
+            f"{f(r['planner_rss_mib'], '.0f')} + {f(r['trainer_rss_mib'], '.0f')} |"
+        )
     return rows
 
 

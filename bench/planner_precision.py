@@ -7,6 +7,7 @@ busy machine moves less than wall time. Prints a markdown table for docs/results
 
     python bench/planner_precision.py --rounds 5 --steps 300
 """
+
 from __future__ import annotations
 
 import statistics
@@ -63,14 +64,18 @@ def main(args: Args) -> None:
                 loss = p.train_step()
             times[precision].append((time.process_time() - t0) / args.steps)
             losses[precision] = loss
-    print(f"planner train step, goal_dim {args.goal_dim}, k {planners['fp32'].s.k}, batch {planners['fp32'].s.batch_size}, "
-          f"hidden {planners['fp32'].s.hidden_size}; {args.rounds} rounds of {args.steps} steps each\n")
+    print(
+        f"planner train step, goal_dim {args.goal_dim}, k {planners['fp32'].s.k}, batch {planners['fp32'].s.batch_size}, "
+        f"hidden {planners['fp32'].s.hidden_size}; {args.rounds} rounds of {args.steps} steps each\n"
+    )
     print("| precision | CPU ms per train step (median of rounds) | train steps/s | loss after the last round |")
     print("| --- | --- | --- | --- |")
     for precision, ts in times.items():
         med = statistics.median(ts)
-        print(f"| {precision} | {1000 * med:.2f} (rounds {1000 * min(ts):.2f}-{1000 * max(ts):.2f}) | {1 / med:.0f} | "
-              f"{losses[precision]:.3f} |")
+        print(
+            f"| {precision} | {1000 * med:.2f} (rounds {1000 * min(ts):.2f}-{1000 * max(ts):.2f}) | {1 / med:.0f} | "
+            f"{losses[precision]:.3f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ member before episode j + 1 of any, and "episodes" counts them over all members.
     python bench/planner_start.py results/worker-FetchPush-v4/seed* --warmups 20 50 100 200 500
     python bench/planner_start.py results/group-FetchPush-v4-off/g2-s*
 """
+
 from __future__ import annotations
 
 import json
@@ -50,8 +51,9 @@ def episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
     Refuses a replay that has wrapped, because its first episodes are gone."""
     gone, rows = kept_episodes_in_order(replay)
     if gone:
-        raise ValueError(f"the replay wrapped ({gone + len(rows)} episodes played, {len(rows)} kept): "
-                         "its first episodes are gone")
+        raise ValueError(
+            f"the replay wrapped ({gone + len(rows)} episodes played, {len(rows)} kept): its first episodes are gone"
+        )
     return replay["achieved_goals"][rows], replay["lengths"][rows]
 
 
@@ -63,10 +65,15 @@ def kept_episodes_in_order(replay: dict[str, np.ndarray]) -> tuple[int, np.ndarr
     return episodes_stored - n_episodes, (np.roll(rows, -next_row) if episodes_stored > n_episodes else rows)
 
 
-def qualified_flags(achieved_goals: np.ndarray, lengths: np.ndarray, distance_threshold: float,
-                    factor: float = 2.0) -> np.ndarray:
-    return np.array([moved(ag[: n + 1], GoalGeometry(ag.shape[1], distance_threshold), factor)
-                     for ag, n in zip(achieved_goals, lengths)])
+def qualified_flags(
+    achieved_goals: np.ndarray, lengths: np.ndarray, distance_threshold: float, factor: float = 2.0
+) -> np.ndarray:
+    return np.array(
+        [
+            moved(ag[: n + 1], GoalGeometry(ag.shape[1], distance_threshold), factor)
+            for ag, n in zip(achieved_goals, lengths)
+        ]
+    )
 
 
 def planner_start_episode(qualified: np.ndarray, warmup: int) -> int | None:
@@ -108,8 +115,9 @@ def main(args: Args) -> dict:
             "episodes": len(qualified),
             "qualified": int(qualified.sum()),
             "start_episode": {w: planner_start_episode(qualified, w) for w in args.warmups},
-            "qualified_per_window": [int(qualified[i:i + args.window].sum())
-                                     for i in range(0, len(qualified), args.window)],
+            "qualified_per_window": [
+                int(qualified[i : i + args.window].sum()) for i in range(0, len(qualified), args.window)
+            ],
         }
     head = "| run | episodes | qualified | " + " | ".join(f"start, W={w}" for w in args.warmups) + " |"
     print(head + "\n|" + " --- |" * (3 + len(args.warmups)))

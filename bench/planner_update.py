@@ -9,6 +9,7 @@ moves less than wall time. Prints a markdown table for docs/results.md.
 
     python bench/planner_update.py results/group-FetchPush-v4-on-w50/g2-s1/planner/FetchPush-v4/planner.pt
 """
+
 from __future__ import annotations
 
 import sys
@@ -20,9 +21,9 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.update_denormals import denormals, print_times, time_flush_off_and_on  # noqa: E402  (shared with it)
 from planner_service import checkpoint as ckpt  # noqa: E402
 from planner_service.planner import PlannerSettings, TaskPlanner  # noqa: E402
-from bench.update_denormals import denormals, print_times, time_flush_off_and_on  # noqa: E402  (shared with it)
 
 
 @dataclass
@@ -66,8 +67,12 @@ def main(args: Args) -> None:
         p.train_step()  # the optimiser's first-step setup is not an update's cost
         return lambda: [p.train_step() for _ in range(args.steps)]
 
-    times = time_flush_off_and_on({"fresh planner": lambda: steps_of(True), "the checkpoint's state": lambda: steps_of(False)},
-                                  args.steps, args.rounds, clock=time.process_time)
+    times = time_flush_off_and_on(
+        {"fresh planner": lambda: steps_of(True), "the checkpoint's state": lambda: steps_of(False)},
+        args.steps,
+        args.rounds,
+        clock=time.process_time,
+    )
     print_times(times, "CPU ms per train step (median of rounds)", digits=2)
 
 

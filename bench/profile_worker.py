@@ -7,6 +7,7 @@ and DDPG updates, with the reference settings (2 rollouts x 50 steps, 40 updates
 
 With several --precision values each is timed in turn in this one process, on workers built alike (same seed).
 """
+
 from __future__ import annotations
 
 import time
@@ -52,6 +53,7 @@ class Timed:
             finally:
                 self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - t
                 self.cpu[name] = self.cpu.get(name, 0.0) + time.process_time() - c
+
         return timed
 
 
@@ -63,8 +65,17 @@ def main(args: Args) -> None:
 
 
 def profile(args: Args, precision: Precision) -> None:
-    w = Worker(WorkerConfig(env=args.env, updates=args.updates, batch_size=args.batch_size, progress=False,
-                            tensorboard=False, precision=precision, device=args.device))
+    w = Worker(
+        WorkerConfig(
+            env=args.env,
+            updates=args.updates,
+            batch_size=args.batch_size,
+            progress=False,
+            tensorboard=False,
+            precision=precision,
+            device=args.device,
+        )
+    )
     print(f"\n{args.env}, learner: {w.compute.describe()}\n")
     timer = Timed()
     for env in w.envs:
@@ -95,9 +106,11 @@ def profile(args: Args, precision: Precision) -> None:
         print(f"| {name} | {1000 * total / args.cycles:.1f} | {total / wall:.0%} |")
     other = wall - sum(timer.total.values())
     print(f"| other (loop, bookkeeping) | {1000 * other / args.cycles:.1f} | {other / wall:.0%} |")
-    print(f"\n{steps / wall:.0f} env steps/s with {args.updates} updates of batch {args.batch_size} per "
-          f"{steps // args.cycles} env steps; one update = {1000 * timer.total['DDPG update'] / (args.cycles * args.updates):.2f} ms "
-          f"({1000 * timer.cpu['DDPG update'] / (args.cycles * args.updates):.2f} ms of CPU time)")
+    print(
+        f"\n{steps / wall:.0f} env steps/s with {args.updates} updates of batch {args.batch_size} per "
+        f"{steps // args.cycles} env steps; one update = {1000 * timer.total['DDPG update'] / (args.cycles * args.updates):.2f} ms "
+        f"({1000 * timer.cpu['DDPG update'] / (args.cycles * args.updates):.2f} ms of CPU time)"
+    )
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ run with the default `--stored-goal final`; runs that stored the pursued subgoal
     python bench/push_progress.py results/experiments/RestrictedFetchPush-v4/*/seed0/worker-0
     python bench/push_progress.py results/experiments/AntMazeU-v5/*/seed0/worker-0 --far-m 1.0 --window 400
 """
+
 from __future__ import annotations
 
 import json
@@ -23,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 import tyro
+from planner_start import kept_episodes_in_order
 
 from agent_worker.checkpoint import load_replay
-from planner_start import kept_episodes_in_order
 
 
 @dataclass
@@ -76,19 +77,27 @@ def main(args: Args) -> dict[str, list[dict]]:
         rows = []
         for first in range(0, len(lengths), args.window):
             window = slice(first, first + args.window)
-            rows.append({"first_episode": gone + first + 1,
-                         **push_progress(ag[window], lengths[window], goals[window], args.far_m)})
+            rows.append(
+                {
+                    "first_episode": gone + first + 1,
+                    **push_progress(ag[window], lengths[window], goals[window], args.far_m),
+                }
+            )
         report[str(run)] = rows
         print(f"\n{run}\n")
         if gone:
             print(f"(the replay wrapped: its first {gone:,} episodes are gone)\n")
-        print(f"| episodes | moves > {args.far_m * 100:.0f} cm | of which towards the goal | "
-              "approach to the goal, p90 / best (cm) |")
+        print(
+            f"| episodes | moves > {args.far_m * 100:.0f} cm | of which towards the goal | "
+            "approach to the goal, p90 / best (cm) |"
+        )
         print("| --- | --- | --- | --- |")
         for r in rows:
             share = "-" if np.isnan(r["far_towards_goal"]) else f"{r['far_towards_goal']:.0%}"
-            print(f"| {r['first_episode']:,}-{r['first_episode'] + r['episodes'] - 1:,} | {r['far_pushes']} | {share} | "
-                  f"{r['progress_p90_m'] * 100:.1f} / {r['progress_best_m'] * 100:.1f} |")
+            print(
+                f"| {r['first_episode']:,}-{r['first_episode'] + r['episodes'] - 1:,} | {r['far_pushes']} | {share} | "
+                f"{r['progress_p90_m'] * 100:.1f} / {r['progress_best_m'] * 100:.1f} |"
+            )
     if args.out:
         args.out.write_text(json.dumps(report, indent=2))
     return report

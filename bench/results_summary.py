@@ -10,6 +10,7 @@ pairs, 95 % bootstrap interval) and the paired difference of the mean test succe
 
 tests/test_results_summary.py runs the check.
 """
+
 from __future__ import annotations
 
 import sys
@@ -20,7 +21,8 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_group import Args as GroupArgs, budget_for, control_runs, epochs_for, summarise  # noqa: E402
+from bench_group import Args as GroupArgs  # noqa: E402
+from bench_group import budget_for, control_runs, epochs_for, summarise
 from curves import mean_success_over_budget, pair_by_seed, paired_ratio  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,30 +49,116 @@ class Row:
 
 FETCHPUSH_HER = ("group-FetchPush-v4-off", "group-FetchPush-v4-off-epyc")
 ROWS = (
-    Row("FetchPush-v4", "HP time-sample", ("group-FetchPush-v4-on-w50", "group-FetchPush-v4-on-w50-epyc"), "HER",
-        FETCHPUSH_HER, (0, 1, 2, 3, 4), 10_000, "fetchpush"),
-    Row("FetchPush-v4", "HP route-sample", ("group-FetchPush-v4-on-route-w50",), "HER", FETCHPUSH_HER,
-        (0, 1, 2, 3, 4), 10_000, "fetchpush"),
-    Row("RestrictedFetchPush-v4", "HP time-sample", ("group-RestrictedFetchPush-v4-on-w50",), "HER",
-        ("group-RestrictedFetchPush-v4-off",), (0, 1, 2), 10_000, "restricted-push"),
-    Row("RestrictedFetchPush-v4", "HP route-sample", ("group-RestrictedFetchPush-v4-on-route-w50",), "HER",
-        ("group-RestrictedFetchPush-v4-off",), (0, 1, 2), 10_000, "restricted-push"),
-    Row("FetchPickAndPlace-v4", "HP time-sample", ("group-FetchPickAndPlace-v4-on-w50",), "HER",
-        ("group-FetchPickAndPlace-v4-off",), (0, 1, 2), 20_000, "pickandplace-and-slide"),
-    Row("FetchSlide-v4", "HP time-sample", ("group-FetchSlide-v4-on-w50",), "HER", ("group-FetchSlide-v4-off",),
-        (0, 1, 2), 10_000, "pickandplace-and-slide"),
-    Row("AntMazeU-v5", "HP route-sample", ("group-AntMazeU-v5-on-route-w50-g98-ant60",), "HER",
-        ("group-AntMazeU-v5-off-g98-ant60",), (0, 1, 2), 4_000, "mazes"),
-    Row("AntMazeU-v5", "HP time-sample", ("group-AntMazeU-v5-on-time-w50-g98-ant60",), "HER",
-        ("group-AntMazeU-v5-off-g98-ant60",), (0, 1, 2), 4_000, "mazes"),
-    Row("HandManipulateBlockRotateZ-v1", "HP time-sample", ("group-HandManipulateBlockRotateZ-v1-on-w50", "group-HandManipulateBlockRotateZ-v1-on-w50-5k"),
+    Row(
+        "FetchPush-v4",
+        "HP time-sample",
+        ("group-FetchPush-v4-on-w50", "group-FetchPush-v4-on-w50-epyc"),
         "HER",
-        ("group-HandManipulateBlockRotateZ-v1-off-5k",), (0, 1, 2), 5_000, "hand"),
-    Row("HandManipulateBlockRotateZ-v1", "HER+EBP", ("group-HandManipulateBlockRotateZ-v1-ebp-5k",), "HER",
-        ("group-HandManipulateBlockRotateZ-v1-off-5k",), (0, 1, 2), 5_000, "hand"),
-    Row("HandManipulateBlockRotateParallel-v1", "HP time-sample",
-        ("group-HandManipulateBlockRotateParallel-v1-on-w50",), "HER",
-        ("group-HandManipulateBlockRotateParallel-v1-off",), (0, 1, 2), 7_000, "hand"),
+        FETCHPUSH_HER,
+        (0, 1, 2, 3, 4),
+        10_000,
+        "fetchpush",
+    ),
+    Row(
+        "FetchPush-v4",
+        "HP route-sample",
+        ("group-FetchPush-v4-on-route-w50",),
+        "HER",
+        FETCHPUSH_HER,
+        (0, 1, 2, 3, 4),
+        10_000,
+        "fetchpush",
+    ),
+    Row(
+        "RestrictedFetchPush-v4",
+        "HP time-sample",
+        ("group-RestrictedFetchPush-v4-on-w50",),
+        "HER",
+        ("group-RestrictedFetchPush-v4-off",),
+        (0, 1, 2),
+        10_000,
+        "restricted-push",
+    ),
+    Row(
+        "RestrictedFetchPush-v4",
+        "HP route-sample",
+        ("group-RestrictedFetchPush-v4-on-route-w50",),
+        "HER",
+        ("group-RestrictedFetchPush-v4-off",),
+        (0, 1, 2),
+        10_000,
+        "restricted-push",
+    ),
+    Row(
+        "FetchPickAndPlace-v4",
+        "HP time-sample",
+        ("group-FetchPickAndPlace-v4-on-w50",),
+        "HER",
+        ("group-FetchPickAndPlace-v4-off",),
+        (0, 1, 2),
+        20_000,
+        "pickandplace-and-slide",
+    ),
+    Row(
+        "FetchSlide-v4",
+        "HP time-sample",
+        ("group-FetchSlide-v4-on-w50",),
+        "HER",
+        ("group-FetchSlide-v4-off",),
+        (0, 1, 2),
+        10_000,
+        "pickandplace-and-slide",
+    ),
+    Row(
+        "AntMazeU-v5",
+        "HP route-sample",
+        ("group-AntMazeU-v5-on-route-w50-g98-ant60",),
+        "HER",
+        ("group-AntMazeU-v5-off-g98-ant60",),
+        (0, 1, 2),
+        4_000,
+        "mazes",
+    ),
+    Row(
+        "AntMazeU-v5",
+        "HP time-sample",
+        ("group-AntMazeU-v5-on-time-w50-g98-ant60",),
+        "HER",
+        ("group-AntMazeU-v5-off-g98-ant60",),
+        (0, 1, 2),
+        4_000,
+        "mazes",
+    ),
+    Row(
+        "HandManipulateBlockRotateZ-v1",
+        "HP time-sample",
+        ("group-HandManipulateBlockRotateZ-v1-on-w50", "group-HandManipulateBlockRotateZ-v1-on-w50-5k"),
+        "HER",
+        ("group-HandManipulateBlockRotateZ-v1-off-5k",),
+        (0, 1, 2),
+        5_000,
+        "hand",
+    ),
+    Row(
+        "HandManipulateBlockRotateZ-v1",
+        "HER+EBP",
+        ("group-HandManipulateBlockRotateZ-v1-ebp-5k",),
+        "HER",
+        ("group-HandManipulateBlockRotateZ-v1-off-5k",),
+        (0, 1, 2),
+        5_000,
+        "hand",
+    ),
+    Row(
+        "HandManipulateBlockRotateParallel-v1",
+        "HP time-sample",
+        ("group-HandManipulateBlockRotateParallel-v1-on-w50",),
+        "HER",
+        ("group-HandManipulateBlockRotateParallel-v1-off",),
+        (0, 1, 2),
+        7_000,
+        "hand",
+    ),
 )
 
 
@@ -89,28 +177,52 @@ def row_figures(row: Row, results: Path) -> dict:
     group = 2
     args = GroupArgs(env=row.task, groups=[group], seeds=list(row.seeds), total_episodes=row.budget)
     budget, epochs = budget_for(args, group), epochs_for(args, group)
-    arms = {"method": control_runs([results / f for f in row.method_folders], group, list(row.seeds)),
-            "control": control_runs([results / f for f in row.control_folders], group, list(row.seeds))}
+    arms = {
+        "method": control_runs([results / f for f in row.method_folders], group, list(row.seeds)),
+        "control": control_runs([results / f for f in row.control_folders], group, list(row.seeds)),
+    }
     runs = {arm: {seed: summarise(d, budget) for seed, d in by_seed.items()} for arm, by_seed in arms.items()}
-    means = {arm: {seed: mean_success_over_budget([y for _, y in s["curve"]], epochs, args.stop_at, args.stop_patience)
-                   for seed, s in by_seed.items()} for arm, by_seed in runs.items()}
+    means = {
+        arm: {
+            seed: mean_success_over_budget([y for _, y in s["curve"]], epochs, args.stop_at, args.stop_patience)
+            for seed, s in by_seed.items()
+        }
+        for arm, by_seed in runs.items()
+    }
     seeds, _, difference = pair_by_seed(means["method"], means["control"])
-    summary = {arm: {"runs": [f"g{group}-s{seed}" for seed in by_seed],
-                     "reach_0.9": [s["episodes_to_0.9"] for s in by_seed.values()],
-                     "episodes_per_run": [s["episodes"] for s in by_seed.values()]} for arm, by_seed in runs.items()}
-    reached = {arm: sum(summary[arm]["reach_0.9"][i] is not None for i, run in enumerate(summary[arm]["runs"])
-                        if int(run.split("-s")[1]) in seeds) for arm in runs}
-    return {"seeds": seeds, "budget": budget, "reached": reached,
-            "ratio": paired_ratio(summary, "method", "control", 0.9, budget=budget),
-            "mean": {arm: float(np.mean([means[arm][s] for s in seeds])) if seeds else None for arm in means},
-            "difference": difference}
+    summary = {
+        arm: {
+            "runs": [f"g{group}-s{seed}" for seed in by_seed],
+            "reach_0.9": [s["episodes_to_0.9"] for s in by_seed.values()],
+            "episodes_per_run": [s["episodes"] for s in by_seed.values()],
+        }
+        for arm, by_seed in runs.items()
+    }
+    reached = {
+        arm: sum(
+            summary[arm]["reach_0.9"][i] is not None
+            for i, run in enumerate(summary[arm]["runs"])
+            if int(run.split("-s")[1]) in seeds
+        )
+        for arm in runs
+    }
+    return {
+        "seeds": seeds,
+        "budget": budget,
+        "reached": reached,
+        "ratio": paired_ratio(summary, "method", "control", 0.9, budget=budget),
+        "mean": {arm: float(np.mean([means[arm][s] for s in seeds])) if seeds else None for arm in means},
+        "difference": difference,
+    }
 
 
 def markdown(results: Path, rows: tuple[Row, ...] = ROWS) -> str:
-    lines = ["| task | method vs HER | seeds | episodes per run | runs that reached 0.9, method / HER | episodes to 0.9, "
-             "method / HER (95 % interval) | mean test success, method / HER | difference (95 % interval) | "
-             "ahead on | section |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| task | method vs HER | seeds | episodes per run | runs that reached 0.9, method / HER | episodes to 0.9, "
+        "method / HER (95 % interval) | mean test success, method / HER | difference (95 % interval) | "
+        "ahead on | section |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for row in rows:
         f = row_figures(row, results)
         n = len(f["seeds"])
@@ -124,9 +236,11 @@ def markdown(results: Path, rows: tuple[Row, ...] = ROWS) -> str:
         diff = f"{d['mean']:+.3f} ({d['ci95'][0]:+.3f} to {d['ci95'][1]:+.3f})" if d else "-"
         mean = f"{f['mean']['method']:.3f} / {f['mean']['control']:.3f}" if d else "-"
         ahead = f"{d['ahead']} of {n}" if d else "-"
-        lines.append(f"| {row.task} | {row.method} | {', '.join(map(str, f['seeds']))} | {f['budget']:,} | "
-                     f"{f['reached']['method']} / {f['reached']['control']} of {n} | {to_09} | {mean} | {diff} | "
-                     f"{ahead} | [{row.section}](#{row.section}) |")
+        lines.append(
+            f"| {row.task} | {row.method} | {', '.join(map(str, f['seeds']))} | {f['budget']:,} | "
+            f"{f['reached']['method']} / {f['reached']['control']} of {n} | {to_09} | {mean} | {diff} | "
+            f"{ahead} | [{row.section}](#{row.section}) |"
+        )
     return "\n".join(lines)
 
 
@@ -143,7 +257,9 @@ def main(args: Args) -> int:
     new = replace_between_markers(text, markdown(args.results))
     if args.check:
         if new != text:
-            print(f"{args.doc}: the summary table is not what {args.results} gives; run python bench/results_summary.py")
+            print(
+                f"{args.doc}: the summary table is not what {args.results} gives; run python bench/results_summary.py"
+            )
             return 1
         return 0
     args.doc.write_text(new)

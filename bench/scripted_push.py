@@ -8,6 +8,7 @@ exploring or learning, not at the impossible.
 
     python bench/scripted_push.py --env-id RestrictedFetchPush-v4 RestrictedFetchPushStraight-v4 FetchPush-v4
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -78,10 +79,14 @@ def main(args: Args) -> dict[str, dict[str, float]]:
     for env_id in args.env_id:
         env = make_env(env_id)
         results = [run_episode(env, seed) for seed in range(args.episodes)]
-        report[env_id] = {"success": float(np.mean([s for s, _ in results])),
-                          "median_final_distance_m": float(np.median([d for _, d in results]))}
-        print(f"{env_id}: scripted pusher reached {sum(s for s, _ in results)}/{args.episodes} goals in 50 steps; "
-              f"median final distance {report[env_id]['median_final_distance_m']:.3f} m")
+        report[env_id] = {
+            "success": float(np.mean([s for s, _ in results])),
+            "median_final_distance_m": float(np.median([d for _, d in results])),
+        }
+        print(
+            f"{env_id}: scripted pusher reached {sum(s for s, _ in results)}/{args.episodes} goals in 50 steps; "
+            f"median final distance {report[env_id]['median_final_distance_m']:.3f} m"
+        )
     return report
 
 

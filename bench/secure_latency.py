@@ -3,6 +3,7 @@ access control), same process, same machine, one after the other. Prints one mar
 
     python bench/secure_latency.py --queries 2000
 """
+
 from __future__ import annotations
 
 import socket
@@ -40,22 +41,42 @@ def free_port() -> int:
 def settings(secure: bool, pki_dir: Path) -> tuple[ZenohSettings, ZenohSettings]:
     port = free_port()
     if not secure:
-        return (ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]),
-                ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
+        return (
+            ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]),
+            ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"]),
+        )
     pki = make_run_pki(pki_dir, clients=("bench",))
     p, w = pki.identities["planner"], pki.identities["bench"]
-    return (ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], security=FabricSecurity(
-                tls_ca=pki.ca, tls_cert=p.cert, tls_key=p.key, users_file=pki.users_file, access_control=True,
-                worker_identities=["bench"])),
-            ZenohSettings(mode="client", connect=[f"tls/localhost:{port}"], security=FabricSecurity(
-                tls_ca=pki.ca, tls_cert=w.cert, tls_key=w.key, user=w.name, password_file=w.password_file)))
+    return (
+        ZenohSettings(
+            mode="router",
+            listen=[f"tls/localhost:{port}"],
+            security=FabricSecurity(
+                tls_ca=pki.ca,
+                tls_cert=p.cert,
+                tls_key=p.key,
+                users_file=pki.users_file,
+                access_control=True,
+                worker_identities=["bench"],
+            ),
+        ),
+        ZenohSettings(
+            mode="client",
+            connect=[f"tls/localhost:{port}"],
+            security=FabricSecurity(
+                tls_ca=pki.ca, tls_cert=w.cert, tls_key=w.key, user=w.name, password_file=w.password_file
+            ),
+        ),
+    )
 
 
 def measure(secure: bool, n: int) -> tuple[float, float]:
     with tempfile.TemporaryDirectory() as tmp:
         router, client = settings(secure, Path(tmp) / "pki")
-        cfg = PlannerServiceConfig(zenoh=router, planner=PlannerHyperParams(warmup_episodes=5, min_train_steps=1,
-                                                                             updates_per_episode=2, batch_size=8))
+        cfg = PlannerServiceConfig(
+            zenoh=router,
+            planner=PlannerHyperParams(warmup_episodes=5, min_train_steps=1, updates_per_episode=2, batch_size=8),
+        )
         rng = np.random.default_rng(0)
         with PlannerService(cfg) as svc, zenoh.open(make_zenoh_config(client)) as s:
             c = PlannerClient(s, "FetchPush-v4", worker_id="bench", timeout_s=1.0)
@@ -82,7 +103,9 @@ def main(args: Args) -> None:
     print("| fabric | queries | p50 | p99 |\n| --- | --- | --- | --- |")
     for secure in (False, True, False, True):  # interleaved, so a change in the machine's load shows
         p50, p99 = measure(secure, args.queries)
-        print(f"| {'secure (mTLS + password + ACL)' if secure else 'plain TCP'} | {args.queries} | {p50:.3f} ms | {p99:.3f} ms |")
+        print(
+            f"| {'secure (mTLS + password + ACL)' if secure else 'plain TCP'} | {args.queries} | {p50:.3f} ms | {p99:.3f} ms |"
+        )
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ subgoal is from the goal (the leg the agent must cover on the final goal alone).
 
     python bench/subgoal_stats.py --checkpoint-dir <run>/planner --task RestrictedFetchPush-v4
 """
+
 from __future__ import annotations
 
 import json
@@ -17,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import tyro
+from visualize_subgoals import load_planner, sample_pairs
 
 from planner_service import checkpoint as ckpt
-from visualize_subgoals import load_planner, sample_pairs
 
 
 @dataclass
@@ -56,17 +57,25 @@ def subgoal_reach(starts: np.ndarray, goals: np.ndarray, subgoals: np.ndarray, t
 def main(args: Args) -> list[dict]:
     snaps = ckpt.list_snapshots(args.checkpoint_dir, args.task)
     if not snaps:
-        raise SystemExit(f"no snapshots under {args.checkpoint_dir}/{args.task}/snapshots (run hp-planner --keep-snapshots)")
+        raise SystemExit(
+            f"no snapshots under {args.checkpoint_dir}/{args.task}/snapshots (run hp-planner --keep-snapshots)"
+        )
     picks = snaps[:: args.every_nth] + ([snaps[-1]] if (len(snaps) - 1) % args.every_nth else [])
     starts, goals = sample_pairs(args.task, args.pairs, args.seed)
     rows = []
     for path in picks:
         planner = load_planner(path, args.reverse_decoding)
         subgoals = np.stack([planner.plan(s, g)[0] for s, g in zip(starts, goals)])
-        rows.append({"train_steps": planner.train_steps, **subgoal_reach(starts, goals, subgoals, args.subgoal_threshold)})
-    print(f"{args.task}, {args.pairs} start/goal pairs, start to goal {rows[0]['start_to_goal'] * 100:.1f} cm on average\n")
-    print(f"| train steps | subgoal distance from the start, in order (cm) | subgoals within {args.subgoal_threshold * 100:.0f} cm "
-          "of the start | last subgoal to the goal (cm) |")
+        rows.append(
+            {"train_steps": planner.train_steps, **subgoal_reach(starts, goals, subgoals, args.subgoal_threshold)}
+        )
+    print(
+        f"{args.task}, {args.pairs} start/goal pairs, start to goal {rows[0]['start_to_goal'] * 100:.1f} cm on average\n"
+    )
+    print(
+        f"| train steps | subgoal distance from the start, in order (cm) | subgoals within {args.subgoal_threshold * 100:.0f} cm "
+        "of the start | last subgoal to the goal (cm) |"
+    )
     print("| --- | --- | --- | --- |")
     for r in rows:
         dist = ", ".join(f"{d * 100:.1f}" for d in r["distance_from_start"])

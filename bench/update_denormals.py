@@ -8,6 +8,7 @@ Prints a markdown table for docs/results.md.
 
     python bench/update_denormals.py results/group-FetchPush-v4-off/g2-s1/worker-0/checkpoint/training.pt
 """
+
 from __future__ import annotations
 
 import copy
@@ -40,8 +41,12 @@ def denormals(tensors: list[torch.Tensor]) -> tuple[int, int]:
     return n, sum(t.numel() for t in tensors)
 
 
-def time_flush_off_and_on(runs: dict[str, Callable[[], Callable[[], None]]], units: int, rounds: int,
-                          clock: Callable[[], float] = time.perf_counter) -> dict[tuple[str, bool], list[float]]:
+def time_flush_off_and_on(
+    runs: dict[str, Callable[[], Callable[[], None]]],
+    units: int,
+    rounds: int,
+    clock: Callable[[], float] = time.perf_counter,
+) -> dict[tuple[str, bool], list[float]]:
     """ms per unit of work of each run, with `torch.set_flush_denormal` off and on, alternating, `rounds` times.
     runs: name -> a function that sets up a fresh state and returns the work to time (`units` units of it)."""
     times: dict[tuple[str, bool], list[float]] = {}
@@ -60,14 +65,23 @@ def time_flush_off_and_on(runs: dict[str, Callable[[], Callable[[], None]]], uni
 def print_times(times: dict[tuple[str, bool], list[float]], what: str, digits: int) -> None:
     print(f"\n| state | flush denormals | {what} | all rounds |\n| --- | --- | --- | --- |")
     for (name, flush), ms in times.items():
-        print(f"| {name} | {'on' if flush else 'off'} | {np.median(ms):.{digits}f} | {', '.join(f'{m:.{digits}f}' for m in ms)} |")
+        print(
+            f"| {name} | {'on' if flush else 'off'} | {np.median(ms):.{digits}f} | {', '.join(f'{m:.{digits}f}' for m in ms)} |"
+        )
 
 
 def agent_tensors(agent: DDPGAgent) -> dict[str, list[torch.Tensor]]:
-    moments = [s[k] for opt in (agent.actor_opt, agent.critic_opt) for s in opt.state.values()
-               for k in ("exp_avg", "exp_avg_sq")]
-    weights = [p.detach() for net in (agent.actor, agent.critic, agent.actor_target, agent.critic_target)
-               for p in net.parameters()]
+    moments = [
+        s[k]
+        for opt in (agent.actor_opt, agent.critic_opt)
+        for s in opt.state.values()
+        for k in ("exp_avg", "exp_avg_sq")
+    ]
+    weights = [
+        p.detach()
+        for net in (agent.actor, agent.critic, agent.actor_target, agent.critic_target)
+        for p in net.parameters()
+    ]
     return {"weights": weights, "Adam moments": moments}
 
 
@@ -83,13 +97,16 @@ def main(args: Args) -> None:
     fresh = DDPGAgent(obs_dim, goal_dim, action_dim, 1.0, DDPGHyperParams(gamma=0.98))
 
     rng = np.random.default_rng(0)
-    batches = [{
-        "obs": rng.standard_normal((256, obs_dim)).astype(np.float32),
-        "next_obs": rng.standard_normal((256, obs_dim)).astype(np.float32),
-        "goals": rng.standard_normal((256, goal_dim)).astype(np.float32),
-        "actions": rng.uniform(-1, 1, (256, action_dim)).astype(np.float32),
-        "rewards": -rng.integers(0, 2, 256).astype(np.float32),
-    } for _ in range(args.updates)]
+    batches = [
+        {
+            "obs": rng.standard_normal((256, obs_dim)).astype(np.float32),
+            "next_obs": rng.standard_normal((256, obs_dim)).astype(np.float32),
+            "goals": rng.standard_normal((256, goal_dim)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (256, action_dim)).astype(np.float32),
+            "rewards": -rng.integers(0, 2, 256).astype(np.float32),
+        }
+        for _ in range(args.updates)
+    ]
 
     print(f"checkpoint: {args.checkpoint}\n")
     print("| tensors | denormal values | of |\n| --- | --- | --- |")
@@ -101,8 +118,11 @@ def main(args: Args) -> None:
         a = copy.deepcopy(agent)  # every timing starts from the same state
         return lambda: [a.update(b) for b in batches]
 
-    times = time_flush_off_and_on({"fresh agent": lambda: updates_of(fresh),
-                                   "the checkpoint's state": lambda: updates_of(late)}, args.updates, args.rounds)
+    times = time_flush_off_and_on(
+        {"fresh agent": lambda: updates_of(fresh), "the checkpoint's state": lambda: updates_of(late)},
+        args.updates,
+        args.rounds,
+    )
     print_times(times, "ms per update (median of rounds)", digits=1)
 
 

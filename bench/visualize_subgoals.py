@@ -10,6 +10,7 @@ block in each planned pose, as in the paper's Fig. 4 middle row).
 
     python bench/visualize_subgoals.py --checkpoint-dir runs/<run>/planner --task FetchPush-v4 --panels 4
 """
+
 from __future__ import annotations
 
 import json
@@ -63,11 +64,19 @@ class Args:
 def load_planner(path: Path, reverse: bool) -> TaskPlanner:
     state = ckpt.load(path)["planner"]
     hidden = int(state["model"]["encoder.weight_hh"].shape[1])  # LSTMCell: (4 * hidden, hidden)
-    planner = TaskPlanner(PlannerSettings(goal_dim=int(state["settings_goal_dim"]), k=int(state["settings_k"]),
-                                          hidden_size=hidden, buffer_episodes=len(state["labels"]),
-                                          warmup_episodes=0, min_train_steps=0, reverse_decoding=reverse,
-                                          # the plans' quaternions are written unit, w >= 0, as the service's
-                                          rotation_threshold=state.get("settings_rotation_threshold")))
+    planner = TaskPlanner(
+        PlannerSettings(
+            goal_dim=int(state["settings_goal_dim"]),
+            k=int(state["settings_k"]),
+            hidden_size=hidden,
+            buffer_episodes=len(state["labels"]),
+            warmup_episodes=0,
+            min_train_steps=0,
+            reverse_decoding=reverse,
+            # the plans' quaternions are written unit, w >= 0, as the service's
+            rotation_threshold=state.get("settings_rotation_threshold"),
+        )
+    )
     planner.load_state_dict(state)
     return planner
 
@@ -114,8 +123,7 @@ def draw_rotation_plans(ax, planner: TaskPlanner, starts: np.ndarray, goals: np.
         for j in range(len(subgoals)):
             ax.scatter(j + 1, left[j + 1], color=ORDER_COLORS[j % len(ORDER_COLORS)], s=22, zorder=2)
         ax.scatter(len(poses) - 1, 0.0, c="r", marker="*", s=60, zorder=3)
-    ax.set_xticks(range(planner.s.k + 2), ["start", *[f"sg {j + 1}" for j in range(planner.s.k)], "goal"],
-                  fontsize=7)
+    ax.set_xticks(range(planner.s.k + 2), ["start", *[f"sg {j + 1}" for j in range(planner.s.k)], "goal"], fontsize=7)
     ax.set_ylabel("angle to the final goal (rad)", fontsize=8)
     ax.set_ylim(bottom=0.0)
 
@@ -159,8 +167,10 @@ def wall_share_line(planner: TaskPlanner, task: str, pairs: int, seed: int) -> s
     starts, goals = sample_pairs(task, pairs, seed + 1)  # other starts than the panels'
     subgoals = np.stack([planner.plan(s, g)[0] for s, g in zip(starts, goals)])
     walled = in_wall(subgoals[..., :2], maze)
-    return (f"train step {planner.train_steps}: {int(walled.sum())} of {walled.size} subgoals inside a wall "
-            f"({walled.mean():.0%}; {pairs} episode starts)")
+    return (
+        f"train step {planner.train_steps}: {int(walled.sum())} of {walled.size} subgoals inside a wall "
+        f"({walled.mean():.0%}; {pairs} episode starts)"
+    )
 
 
 def main(args: Args) -> Path:
@@ -171,8 +181,12 @@ def main(args: Args) -> Path:
 
     snaps = ckpt.list_snapshots(args.checkpoint_dir, args.task)
     if not snaps:
-        raise SystemExit(f"no snapshots under {args.checkpoint_dir}/{args.task}/snapshots (run hp-planner --keep-snapshots)")
-    picks = [snaps[i] for i in sorted(set(np.linspace(0, len(snaps) - 1, min(args.panels, len(snaps))).round().astype(int)))]
+        raise SystemExit(
+            f"no snapshots under {args.checkpoint_dir}/{args.task}/snapshots (run hp-planner --keep-snapshots)"
+        )
+    picks = [
+        snaps[i] for i in sorted(set(np.linspace(0, len(snaps) - 1, min(args.panels, len(snaps))).round().astype(int)))
+    ]
     starts, goals = sample_pairs(args.task, args.pairs, args.seed)
     metrics = None
     if args.worker_metrics is not None:
@@ -200,8 +214,15 @@ def main(args: Args) -> Path:
         ax.set_aspect("equal", adjustable="datalim")
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{args.task}: " + ("rotation left to the final goal along each plan" if hand else
-                                      "planned subgoals (black start, red goal, colours in order)"), fontsize=10)
+    fig.suptitle(
+        f"{args.task}: "
+        + (
+            "rotation left to the final goal along each plan"
+            if hand
+            else "planned subgoals (black start, red goal, colours in order)"
+        ),
+        fontsize=10,
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.94))  # room for the suptitle above two-line titles
     out = args.out or args.checkpoint_dir / f"{args.task}-subgoals.png"
     fig.savefig(out)
@@ -290,9 +311,13 @@ def render_panels(args: Args, picks: list[Path], out: Path, metrics: list[dict] 
             positions = [np.array([sg[0], sg[1], 0.25 * scale]) for sg in subgoals]
             size = 0.12 * scale
         for j, position in enumerate(positions):
-            viewer.add_marker(pos=position, size=np.full(3, size), label="",
-                              rgba=np.array(to_rgba(ORDER_COLORS[j % len(ORDER_COLORS)])),
-                              type=mujoco.mjtGeom.mjGEOM_SPHERE)
+            viewer.add_marker(
+                pos=position,
+                size=np.full(3, size),
+                label="",
+                rgba=np.array(to_rgba(ORDER_COLORS[j % len(ORDER_COLORS)])),
+                type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            )
         images.append(env.render())
         titles.append(panel_title(planner.train_steps, metrics))
     env.close()

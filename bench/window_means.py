@@ -5,6 +5,7 @@ seed), member 0's train success and, where the method planned, the subgoals it p
         "HP route=results/group-AntMazeU-v5-on-route-w50-g98-ant60" --seeds 0 1 2 --window 4
 
 Reads <folder>/g<group>-s<seed>/worker-0/metrics.jsonl (bench_group's layout); prints a markdown table."""
+
 from __future__ import annotations
 
 import sys
@@ -45,11 +46,13 @@ def window_table(runs: dict[str, list[list[dict]]], window: int) -> str:
         first = some[w0 - 1]["group_episodes"] + 1 if w0 else 1
         cells = [f"{first:,}-{some[w0 + window - 1]['group_episodes']:,}"]
         for seeds in runs.values():
-            test = [np.mean([r["group_test_success"] for r in rows[w0:w0 + window]]) for rows in seeds]
-            train = np.mean([r["train_success"] for rows in seeds for r in rows[w0:w0 + window]])
+            test = [np.mean([r["group_test_success"] for r in rows[w0 : w0 + window]]) for rows in seeds]
+            train = np.mean([r["train_success"] for rows in seeds for r in rows[w0 : w0 + window]])
             cells += [f"{np.mean(test):.3f} ({', '.join(f'{t:.3f}' for t in test)})", f"{train:.3f}"]
         for label in planned:
-            cells.append(f"{np.mean([r['subgoals_reached'] for rows in runs[label] for r in rows[w0:w0 + window]]):.2f}")
+            cells.append(
+                f"{np.mean([r['subgoals_reached'] for rows in runs[label] for r in rows[w0 : w0 + window]]):.2f}"
+            )
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -58,8 +61,9 @@ def main(args: Args) -> None:
     runs = {}
     for spec in args.methods:
         label, folder = spec.split("=", 1)
-        runs[label] = [read_metrics(Path(folder) / f"g{args.group}-s{seed}" / "worker-0" / "metrics.jsonl")
-                       for seed in args.seeds]
+        runs[label] = [
+            read_metrics(Path(folder) / f"g{args.group}-s{seed}" / "worker-0" / "metrics.jsonl") for seed in args.seeds
+        ]
     print(window_table(runs, args.window))
 
 

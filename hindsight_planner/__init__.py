@@ -11,6 +11,7 @@ This package sits above both sides of the system: agent_worker (the policy) and 
 planner) never import each other, and only this package (and `hp-eval`, its command) joins them.
 docs/using-a-trained-policy.md explains each function.
 """
+
 from __future__ import annotations
 
 import json
@@ -59,8 +60,16 @@ class PolicyNet(nn.Module):
     normaliser's mean and std, clip to +-clip_norm, then the actor (max_u * tanh(MLP)). What `Policy.act` runs
     and what `export_policy` exports: numbers in, action out, nothing else to carry."""
 
-    def __init__(self, actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, goal_mean: np.ndarray,
-                 goal_std: np.ndarray, clip_obs: float, clip_norm: float) -> None:
+    def __init__(
+        self,
+        actor: nn.Module,
+        obs_mean: np.ndarray,
+        obs_std: np.ndarray,
+        goal_mean: np.ndarray,
+        goal_std: np.ndarray,
+        clip_obs: float,
+        clip_norm: float,
+    ) -> None:
         super().__init__()
         self.actor = actor
         self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
@@ -101,8 +110,10 @@ class Policy:
         obs = np.asarray(observation["observation"], np.float32)
         g = np.asarray(observation["desired_goal"] if goal is None else goal, np.float32)
         if obs.shape[-1:] != (self.obs_dim,) or g.shape[-1:] != (self.goal_dim,) or obs.shape[:-1] != g.shape[:-1]:
-            raise ValueError(f"the policy in {self.source} ({self.env}) takes observations of size {self.obs_dim} "
-                             f"and goals of size {self.goal_dim}; got {obs.shape} and {g.shape}")
+            raise ValueError(
+                f"the policy in {self.source} ({self.env}) takes observations of size {self.obs_dim} "
+                f"and goals of size {self.goal_dim}; got {obs.shape} and {g.shape}"
+            )
         with torch.no_grad():
             return self.net(torch.from_numpy(obs), torch.from_numpy(g)).numpy()
 
@@ -114,8 +125,11 @@ def _worker_checkpoint_dir(path: Path, worker: int) -> Path:
             return candidate
     if not path.exists():
         raise CheckpointError(path, "no such file or directory")
-    raise CheckpointError(path, f"no worker checkpoint here: expected meta.json and policy.pt in it, in "
-                                f"checkpoint/ (a worker's run directory) or in worker-{worker}/checkpoint/ (hp-run's)")
+    raise CheckpointError(
+        path,
+        f"no worker checkpoint here: expected meta.json and policy.pt in it, in "
+        f"checkpoint/ (a worker's run directory) or in worker-{worker}/checkpoint/ (hp-run's)",
+    )
 
 
 def _read(path: Path, what: str, read):
@@ -131,8 +145,10 @@ def _read(path: Path, what: str, read):
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(path, f"not valid JSON ({what}): {exc}") from None
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, CorruptCheckpoint) as exc:
-        raise CheckpointError(path, f"unreadable or corrupt ({what}); torch.load(weights_only=True) said: "
-                                    f"{str(exc).splitlines()[0][:300]}") from None
+        raise CheckpointError(
+            path,
+            f"unreadable or corrupt ({what}); torch.load(weights_only=True) said: {str(exc).splitlines()[0][:300]}",
+        ) from None
 
 
 def _tensor(state: Mapping, key: str, path: Path) -> torch.Tensor:
@@ -156,7 +172,12 @@ def load_policy(run_or_checkpoint_dir: str | Path, worker: int = 0) -> Policy:
     meta = _read(meta_path, "the checkpoint's meta data", lambda: worker_ckpt.load_meta(directory))
     state = _read(policy_path, "the policy's weights and normalisers", lambda: worker_ckpt.load_policy(directory))
     try:
-        env, obs_dim, goal_dim, action_dim = meta["env"], int(meta["obs_dim"]), int(meta["goal_dim"]), int(meta["action_dim"])
+        env, obs_dim, goal_dim, action_dim = (
+            meta["env"],
+            int(meta["obs_dim"]),
+            int(meta["goal_dim"]),
+            int(meta["action_dim"]),
+        )
         ddpg = meta["config"]["ddpg"]
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(meta_path, f"lacks {exc}: not the meta data of an hp-worker checkpoint") from None
@@ -168,9 +189,12 @@ def load_policy(run_or_checkpoint_dir: str | Path, worker: int = 0) -> Policy:
         raise CheckpointError(policy_path, "its actor has no layers")
     first, last = _tensor(actor_state, weights[0], policy_path), _tensor(actor_state, weights[-1], policy_path)
     if first.shape[1] != obs_dim + goal_dim or last.shape[0] != action_dim:
-        raise CheckpointError(policy_path, f"its actor maps {first.shape[1]} inputs to {last.shape[0]} actions, but "
-                                           f"{meta_path.name} says {env}: observation {obs_dim} + goal {goal_dim} -> "
-                                           f"{action_dim} actions (weights of another env?)")
+        raise CheckpointError(
+            policy_path,
+            f"its actor maps {first.shape[1]} inputs to {last.shape[0]} actions, but "
+            f"{meta_path.name} says {env}: observation {obs_dim} + goal {goal_dim} -> "
+            f"{action_dim} actions (weights of another env?)",
+        )
     norms = {}
     for name, size in (("obs_norm", obs_dim), ("goal_norm", goal_dim)):
         ns = state.get(name)
@@ -179,8 +203,10 @@ def load_policy(run_or_checkpoint_dir: str | Path, worker: int = 0) -> Policy:
         norm = RunningNormalizer(size, float(ddpg.get("norm_eps", 0.01)), float(ddpg.get("clip_norm", 5.0)))
         for key in ("sum", "sumsq"):
             if tuple(_tensor(ns, key, policy_path).shape) != (size,):
-                raise CheckpointError(policy_path, f"its {name} {key} has shape {tuple(ns[key].shape)}, {meta_path.name} "
-                                                   f"says size {size} ({env})")
+                raise CheckpointError(
+                    policy_path,
+                    f"its {name} {key} has shape {tuple(ns[key].shape)}, {meta_path.name} says size {size} ({env})",
+                )
         norm.load_state_dict({k: v.numpy() for k, v in ns.items()})
         norms[name] = norm
     max_u = meta.get("max_u")
@@ -195,15 +221,35 @@ def load_policy(run_or_checkpoint_dir: str | Path, worker: int = 0) -> Policy:
     try:
         actor.load_state_dict(actor_state)
     except RuntimeError as exc:
-        raise CheckpointError(policy_path, f"its actor does not fit {layers} x {hidden} layers: {str(exc)[:300]}") from None
+        raise CheckpointError(
+            policy_path, f"its actor does not fit {layers} x {hidden} layers: {str(exc)[:300]}"
+        ) from None
     actor.eval()
-    net = PolicyNet(actor, norms["obs_norm"].mean, norms["obs_norm"].std, norms["goal_norm"].mean,
-                    norms["goal_norm"].std, float(ddpg.get("clip_obs", 200.0)), float(ddpg.get("clip_norm", 5.0)))
+    net = PolicyNet(
+        actor,
+        norms["obs_norm"].mean,
+        norms["obs_norm"].std,
+        norms["goal_norm"].mean,
+        norms["goal_norm"].std,
+        float(ddpg.get("clip_obs", 200.0)),
+        float(ddpg.get("clip_norm", 5.0)),
+    )
     net.eval()
     saved = meta["config"]
-    return Policy(env, obs_dim, goal_dim, action_dim, float(max_u), directory, net, int(meta.get("epoch", 0)),
-                  int(meta.get("episodes", 0)), saved.get("ant_gear"), bool(saved.get("end_on_flip", False)),
-                  float(saved.get("subgoal_threshold_factor", 2.0)))
+    return Policy(
+        env,
+        obs_dim,
+        goal_dim,
+        action_dim,
+        float(max_u),
+        directory,
+        net,
+        int(meta.get("epoch", 0)),
+        int(meta.get("episodes", 0)),
+        saved.get("ant_gear"),
+        bool(saved.get("end_on_flip", False)),
+        float(saved.get("subgoal_threshold_factor", 2.0)),
+    )
 
 
 # ---------------------------------------------------------------------------------------------- the planner
@@ -244,8 +290,10 @@ class Planner:
             raise ValueError(f"the planner in {self.source} is trained for k={self.k}, not k={k}")
         s, g = np.asarray(start, np.float32), np.asarray(goal, np.float32)
         if s.shape != g.shape or s.shape[-1:] != (self.goal_dim,) or s.ndim > 2:
-            raise ValueError(f"the planner in {self.source} ({self.task}) plans between goals of size {self.goal_dim}; "
-                             f"got start {s.shape} and goal {g.shape}")
+            raise ValueError(
+                f"the planner in {self.source} ({self.task}) plans between goals of size {self.goal_dim}; "
+                f"got start {s.shape} and goal {g.shape}"
+            )
         out = self._planner.plan_many(s.reshape(-1, self.goal_dim), g.reshape(-1, self.goal_dim))
         subgoals = out[0]
         return subgoals if s.ndim == 2 else subgoals[0]
@@ -278,9 +326,11 @@ def _planner_file(path: Path, task: str | None) -> tuple[Path, str | None]:
         return root / tasks[0] / name, tasks[0]
     if task is None and tasks:
         raise CheckpointError(path, f"holds planners of several tasks ({', '.join(tasks)}): name one")
-    raise CheckpointError(path, f"no planner checkpoint{' of ' + task if task else ''} here (expected "
-                                f"<task>/{name} in it or in planner/ under it)"
-                                + (f"; it holds {', '.join(tasks)}" if tasks else ""))
+    raise CheckpointError(
+        path,
+        f"no planner checkpoint{' of ' + task if task else ''} here (expected "
+        f"<task>/{name} in it or in planner/ under it)" + (f"; it holds {', '.join(tasks)}" if tasks else ""),
+    )
 
 
 def load_planner(checkpoint_dir: str | Path, task: str | None = None, reverse_decoding: bool | None = None) -> Planner:
@@ -311,17 +361,26 @@ def load_planner(checkpoint_dir: str | Path, task: str | None = None, reverse_de
         raise CheckpointError(path, f"its network takes goals of size {in_dim}, its settings say {goal_dim}")
     rotation = state.get("settings_rotation_threshold")
     settings = PlannerSettings(
-        goal_dim=goal_dim, k=k, hidden_size=hidden, buffer_episodes=max(1, buffer_episodes),
-        reverse_decoding=bool(state.get("settings_reverse_decoding", False) if reverse_decoding is None
-                              else reverse_decoding),
-        clip=float(state.get("settings_clip", 5.0)), warmup_episodes=0, min_train_steps=0,
+        goal_dim=goal_dim,
+        k=k,
+        hidden_size=hidden,
+        buffer_episodes=max(1, buffer_episodes),
+        reverse_decoding=bool(
+            state.get("settings_reverse_decoding", False) if reverse_decoding is None else reverse_decoding
+        ),
+        clip=float(state.get("settings_clip", 5.0)),
+        warmup_episodes=0,
+        min_train_steps=0,
         distance_threshold=float(state.get("settings_distance_threshold", 0.05)),
-        rotation_threshold=None if rotation is None else float(rotation))
+        rotation_threshold=None if rotation is None else float(rotation),
+    )
     planner = TaskPlanner(settings)
     try:
         planner.load_state_dict(state)
     except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-        raise CheckpointError(path, f"does not load as a planner of {goal_dim}-D goals, k={k}: {str(exc)[:300]}") from None
+        raise CheckpointError(
+            path, f"does not load as a planner of {goal_dim}-D goals, k={k}: {str(exc)[:300]}"
+        ) from None
     return Planner(task or str(saved_task), path, planner)
 
 
@@ -348,9 +407,14 @@ class EpisodeResult:
     video: Path | None
 
 
-def run_episode(policy: Policy, planner: Planner | None = None, seed: int | None = None,
-                video: str | Path | None = None, video_size: tuple[int, int] = (480, 480),
-                subgoal_threshold_factor: float | None = None) -> EpisodeResult:
+def run_episode(
+    policy: Policy,
+    planner: Planner | None = None,
+    seed: int | None = None,
+    video: str | Path | None = None,
+    video_size: tuple[int, int] = (480, 480),
+    subgoal_threshold_factor: float | None = None,
+) -> EpisodeResult:
     """One deterministic episode of the policy's env as it was trained on, with the planner's subgoals (Algorithm
     1: pursue each until it is within `subgoal_threshold_factor` x the env's thresholds, default the one the policy
     trained with, then the next, then the goal), and with `video` an MP4 of it: the goal and subgoals drawn, the
@@ -359,8 +423,10 @@ def run_episode(policy: Policy, planner: Planner | None = None, seed: int | None
     from agent_worker.video import play_episode, write_video
 
     if planner is not None and planner.goal_dim != policy.goal_dim:
-        raise ValueError(f"the planner in {planner.source} plans {planner.goal_dim}-D goals ({planner.task}), the "
-                         f"policy in {policy.source} pursues {policy.goal_dim}-D ones ({policy.env})")
+        raise ValueError(
+            f"the planner in {planner.source} plans {planner.goal_dim}-D goals ({planner.task}), the "
+            f"policy in {policy.source} pursues {policy.goal_dim}-D ones ({policy.env})"
+        )
     kwargs = {} if video is None else {"render_mode": "rgb_array", "width": video_size[0], "height": video_size[1]}
     env = make_env(policy, seed=seed, **kwargs)
     factor = policy.subgoal_threshold_factor if subgoal_threshold_factor is None else subgoal_threshold_factor
@@ -370,8 +436,15 @@ def run_episode(policy: Policy, planner: Planner | None = None, seed: int | None
         def act(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
             return policy.act({"observation": obs, "desired_goal": goal})
 
-        played = play_episode(env, act, planner.plan if planner is not None else None, info.geometry,
-                              factor, seed=seed, render=video is not None)
+        played = play_episode(
+            env,
+            act,
+            planner.plan if planner is not None else None,
+            info.geometry,
+            factor,
+            seed=seed,
+            render=video is not None,
+        )
     finally:
         env.close()
     path = write_video(played.frames, Path(video)) if video is not None else None
@@ -412,12 +485,19 @@ def export_policy(policy: Policy, directory: str | Path, onnx: bool = True) -> E
         monitor_interval, tqdm.monitor_interval = tqdm.monitor_interval, 0
         try:
             # From the program above: traced once, the same graph in both files.
-            torch.onnx.export(program, example, onnx_path, input_names=["observation", "goal"],
-                              output_names=["action"], opset_version=18, dynamo=True, external_data=False,
-                              verbose=False)
+            torch.onnx.export(
+                program,
+                example,
+                onnx_path,
+                input_names=["observation", "goal"],
+                output_names=["action"],
+                opset_version=18,
+                dynamo=True,
+                external_data=False,
+                verbose=False,
+            )
         finally:
             tqdm.monitor_interval = monitor_interval
             for lg, level in zip(loggers, levels):
                 lg.setLevel(level)
     return ExportedPolicy(pt2, onnx_path)
-

@@ -3,6 +3,7 @@
 It takes the flags of `hp-worker eval` and --planner-checkpoint. It lives here, above both sides: agent_worker
 never imports planner_service, so its evaluate takes any object with `plan_many` (a SubgoalSource), and this
 command builds one from the planner's checkpoint (hindsight_planner.load_planner) and hands it over."""
+
 from __future__ import annotations
 
 import json
@@ -29,9 +30,14 @@ def main(argv: list[str] | None = None) -> None:
     from hindsight_planner import CheckpointError, load_planner
 
     argv = sys.argv[1:] if argv is None else argv
-    config = tyro.cli(OfflineEvalConfig, args=argv, prog="hp-eval", config=CLI_STYLE,
-                      description="Evaluate a worker checkpoint without any service: with a planner checkpoint's "
-                                  "subgoals and without them, on the same starts and goals; --video records episodes.")
+    config = tyro.cli(
+        OfflineEvalConfig,
+        args=argv,
+        prog="hp-eval",
+        config=CLI_STYLE,
+        description="Evaluate a worker checkpoint without any service: with a planner checkpoint's "
+        "subgoals and without them, on the same starts and goals; --video records episodes.",
+    )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     planner = None
     try:

@@ -8,6 +8,7 @@ TD targets and the normalisers stay float32. On a CPU it pays only where the har
 (AVX512-BF16 or AMX): elsewhere oneDNN emulates it and it is slower than fp32, so `auto` picks fp32 there and an
 explicit `bf16` is refused (docs/hardware.md, figures in docs/results.md).
 """
+
 from __future__ import annotations
 
 import enum
@@ -81,7 +82,9 @@ def cpu_native_bf16() -> tuple[bool, str]:
 
     if not torch.backends.mkldnn.is_available():
         return False, "this torch build has no oneDNN (mkldnn), which runs CPU bf16 matmuls"
-    checks = [(name, getattr(torch.cpu, name, None)) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    checks = [
+        (name, getattr(torch.cpu, name, None)) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    ]
     if any(fn is not None for _, fn in checks):
         found = [name.removeprefix("_is_").removesuffix("_supported") for name, fn in checks if fn is not None and fn()]
         if found:
@@ -98,15 +101,18 @@ def resolve_device(requested: Device | str) -> str:
 
     requested = Device(requested)
     if requested is Device.CUDA and not torch.cuda.is_available():
-        raise UnsupportedCompute("--device cuda: torch sees no CUDA GPU here (a CPU-only torch build, no driver, or "
-                                 "CUDA_VISIBLE_DEVICES hides it); use --device cpu or auto")
+        raise UnsupportedCompute(
+            "--device cuda: torch sees no CUDA GPU here (a CPU-only torch build, no driver, or "
+            "CUDA_VISIBLE_DEVICES hides it); use --device cpu or auto"
+        )
     if requested is Device.AUTO:
         return "cuda" if torch.cuda.is_available() else "cpu"
     return requested.value
 
 
-def resolve_compute(device: Device | str, precision: Precision | str, device_index: int | None = None,
-                    auto_bf16: str | None = None) -> Compute:
+def resolve_compute(
+    device: Device | str, precision: Precision | str, device_index: int | None = None, auto_bf16: str | None = None
+) -> Compute:
     """The device and precision a learner trains in. `auto` precision is bf16 on a CPU that multiplies it
     natively and fp32 elsewhere, a GPU included (bf16 on a GPU is measured nowhere yet: ask for it explicitly).
     `auto_bf16`: why auto keeps fp32 even there (a learner whose bf16 step measured no faster), or None.
@@ -120,16 +126,25 @@ def resolve_compute(device: Device | str, precision: Precision | str, device_ind
     if dev.startswith("cuda"):
         if precision is Precision.BF16:
             if not torch.cuda.is_bf16_supported():
-                raise UnsupportedCompute(f"--precision bf16: {torch.cuda.get_device_name(dev)} has no bf16 support; "
-                                         f"use --precision fp32 or auto")
+                raise UnsupportedCompute(
+                    f"--precision bf16: {torch.cuda.get_device_name(dev)} has no bf16 support; "
+                    f"use --precision fp32 or auto"
+                )
             return Compute(dev, "bf16", "asked for")
-        return Compute(dev, "fp32", "asked for" if precision is Precision.FP32 else
-                       "auto: bf16 on a GPU is not measured yet, so auto keeps fp32")
+        return Compute(
+            dev,
+            "fp32",
+            "asked for"
+            if precision is Precision.FP32
+            else "auto: bf16 on a GPU is not measured yet, so auto keeps fp32",
+        )
     native, why = cpu_native_bf16()
     if precision is Precision.BF16:
         if not native:
-            raise UnsupportedCompute(f"--precision bf16: {why}, so bf16 would be emulated, which is slower than fp32; "
-                                     f"use --precision fp32 or auto (auto picks fp32 here)")
+            raise UnsupportedCompute(
+                f"--precision bf16: {why}, so bf16 would be emulated, which is slower than fp32; "
+                f"use --precision fp32 or auto (auto picks fp32 here)"
+            )
         return Compute(dev, "bf16", f"asked for; {why}")
     if precision is Precision.FP32:
         return Compute(dev, "fp32", "asked for")

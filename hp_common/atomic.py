@@ -6,12 +6,12 @@ never a torn or empty one. A process killed mid-write (SIGKILL, the OOM killer) 
 `.<name>.tmp.<pid>` behind: `remove_stale_temp_files`, which the checkpoint writers call before they save,
 deletes those of processes that are gone.
 """
+
 from __future__ import annotations
 
 import os
 from collections.abc import Callable
 from pathlib import Path
-
 
 TEMP_MARK = ".tmp."
 

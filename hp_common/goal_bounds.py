@@ -7,6 +7,7 @@ subgoals it is sent, each against a box of its own. Each task's
 first `LEARN_EPISODES` accepted episodes set a box per goal dimension; later episodes with any
 value outside the box grown by `MARGIN` times its size (at least 1 unit) are rejected. Values
 beyond `ABS_LIMIT` are never accepted, also while the box is being learned. Pure numpy."""
+
 from __future__ import annotations
 
 import numpy as np

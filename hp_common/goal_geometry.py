@@ -10,6 +10,7 @@ the agent reaches "from the other side" of the double cover counts here and not 
 Quaternions the planner learns from and answers with are put in one sign convention (`canonical`: w >= 0),
 so that the same orientation is always the same numbers to the network.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -33,8 +34,13 @@ class GoalGeometry:
         return self.rotation_threshold is not None
 
     @classmethod
-    def for_goal_size(cls, goal_dim: int, distance_threshold: float,
-                      rotation_threshold: float | None = None, ignore_position: bool = False) -> "GoalGeometry":
+    def for_goal_size(
+        cls,
+        goal_dim: int,
+        distance_threshold: float,
+        rotation_threshold: float | None = None,
+        ignore_position: bool = False,
+    ) -> GoalGeometry:
         """7-D goals with a rotation threshold are position + quaternion; anything else is a position."""
         if rotation_threshold is not None and goal_dim == 7:
             return cls(3, distance_threshold, rotation_threshold, ignore_position)

@@ -7,6 +7,7 @@ held went from 126 to 187-344 MiB and RSS from 330 to 411-569 MiB; one malloc_tr
 from 498 to 364 MiB (docs/results.md, Hostile input). Calling it now and then is the
 remedy Dask's documentation gives for the same symptom ("memory not released back to the OS").
 """
+
 from __future__ import annotations
 
 import ctypes

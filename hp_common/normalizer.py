@@ -5,6 +5,7 @@ goals (start, destination and subgoals share one). Statistics are float64 sums s
 millions of updates do not drift; normalised values are float32. Pure numpy; the torch side
 only ever sees the (mean, std) it is handed at update time.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,7 +34,7 @@ class RunningNormalizer:
     def add_stats(self, stats: np.ndarray) -> None:
         n = self.size
         self.sum += stats[:n]
-        self.sumsq += stats[n:2 * n]
+        self.sumsq += stats[n : 2 * n]
         self.count += int(stats[2 * n])
         self._recompute()
 

@@ -11,6 +11,7 @@ the field's type before anything starts; a bad key, type or env id raises Config
 file, which the programs turn into exit code 2. Pure Python (tomllib): the worker, the planner and the
 launcher all read it, and it imports none of them.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -25,10 +26,10 @@ import sys
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any, Literal
 
 SECTIONS = ("worker", "planner", "launcher")
@@ -188,8 +189,10 @@ def read_config_file(path: Path) -> dict[str, dict[str, Any]]:
     data = read_toml(path)
     for name, value in data.items():
         if name not in SECTIONS or not isinstance(value, dict):
-            raise ConfigError(f"{path}: unknown key {name!r} at the top level (expected the tables "
-                              f"{', '.join(f'[{s}]' for s in SECTIONS)})")
+            raise ConfigError(
+                f"{path}: unknown key {name!r} at the top level (expected the tables "
+                f"{', '.join(f'[{s}]' for s in SECTIONS)})"
+            )
     return data
 
 
@@ -197,6 +200,7 @@ def read_config_file(path: Path) -> dict[str, dict[str, Any]]:
 @dataclass(frozen=True)
 class Preset:
     """One env id's preset: the settings of each section, and the file (and table) each came from."""
+
     env_id: str
     family: str
     file: str  # as shown in messages and sources: presets/ant_maze.toml
@@ -228,8 +232,10 @@ def _load_presets(directory: str) -> dict[str, Preset]:
         data = read_toml(path)
         for name in data:
             if name not in ("preset", "env", *SECTIONS):
-                raise ConfigError(f"{shown}: unknown key {name!r} at the top level (expected [preset], [env.\"ID\"], "
-                                  f"{', '.join(f'[{s}]' for s in SECTIONS)})")
+                raise ConfigError(
+                    f'{shown}: unknown key {name!r} at the top level (expected [preset], [env."ID"], '
+                    f"{', '.join(f'[{s}]' for s in SECTIONS)})"
+                )
         head = data.get("preset", {})
         for name in head:
             if name not in ("family", "env_ids"):
@@ -246,13 +252,14 @@ def _load_presets(directory: str) -> dict[str, Preset]:
                 raise ConfigError(f"{shown}: env id {env_id!r} has a preset in {out[env_id].file} already")
             sections: dict[str, dict[str, Any]] = {}
             origins: dict[str, dict[str, str]] = {}
-            for layer, label in ((data, shown), (per_env.get(env_id, {}), f"{shown} [env.\"{env_id}\"]")):
+            for layer, label in ((data, shown), (per_env.get(env_id, {}), f'{shown} [env."{env_id}"]')):
                 for name, table in layer.items():
                     if name not in SECTIONS:
                         if layer is data:
                             continue
-                        raise ConfigError(f"{shown}: unknown key {name!r} in [env.\"{env_id}\"] (expected "
-                                          f"{', '.join(SECTIONS)})")
+                        raise ConfigError(
+                            f'{shown}: unknown key {name!r} in [env."{env_id}"] (expected {", ".join(SECTIONS)})'
+                        )
                     for key, value in _flatten(table).items():
                         sections.setdefault(name, {})[key] = value
                         origins.setdefault(name, {})[key] = label
@@ -260,8 +267,9 @@ def _load_presets(directory: str) -> dict[str, Preset]:
     return out
 
 
-def load_presets(is_registered: Callable[[str], bool] | None = None,
-                 checks: dict[str, type] | None = None) -> dict[str, Preset]:
+def load_presets(
+    is_registered: Callable[[str], bool] | None = None, checks: dict[str, type] | None = None
+) -> dict[str, Preset]:
     """Every preset, by env id. `is_registered`: an env id test (the worker's env registry); a preset for an id it
     refuses is a ConfigError. `checks`: section -> config dataclass, whose keys and types the presets' values are
     checked against."""
@@ -286,16 +294,24 @@ def preset_for(env_id: str | None, **kwargs: Any) -> Preset | None:
 class Resolved:
     """A resolved config and where each of its keys came from (`default`, `preset presets/x.toml`, `config
     my.toml`, `flag`, or the program that set it, e.g. `hp-run`)."""
+
     config: Any
     sources: dict[str, str]
 
     def values(self) -> dict[str, Any]:
-        return {k.name: get_path(self.config, k.path) for k in keys_of(type(self.config)).values()
-                if k.name not in CONTROL_KEYS}
+        return {
+            k.name: get_path(self.config, k.path)
+            for k in keys_of(type(self.config)).values()
+            if k.name not in CONTROL_KEYS
+        }
 
     def explicit(self) -> dict[str, Any]:
         """The values a file or a flag gave (not built-in defaults, not presets)."""
-        return {k: v for k, v in self.values().items() if self.sources.get(k, DEFAULT).split(" ")[0] not in (DEFAULT, PRESET)}
+        return {
+            k: v
+            for k, v in self.values().items()
+            if self.sources.get(k, DEFAULT).split(" ")[0] not in (DEFAULT, PRESET)
+        }
 
 
 def get_path(obj: Any, path: tuple[str, ...]) -> Any:
@@ -349,9 +365,15 @@ def layered_default(cls: type, layers: list[tuple[str, dict[str, Any]]]) -> Reso
     return Resolved(config, sources)
 
 
-def resolve(cls: type, section: str, argv: list[str], parse: Callable[[list[str], Any], Any],
-            preset: Preset | None = None, config_file: Path | None = None,
-            file_data: dict[str, dict[str, Any]] | None = None) -> Resolved:
+def resolve(
+    cls: type,
+    section: str,
+    argv: list[str],
+    parse: Callable[[list[str], Any], Any],
+    preset: Preset | None = None,
+    config_file: Path | None = None,
+    file_data: dict[str, dict[str, Any]] | None = None,
+) -> Resolved:
     """The one resolution order: built-in default < preset < config file < flags. `parse(argv, default)` is the
     program's own command-line parser (tyro) run over the layered default."""
     layers: list[tuple[str, dict[str, Any]]] = []
@@ -364,7 +386,9 @@ def resolve(cls: type, section: str, argv: list[str], parse: Callable[[list[str]
         layers += list(by_origin.items())
     if config_file is not None:
         data = file_data if file_data is not None else read_config_file(config_file)
-        layers.append((f"{CONFIG} {config_file}", check_section(cls, data.get(section, {}), f"{config_file} [{section}]")))
+        layers.append(
+            (f"{CONFIG} {config_file}", check_section(cls, data.get(section, {}), f"{config_file} [{section}]"))
+        )
     base = layered_default(cls, layers)
     config = parse(argv, base.config)
     sources = dict(base.sources)
@@ -404,10 +428,16 @@ def git_state(repo: Path | None = None) -> dict[str, Any]:
     """The checkout's commit and whether it had changes (None where there is no git checkout, e.g. an image)."""
     repo = repo or Path(__file__).resolve().parents[1]
     try:
-        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                timeout=10, check=True).stdout.strip()
-        status = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True, timeout=10, check=True).stdout
+        commit = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
     return {"commit": commit, "dirty": bool(status.strip())}
@@ -436,8 +466,9 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def run_record(program: str, sections: dict[str, Resolved], argv: list[str] | None = None,
-               extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def run_record(
+    program: str, sections: dict[str, Resolved], argv: list[str] | None = None, extra: dict[str, Any] | None = None
+) -> dict[str, Any]:
     return {
         "program": program,
         "argv": list(sys.argv[1:] if argv is None else argv),
@@ -470,8 +501,9 @@ def write_record(directory: Path, record: dict[str, Any]) -> Path:
     return atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(record, indent=2) + "\n"))
 
 
-def changed_fields(recorded: dict[str, Any], sections: dict[str, Resolved],
-                   cosmetic: dict[str, frozenset[str]]) -> list[str]:
+def changed_fields(
+    recorded: dict[str, Any], sections: dict[str, Resolved], cosmetic: dict[str, frozenset[str]]
+) -> list[str]:
     """`section.key: old -> new` for every training-shaping key whose value differs from the recorded run's
     (keys in `cosmetic[section]` may differ; a key the record lacks, from an older version, is not compared)."""
     out = []
@@ -488,8 +520,9 @@ def changed_fields(recorded: dict[str, Any], sections: dict[str, Resolved],
     return out
 
 
-def refuse_changed_resume(directory: Path, sections: dict[str, Resolved], cosmetic: dict[str, frozenset[str]],
-                          override: bool, program: str) -> dict[str, Any] | None:
+def refuse_changed_resume(
+    directory: Path, sections: dict[str, Resolved], cosmetic: dict[str, frozenset[str]], override: bool, program: str
+) -> dict[str, Any] | None:
     """Raises ConfigError when `directory` records a run whose training-shaping settings differ from these,
     unless `override`. Returns the record found (None for a fresh directory)."""
     recorded = read_record(directory)
@@ -497,8 +530,11 @@ def refuse_changed_resume(directory: Path, sections: dict[str, Resolved], cosmet
         return None
     diff = changed_fields(recorded, sections, cosmetic)
     if diff and not override:
-        raise ConfigError(f"{Path(directory) / RECORD_FILE}: this run was trained with other settings; resuming it "
-                          f"with these would change {len(diff)} field(s) that shape training:\n  " + "\n  ".join(diff)
-                          + f"\n{program}: run it with the recorded settings, give it another run directory, or pass "
-                            f"--override to resume with the new ones")
+        raise ConfigError(
+            f"{Path(directory) / RECORD_FILE}: this run was trained with other settings; resuming it "
+            f"with these would change {len(diff)} field(s) that shape training:\n  "
+            + "\n  ".join(diff)
+            + f"\n{program}: run it with the recorded settings, give it another run directory, or pass "
+            f"--override to resume with the new ones"
+        )
     return recorded

@@ -8,6 +8,7 @@ names; every other identity a clientAuth certificate with no host names, so its 
 router. hp-run --secure and the tests make a throw-away one per run (`make_run_pki`, the CA key is not
 kept); compose's `pki` service keeps its CA key in a volume of its own and renews the certificates that
 are near their end at every start (`write_fabric_pki`, docs/security.md)."""
+
 from __future__ import annotations
 
 import datetime
@@ -68,8 +69,9 @@ def _pem(cert: x509.Certificate) -> bytes:
 
 
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def _now() -> datetime.datetime:
@@ -80,20 +82,44 @@ def make_ca(days: int) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
     now = _now()
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, CA_NAME)])
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
-                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-            .sign(key, hashes.SHA256()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
     return key, cert
 
 
-def issue(ca_key: ec.EllipticCurvePrivateKey, ca: x509.Certificate, name: str, *, server_hosts: tuple[str, ...] = (),
-          client: bool = True, days: int = 30) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+def issue(
+    ca_key: ec.EllipticCurvePrivateKey,
+    ca: x509.Certificate,
+    name: str,
+    *,
+    server_hosts: tuple[str, ...] = (),
+    client: bool = True,
+    days: int = 30,
+) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
     """A leaf certificate for `name` (its common name): serverAuth for `server_hosts` (DNS names or IP
     addresses) if any, clientAuth if `client`; a client-only certificate names no host."""
     keys.check_chunk(name, "identity")
@@ -102,24 +128,47 @@ def issue(ca_key: ec.EllipticCurvePrivateKey, ca: x509.Certificate, name: str, *
     now = _now()
     end = min(now + datetime.timedelta(days=days), ca.not_valid_after_utc)  # never outlives its CA
     key = ec.generate_private_key(ec.SECP256R1())
-    usages = ([ExtendedKeyUsageOID.SERVER_AUTH] if server_hosts else []) + ([ExtendedKeyUsageOID.CLIENT_AUTH] if client else [])
-    builder = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
-               .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-               .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(end)
-               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-               .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False, crl_sign=False,
-                                            content_commitment=False, key_encipherment=False, data_encipherment=False,
-                                            key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
-               .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
-               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False))
+    usages = ([ExtendedKeyUsageOID.SERVER_AUTH] if server_hosts else []) + (
+        [ExtendedKeyUsageOID.CLIENT_AUTH] if client else []
+    )
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+        .issuer_name(ca.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=False,
+                crl_sign=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+    )
     if server_hosts:
         sans = [x509.IPAddress(ipaddress.ip_address(h)) if _is_ip(h) else x509.DNSName(h) for h in server_hosts]
         builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
     return key, builder.sign(ca_key, hashes.SHA256())
 
 
-def make_run_pki(out: Path, servers: dict[str, tuple[str, ...]] | None = None, clients: tuple[str, ...] = ("worker-0",),
-                 days: int = 30) -> RunPki:
+def make_run_pki(
+    out: Path,
+    servers: dict[str, tuple[str, ...]] | None = None,
+    clients: tuple[str, ...] = ("worker-0",),
+    days: int = 30,
+) -> RunPki:
     """A throw-away PKI in `out`: ca.pem and, per identity, <name>.pem, <name>.key and <name>.password, and
     users.txt. `servers`: identity -> the host names it serves on (default: the planner on localhost); an
     identity in both `servers` and `clients` gets one certificate for both. The CA key is not kept."""
@@ -129,7 +178,9 @@ def make_run_pki(out: Path, servers: dict[str, tuple[str, ...]] | None = None, c
     (out / "ca.pem").write_bytes(_pem(ca))
     identities, users = {}, []
     for name in dict.fromkeys([*servers, *clients]):
-        key, cert = issue(ca_key, ca, name, server_hosts=tuple(servers.get(name, ())), client=name in clients, days=days)
+        key, cert = issue(
+            ca_key, ca, name, server_hosts=tuple(servers.get(name, ())), client=name in clients, days=days
+        )
         ident = Identity(name, out / f"{name}.pem", out / f"{name}.key", out / f"{name}.password")
         ident.cert.write_bytes(_pem(cert))
         write_private(ident.key, _key_pem(key))
@@ -186,10 +237,12 @@ class FabricRole:
 
 
 def fabric_roles(c: PkiConfig) -> list[FabricRole]:
-    return [FabricRole(ROUTER_IDENTITY, tuple(c.router_hosts), False),
-            FabricRole(PLANNER_IDENTITY, tuple(c.planner_hosts), True),
-            FabricRole(GROUP_IDENTITY, (), True),
-            FabricRole(QUERY_IDENTITY, (), True)]
+    return [
+        FabricRole(ROUTER_IDENTITY, tuple(c.router_hosts), False),
+        FabricRole(PLANNER_IDENTITY, tuple(c.planner_hosts), True),
+        FabricRole(GROUP_IDENTITY, (), True),
+        FabricRole(QUERY_IDENTITY, (), True),
+    ]
 
 
 def _expiring(cert_path: Path, ca: x509.Certificate, renew_days: int) -> str | None:
@@ -233,10 +286,13 @@ def write_fabric_pki(c: PkiConfig, log=print) -> Path:
         why = _expiring(cert, ca, c.renew_days) or (None if key.exists() else "no key")
         if why is not None:
             if ca_key is None:
-                raise FileNotFoundError(f"{cert} must be issued again ({why}) but {ca_key_path} is not there: bring "
-                                        f"every identity's files of your own PKI, or empty {out} to have one made")
-            new_key, new_cert = issue(ca_key, ca, role.name, server_hosts=role.server_hosts, client=role.client,
-                                      days=c.cert_days)
+                raise FileNotFoundError(
+                    f"{cert} must be issued again ({why}) but {ca_key_path} is not there: bring "
+                    f"every identity's files of your own PKI, or empty {out} to have one made"
+                )
+            new_key, new_cert = issue(
+                ca_key, ca, role.name, server_hosts=role.server_hosts, client=role.client, days=c.cert_days
+            )
             write_private(key, _key_pem(new_key))
             cert.write_bytes(_pem(new_cert))
             log(f"{role.name}: certificate issued ({why}), valid until {new_cert.not_valid_after_utc:%Y-%m-%d}")
@@ -247,10 +303,20 @@ def write_fabric_pki(c: PkiConfig, log=print) -> Path:
     router_dir = out / ROUTER_IDENTITY
     write_private(router_dir / "users.txt", ("\n".join(users) + "\n").encode())
     mount = Path("/pki") / ROUTER_IDENTITY  # where the router's container sees its directory
-    router = ZenohSettings(mode="router", listen=[c.listen], security=FabricSecurity(
-        tls_ca=mount / "ca.pem", tls_cert=mount / f"{ROUTER_IDENTITY}.pem", tls_key=mount / f"{ROUTER_IDENTITY}.key",
-        users_file=mount / "users.txt", access_control=True, planner_identity=PLANNER_IDENTITY,
-        group_identities=[GROUP_IDENTITY], controller_identities=[QUERY_IDENTITY]))
+    router = ZenohSettings(
+        mode="router",
+        listen=[c.listen],
+        security=FabricSecurity(
+            tls_ca=mount / "ca.pem",
+            tls_cert=mount / f"{ROUTER_IDENTITY}.pem",
+            tls_key=mount / f"{ROUTER_IDENTITY}.key",
+            users_file=mount / "users.txt",
+            access_control=True,
+            planner_identity=PLANNER_IDENTITY,
+            group_identities=[GROUP_IDENTITY],
+            controller_identities=[QUERY_IDENTITY],
+        ),
+    )
     path = router_dir / "router.json5"
     write_private(path, zenohd_config_file(router, c.prefix, c.max_payload_bytes).encode())
     if os.geteuid() == 0:  # each service reads its own directory only (it runs as its own user)
@@ -274,8 +340,10 @@ def main() -> None:
     import tyro
 
     try:
-        path = write_fabric_pki(tyro.cli(PkiConfig, prog="python -m launcher.certs"),
-                                log=lambda msg: print(f"launcher.certs: {msg}", flush=True))
+        path = write_fabric_pki(
+            tyro.cli(PkiConfig, prog="python -m launcher.certs"),
+            log=lambda msg: print(f"launcher.certs: {msg}", flush=True),
+        )
     except (FileNotFoundError, PermissionError, ValueError) as e:  # a half-brought PKI, a read-only volume: one line
         print(f"launcher.certs: {e}", file=sys.stderr)
         sys.exit(2)

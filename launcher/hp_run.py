@@ -27,6 +27,7 @@ flags --worker.FLAG) and [planner] (the planner's own PlannerServiceConfig, --pl
 told what a file or flag set; the presets it finds itself. A run dir resumed with other training-shaping
 settings is refused unless --override.
 """
+
 from __future__ import annotations
 
 import json
@@ -58,6 +59,7 @@ from protocol.zenoh_config import FabricSecurity
 class LauncherConfig:
     """hp-run's own settings (the [launcher] table of a preset or config file); the workers' and the planner's are
     their programs' own config dataclasses."""
+
     workers: int = 2
     """Agent worker processes: one training group (one policy) unless --independent."""
     independent: bool = False
@@ -91,20 +93,59 @@ class LauncherConfig:
 
 
 # hp-run's short flags for the settings a user sets most, and the section flag each one is.
-SHORT_FLAGS = {"--env": "--worker.env", "--epochs": "--worker.epochs", "--cycles": "--worker.cycles",
-               "--planner": "--worker.planner", "--group-timeout-s": "--worker.group-timeout-s",
-               "--k": "--planner.k", "--strategy": "--planner.strategy", "--warmup-episodes": "--planner.warmup-episodes"}
+SHORT_FLAGS = {
+    "--env": "--worker.env",
+    "--epochs": "--worker.epochs",
+    "--cycles": "--worker.cycles",
+    "--planner": "--worker.planner",
+    "--group-timeout-s": "--worker.group-timeout-s",
+    "--k": "--planner.k",
+    "--strategy": "--planner.strategy",
+    "--warmup-episodes": "--planner.warmup-episodes",
+}
 # The learner's arithmetic and device: one flag for every worker and the planner's trainer (docs/hardware.md).
 BOTH_FLAGS = frozenset({"--precision", "--device"})
 # Settings hp-run gives each child itself (per worker, or from --seed, --port, --secure, --run-dir).
-WORKER_OWNED = frozenset({"seed", "connect", "worker_id", "run_dir", "progress", "group_size", "group_rank",
-                          "group_rendezvous", "group_id", "tls_ca", "tls_cert", "tls_key", "user", "password_file",
-                          "users_file", "access_control"})
-PLANNER_OWNED = frozenset({"mode", "listen", "connect", "checkpoint_dir", "seed", "tls_ca", "tls_cert", "tls_key",
-                           "user", "password_file", "users_file", "access_control"})
+WORKER_OWNED = frozenset(
+    {
+        "seed",
+        "connect",
+        "worker_id",
+        "run_dir",
+        "progress",
+        "group_size",
+        "group_rank",
+        "group_rendezvous",
+        "group_id",
+        "tls_ca",
+        "tls_cert",
+        "tls_key",
+        "user",
+        "password_file",
+        "users_file",
+        "access_control",
+    }
+)
+PLANNER_OWNED = frozenset(
+    {
+        "mode",
+        "listen",
+        "connect",
+        "checkpoint_dir",
+        "seed",
+        "tls_ca",
+        "tls_cert",
+        "tls_key",
+        "user",
+        "password_file",
+        "users_file",
+        "access_control",
+    }
+)
 # What may differ when a run dir is resumed (besides the workers' and planner's own cosmetic settings).
-LAUNCHER_COSMETIC = frozenset({"port", "run_dir", "worker_args", "planner_args", "max_restarts", "stop_timeout_s",
-                               "secure"})
+LAUNCHER_COSMETIC = frozenset(
+    {"port", "run_dir", "worker_args", "planner_args", "max_restarts", "stop_timeout_s", "secure"}
+)
 HP_RUN = "hp-run"  # the source of a value hp-run sets for its children
 
 
@@ -112,6 +153,7 @@ HP_RUN = "hp-run"  # the source of a value hp-run sets for its children
 class RunConfig:
     """hp-run's resolved settings: its own, and the workers' and the planner's own config dataclasses, each with
     where every value came from."""
+
     launcher: settings.Resolved
     worker: settings.Resolved
     planner: settings.Resolved
@@ -170,8 +212,10 @@ def _check_not_owned(resolved: settings.Resolved, owned: frozenset[str], section
     for key in sorted(owned):
         source = resolved.sources.get(key, settings.DEFAULT)
         if source.split(" ")[0] not in (settings.DEFAULT, settings.PRESET):
-            raise settings.ConfigError(f"[{section}] {key} ({source}): hp-run sets it for each process itself "
-                                       f"(--seed, --port, --run-dir, --secure); leave it out")
+            raise settings.ConfigError(
+                f"[{section}] {key} ({source}): hp-run sets it for each process itself "
+                f"(--seed, --port, --run-dir, --secure); leave it out"
+            )
 
 
 def resolve_run(argv: list[str]) -> RunConfig:
@@ -185,17 +229,24 @@ def resolve_run(argv: list[str]) -> RunConfig:
     config_file = settings.scan_flag(launcher_argv, "--config")
     file_data = settings.read_config_file(Path(config_file)) if config_file else None
     config_path = Path(config_file) if config_file else None
-    env = (settings.scan_flag(worker_argv, "--env") or (file_data or {}).get("worker", {}).get("env")
-           or WorkerConfig.env)
-    presets = settings.load_presets(env_is_registered, {"launcher": LauncherConfig, "worker": WorkerConfig,
-                                                        "planner": PlannerServiceConfig})
+    env = settings.scan_flag(worker_argv, "--env") or (file_data or {}).get("worker", {}).get("env") or WorkerConfig.env
+    presets = settings.load_presets(
+        env_is_registered, {"launcher": LauncherConfig, "worker": WorkerConfig, "planner": PlannerServiceConfig}
+    )
 
     def parse_launcher(args: list[str], default: LauncherConfig) -> LauncherConfig:
-        return tyro.cli(LauncherConfig, prog="hp-run", args=args, default=default, description=DESCRIPTION,
-                        config=(tyro.conf.EnumChoicesFromValues,))
+        return tyro.cli(
+            LauncherConfig,
+            prog="hp-run",
+            args=args,
+            default=default,
+            description=DESCRIPTION,
+            config=(tyro.conf.EnumChoicesFromValues,),
+        )
 
-    launcher = settings.resolve(LauncherConfig, "launcher", launcher_argv, parse_launcher, presets.get(env),
-                                config_path, file_data)
+    launcher = settings.resolve(
+        LauncherConfig, "launcher", launcher_argv, parse_launcher, presets.get(env), config_path, file_data
+    )
     # The escape hatches are flags of the sections like any other, after them (so they win), and checked the same.
     worker_argv += shlex.split(launcher.config.worker_args)
     planner_argv += shlex.split(launcher.config.planner_args)
@@ -237,15 +288,21 @@ def to_flags(resolved: settings.Resolved, keys: list[str]) -> list[str]:
 
 def _given(resolved: settings.Resolved, owned: frozenset[str]) -> list[str]:
     """The keys a child must be told: set by a file, a flag or hp-run (a preset or default it finds itself)."""
-    return [k for k in settings.keys_of(type(resolved.config)) if k not in owned and k not in settings.CONTROL_KEYS
-            and k != "env"
-            and resolved.sources.get(k, settings.DEFAULT).split(" ")[0] not in (settings.DEFAULT, settings.PRESET)]
+    return [
+        k
+        for k in settings.keys_of(type(resolved.config))
+        if k not in owned
+        and k not in settings.CONTROL_KEYS
+        and k != "env"
+        and resolved.sources.get(k, settings.DEFAULT).split(" ")[0] not in (settings.DEFAULT, settings.PRESET)
+    ]
 
 
 @dataclass(frozen=True)
 class Fabric:
     """How this run's processes reach the planner: its endpoint and, on a secure fabric, the flags that
     carry each process's own credentials (one identity per worker, one for the status watcher)."""
+
     endpoint: str
     planner_flags: tuple[str, ...] = ()
     worker_flags: tuple[tuple[str, ...], ...] = ()
@@ -271,16 +328,41 @@ def make_fabric(c: RunConfig, run_dir: Path, port: int) -> Fabric:
 
     def flags(name: str) -> tuple[str, ...]:
         ident = pki.identities[name]
-        return ("--tls-ca", str(pki.ca), "--tls-cert", str(ident.cert), "--tls-key", str(ident.key),
-                "--user", ident.name, "--password-file", str(ident.password_file))
+        return (
+            "--tls-ca",
+            str(pki.ca),
+            "--tls-cert",
+            str(ident.cert),
+            "--tls-key",
+            str(ident.key),
+            "--user",
+            ident.name,
+            "--password-file",
+            str(ident.password_file),
+        )
 
-    return Fabric(f"tls/localhost:{port}",
-                  planner_flags=("--tls-ca", str(pki.ca), "--tls-cert", str(planner.cert), "--tls-key", str(planner.key),
-                                 "--users-file", str(pki.users_file), "--access-control",
-                                 "--worker-identities", *workers, "--controller-identities", WATCH_IDENTITY),
-                  worker_flags=tuple(flags(w) for w in workers),
-                  watch_security=FabricSecurity(tls_ca=pki.ca, tls_cert=watch.cert, tls_key=watch.key,
-                                                user=watch.name, password_file=watch.password_file))
+    return Fabric(
+        f"tls/localhost:{port}",
+        planner_flags=(
+            "--tls-ca",
+            str(pki.ca),
+            "--tls-cert",
+            str(planner.cert),
+            "--tls-key",
+            str(planner.key),
+            "--users-file",
+            str(pki.users_file),
+            "--access-control",
+            "--worker-identities",
+            *workers,
+            "--controller-identities",
+            WATCH_IDENTITY,
+        ),
+        worker_flags=tuple(flags(w) for w in workers),
+        watch_security=FabricSecurity(
+            tls_ca=pki.ca, tls_cert=watch.cert, tls_key=watch.key, user=watch.name, password_file=watch.password_file
+        ),
+    )
 
 
 def free_port() -> int:
@@ -303,21 +385,63 @@ def in_group(c: RunConfig) -> bool:
 
 
 def planner_command(c: RunConfig, endpoint: str, run_dir: Path, security_flags: tuple[str, ...] = ()) -> list[str]:
-    return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", endpoint,
-            *to_flags(c.planner, _given(c.planner, PLANNER_OWNED)), "--seed", str(c.run.seed),
-            "--checkpoint-dir", str(run_dir / "planner"), *security_flags, *(["--override"] if c.run.override else [])]
+    return [
+        sys.executable,
+        "-m",
+        "planner_service",
+        "--mode",
+        "router",
+        "--listen",
+        endpoint,
+        *to_flags(c.planner, _given(c.planner, PLANNER_OWNED)),
+        "--seed",
+        str(c.run.seed),
+        "--checkpoint-dir",
+        str(run_dir / "planner"),
+        *security_flags,
+        *(["--override"] if c.run.override else []),
+    ]
 
 
-def worker_command(c: RunConfig, i: int, endpoint: str, run_dir: Path, rendezvous_port: int | None = None,
-                   security_flags: tuple[str, ...] = ()) -> list[str]:
-    cmd = [sys.executable, "-m", "agent_worker", "--env", c.env, *to_flags(c.worker, _given(c.worker, WORKER_OWNED)),
-           "--seed", str(c.run.seed + i), "--connect", endpoint, "--worker-id", worker_id_of(i),
-           "--run-dir", str(run_dir / f"worker-{i}"), "--no-progress", *(["--override"] if c.run.override else [])]
+def worker_command(
+    c: RunConfig,
+    i: int,
+    endpoint: str,
+    run_dir: Path,
+    rendezvous_port: int | None = None,
+    security_flags: tuple[str, ...] = (),
+) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "agent_worker",
+        "--env",
+        c.env,
+        *to_flags(c.worker, _given(c.worker, WORKER_OWNED)),
+        "--seed",
+        str(c.run.seed + i),
+        "--connect",
+        endpoint,
+        "--worker-id",
+        worker_id_of(i),
+        "--run-dir",
+        str(run_dir / f"worker-{i}"),
+        "--no-progress",
+        *(["--override"] if c.run.override else []),
+    ]
     if in_group(c):
         if rendezvous_port is None:
             raise ValueError("a training group needs a rendezvous port")
-        cmd += ["--group-size", str(c.run.workers), "--group-rank", str(i),
-                "--group-rendezvous", f"tcp://127.0.0.1:{rendezvous_port}", "--group-id", run_dir.name]
+        cmd += [
+            "--group-size",
+            str(c.run.workers),
+            "--group-rank",
+            str(i),
+            "--group-rendezvous",
+            f"tcp://127.0.0.1:{rendezvous_port}",
+            "--group-id",
+            run_dir.name,
+        ]
     return cmd + list(security_flags)
 
 
@@ -368,6 +492,7 @@ def say(msg: str) -> None:
 @dataclass
 class Child:
     """One process hp-run started: its command, its log, how often it was restarted."""
+
     name: str
     command: list[str]
     log_path: Path
@@ -406,8 +531,9 @@ class PlannerWatch:
         from protocol.client import PlannerClient
         from protocol.zenoh_config import ZenohSettings, make_zenoh_config
 
-        self.session = zenoh.open(make_zenoh_config(ZenohSettings(mode="peer", connect=[endpoint], retry_connect=True,
-                                                                  security=security)))
+        self.session = zenoh.open(
+            make_zenoh_config(ZenohSettings(mode="peer", connect=[endpoint], retry_connect=True, security=security))
+        )
         self.client = PlannerClient(self.session, task)
         self.task = task
 
@@ -451,15 +577,20 @@ class Supervisor:
     # ---- planner ----------------------------------------------------------------------
     def start_planner(self) -> None:
         c = self.c
-        self.planner = Child("planner", planner_command(c, self.endpoint, self.run_dir, self.fabric.planner_flags),
-                             self.run_dir / "planner" / "planner.log")
+        self.planner = Child(
+            "planner",
+            planner_command(c, self.endpoint, self.run_dir, self.fabric.planner_flags),
+            self.run_dir / "planner" / "planner.log",
+        )
         self.planner.start()
         port = int(self.endpoint.rsplit(":", 1)[1])
         try:
             wait_for_port(port, 60.0, self.planner.proc)
         except (RuntimeError, TimeoutError) as exc:
-            raise SystemExit(f"hp-run: the planner could not start ({exc}):\n  {self.planner.tail()}\n"
-                             f"hp-run: nothing was trained; fix the above and run the same command again") from None
+            raise SystemExit(
+                f"hp-run: the planner could not start ({exc}):\n  {self.planner.tail()}\n"
+                f"hp-run: nothing was trained; fix the above and run the same command again"
+            ) from None
         say(f"planner listening on {self.endpoint} (log: {self.planner.log_path})")
         self.watch = PlannerWatch(self.endpoint, c.env, self.fabric.watch_security)
 
@@ -470,15 +601,19 @@ class Supervisor:
         now = time.monotonic()
         if self.planner_restart_at is None:
             if p.restarts >= self.c.run.max_restarts:
-                say(f"the planner exited ({describe_exit(p.returncode)}) after {p.restarts} restarts; giving up on it: "
-                    f"the workers go on without plans. Its log: {p.log_path}")
+                say(
+                    f"the planner exited ({describe_exit(p.returncode)}) after {p.restarts} restarts; giving up on it: "
+                    f"the workers go on without plans. Its log: {p.log_path}"
+                )
                 p.close()
                 self.planner = None
                 return
-            backoff = min(30.0, 2.0 ** p.restarts)
-            say(f"the planner exited ({describe_exit(p.returncode)}); restarting it from its checkpoint in "
+            backoff = min(30.0, 2.0**p.restarts)
+            say(
+                f"the planner exited ({describe_exit(p.returncode)}); restarting it from its checkpoint in "
                 f"{backoff:.0f} s (restart {p.restarts + 1} of {self.c.run.max_restarts}); the workers keep training "
-                f"on their goals meanwhile, and it asks them for the episodes it missed")
+                f"on their goals meanwhile, and it asks them for the episodes it missed"
+            )
             self.planner_restart_at = now + backoff
         elif now >= self.planner_restart_at:
             self.planner_restart_at = None
@@ -491,7 +626,9 @@ class Supervisor:
         c = self.c
         rendezvous = free_port() if in_group(c) else None
         if not self.workers:
-            self.workers = [Child(f"worker-{i}", [], self.run_dir / f"worker-{i}" / "stdout.log") for i in range(c.run.workers)]
+            self.workers = [
+                Child(f"worker-{i}", [], self.run_dir / f"worker-{i}" / "stdout.log") for i in range(c.run.workers)
+            ]
         for i, w in enumerate(self.workers):
             w.command = worker_command(c, i, self.endpoint, self.run_dir, rendezvous, self.fabric.flags_of_worker(i))
             w.start()
@@ -518,8 +655,10 @@ class Supervisor:
             w.restarts += 1
             i = self.workers.index(w)
             epoch = _checkpoint_epoch(self.run_dir / w.name)
-            say(f"{w.name} died ({describe_exit(code)}); restarting it from its checkpoint (epoch {epoch}; "
-                f"restart {w.restarts} of {self.c.run.max_restarts})")
+            say(
+                f"{w.name} died ({describe_exit(code)}); restarting it from its checkpoint (epoch {epoch}; "
+                f"restart {w.restarts} of {self.c.run.max_restarts})"
+            )
             self.printed[i] = min(self.printed.get(i, -1), epoch - 1)
             w.start()
         return True
@@ -539,13 +678,17 @@ class Supervisor:
             return False
         epoch = min(_checkpoint_epoch(self.run_dir / w.name) for w in self.workers)
         if self.group_restarts >= c.run.max_restarts:
-            self.failed = (f"the training group lost a member ({first or 'see the worker logs'}) again after "
-                           f"{self.group_restarts} restarts; its checkpoints (epoch {epoch}) are intact")
+            self.failed = (
+                f"the training group lost a member ({first or 'see the worker logs'}) again after "
+                f"{self.group_restarts} restarts; its checkpoints (epoch {epoch}) are intact"
+            )
             return False
         self.group_restarts += 1
-        say(f"the training group lost a member ({first or 'see the worker logs'}); every member stopped, "
+        say(
+            f"the training group lost a member ({first or 'see the worker logs'}); every member stopped, "
             f"checkpoints intact; restarting the group from epoch {epoch} "
-            f"(restart {self.group_restarts} of {c.run.max_restarts})")
+            f"(restart {self.group_restarts} of {c.run.max_restarts})"
+        )
         for w in self.workers:
             w.restarts += 1
         # The epochs after the checkpoint are trained (and printed) again.
@@ -620,8 +763,11 @@ def seconds_left(ends: list[tuple[int, float]], row: dict, epochs: int) -> float
 
 def format_duration(seconds: float) -> str:
     minutes = round(seconds / 60)
-    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else (
-        f"{minutes} min" if minutes >= 1 else f"{seconds:.0f} s")
+    return (
+        f"{minutes // 60} h {minutes % 60:02d} min"
+        if minutes >= 60
+        else (f"{minutes} min" if minutes >= 1 else f"{seconds:.0f} s")
+    )
 
 
 def epoch_line(m: dict, epochs: int | None = None, left_s: float | None = None) -> str:
@@ -630,23 +776,30 @@ def epoch_line(m: dict, epochs: int | None = None, left_s: float | None = None) 
     if left_s is not None:
         at += f" ({format_duration(left_s)} left)"
     if "group_size" in m:
-        s = (f"{at} | test {m['group_test_success']:.2f} ({m['group_test_episodes']} episodes) | "
-             f"train {m['train_success']:.2f} | episodes {m['group_episodes']} | {m['group_env_steps_per_s']:.0f} steps/s "
-             f"| sync {100 * m['sync_share']:.0f}%")
+        s = (
+            f"{at} | test {m['group_test_success']:.2f} ({m['group_test_episodes']} episodes) | "
+            f"train {m['train_success']:.2f} | episodes {m['group_episodes']} | {m['group_env_steps_per_s']:.0f} steps/s "
+            f"| sync {100 * m['sync_share']:.0f}%"
+        )
         direct = m.get("group_test_success_direct")
     else:
-        s = (f"{at} | test {m['test_success']:.2f} | train {m['train_success']:.2f} | "
-             f"episodes {m['episodes']} | {m['env_steps_per_s']:.0f} steps/s")
+        s = (
+            f"{at} | test {m['test_success']:.2f} | train {m['train_success']:.2f} | "
+            f"episodes {m['episodes']} | {m['env_steps_per_s']:.0f} steps/s"
+        )
         direct = m.get("test_success_direct")
     if "plan_share" in m:
-        s += (f" | direct {direct:.2f} | planned {m['plan_share']:.2f} | "
-              f"reached {m['subgoals_reached']:.2f} | planner v{m['planner_version']}")
+        s += (
+            f" | direct {direct:.2f} | planned {m['plan_share']:.2f} | "
+            f"reached {m['subgoals_reached']:.2f} | planner v{m['planner_version']}"
+        )
     return s
 
 
 def resume_command(c: RunConfig, run_dir: Path) -> str:
     return " ".join(shlex.quote(a) for a in ["hp-run", *sys.argv[1:]]) + (
-        "" if c.run.run_dir is not None else f" --run-dir {shlex.quote(str(run_dir))}")
+        "" if c.run.run_dir is not None else f" --run-dir {shlex.quote(str(run_dir))}"
+    )
 
 
 def run_cosmetic() -> dict[str, frozenset[str]]:
@@ -665,8 +818,11 @@ def main(c: RunConfig) -> int:
         return 2
     port = c.run.port
     if c.planner_on and port and not port_is_free(port):
-        print(f"hp-run: port {port} on 127.0.0.1 is taken (another hp-run or hp-planner?), so the planner cannot "
-              f"listen there. Pass --port N for another port, or --port 0 to pick a free one.", file=sys.stderr)
+        print(
+            f"hp-run: port {port} on 127.0.0.1 is taken (another hp-run or hp-planner?), so the planner cannot "
+            f"listen there. Pass --port N for another port, or --port 0 to pick a free one.",
+            file=sys.stderr,
+        )
         return 2
     run_dir = c.run.run_dir or Path("runs") / f"hp-{c.env}-{datetime.now():%Y%m%d-%H%M%S}"
     from agent_worker.checkpoint import has_checkpoint
@@ -681,8 +837,10 @@ def main(c: RunConfig) -> int:
     settings.write_record(run_dir, settings.run_record("hp-run", c.sections))
     fabric = make_fabric(c, run_dir, port or free_port())
     shape = f"one training group of {c.run.workers}" if in_group(c) else f"{c.run.workers} independent worker(s)"
-    say(f"{shape} on {c.env}, planner {w.planner.value}, run dir {run_dir} (watch it live: tensorboard --logdir "
-        f"{run_dir})")
+    say(
+        f"{shape} on {c.env}, planner {w.planner.value}, run dir {run_dir} (watch it live: tensorboard --logdir "
+        f"{run_dir})"
+    )
 
     stopping = {"now": False}
 
@@ -755,11 +913,14 @@ def join_repeated_flags(argv: list[str], names: tuple[str, ...] = PASS_THROUGH_F
     return rest + [f"{name}={' '.join(v for v in vs if v)}" for name, vs in values.items()]
 
 
-DESCRIPTION = ("Run the planner and a training group of workers on one machine. Settings, per section ([launcher]: "
-               "the flags below; [worker]: every hp-worker flag as --worker.FLAG; [planner]: every hp-planner flag as "
-               "--planner.FLAG): built-in default < the env's preset (presets/*.toml) < --config FILE < flags "
-               "(docs/presets.md). Short forms: " + ", ".join(f"{k} = {v}" for k, v in SHORT_FLAGS.items()) +
-               ". `hp-run --worker.help` and `--planner.help` list those flags.")
+DESCRIPTION = (
+    "Run the planner and a training group of workers on one machine. Settings, per section ([launcher]: "
+    "the flags below; [worker]: every hp-worker flag as --worker.FLAG; [planner]: every hp-planner flag as "
+    "--planner.FLAG): built-in default < the env's preset (presets/*.toml) < --config FILE < flags "
+    "(docs/presets.md). Short forms: "
+    + ", ".join(f"{k} = {v}" for k, v in SHORT_FLAGS.items())
+    + ". `hp-run --worker.help` and `--planner.help` list those flags."
+)
 
 
 def parse_args(argv: list[str]) -> RunConfig:

@@ -17,9 +17,11 @@ from planner_service.planner import TASK_SETTINGS, PlannerHyperParams, parse_tas
 from planner_service.service import PLANNER_KEEPS_FP32, run
 from protocol.zenoh_config import check_fail_open
 
-DESCRIPTION = ("The Hindsight Planner service: trains from episode messages, answers subgoal queries over Zenoh (by "
-               "default it is also the Zenoh router). Settings: built-in default < each task's preset (presets/*.toml) "
-               "< --config FILE < flags < --task-settings (docs/presets.md).")
+DESCRIPTION = (
+    "The Hindsight Planner service: trains from episode messages, answers subgoal queries over Zenoh (by "
+    "default it is also the Zenoh router). Settings: built-in default < each task's preset (presets/*.toml) "
+    "< --config FILE < flags < --task-settings (docs/presets.md)."
+)
 
 # What may differ when a checkpoint dir is reused: everything but what a task's planner learns (PlannerHyperParams),
 # the per-task settings and the key prefix.
@@ -28,11 +30,15 @@ COSMETIC = frozenset(k for k in settings.keys_of(PlannerServiceConfig) if k not 
 
 
 def main_config(config: PlannerServiceConfig, resolved: settings.Resolved | None = None) -> None:
-    logging.basicConfig(level=getattr(logging, config.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, config.log_level.upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
     if config.checkpoint_dir is not None:
-        record_checkpoint_dir(Path(config.checkpoint_dir), resolved or settings.Resolved(
-            config, {k: "python" for k in settings.keys_of(PlannerServiceConfig)}))
+        record_checkpoint_dir(
+            Path(config.checkpoint_dir),
+            resolved or settings.Resolved(config, {k: "python" for k in settings.keys_of(PlannerServiceConfig)}),
+        )
     stop = threading.Event()
 
     def _stop(signum, frame):
@@ -48,8 +54,9 @@ def record_checkpoint_dir(directory: Path, resolved: settings.Resolved) -> None:
     """Refuse a checkpoint dir trained with other training-shaping settings (unless --override), then record these."""
     config = resolved.config
     tasks = settings.plain(config.task_presets)
-    recorded = settings.refuse_changed_resume(directory, {"planner": resolved}, {"planner": COSMETIC}, config.override,
-                                              "hp-planner")
+    recorded = settings.refuse_changed_resume(
+        directory, {"planner": resolved}, {"planner": COSMETIC}, config.override, "hp-planner"
+    )
     if recorded is not None and not config.override:
         old = recorded.get("task_presets")
         changed = sorted(t for t in {*tasks, *(old or {})} if old is not None and old.get(t) != tasks.get(t))
@@ -57,14 +64,22 @@ def record_checkpoint_dir(directory: Path, resolved: settings.Resolved) -> None:
             raise settings.ConfigError(
                 f"{directory / settings.RECORD_FILE}: the presets of {', '.join(changed)} changed since this checkpoint "
                 f"dir was trained ({', '.join(f'{t}: {old.get(t)} -> {tasks.get(t)}' for t in changed)}); pass "
-                f"--override to go on with the new ones")
-    settings.write_record(directory, settings.run_record("hp-planner", {"planner": resolved},
-                                                         extra={"task_presets": tasks}))
+                f"--override to go on with the new ones"
+            )
+    settings.write_record(
+        directory, settings.run_record("hp-planner", {"planner": resolved}, extra={"task_presets": tasks})
+    )
 
 
 def _tyro_parse(argv: list[str], default: PlannerServiceConfig) -> PlannerServiceConfig:
-    return tyro.cli(PlannerServiceConfig, args=argv, default=default, prog="hp-planner",
-                    config=(tyro.conf.EnumChoicesFromValues,), description=DESCRIPTION)
+    return tyro.cli(
+        PlannerServiceConfig,
+        args=argv,
+        default=default,
+        prog="hp-planner",
+        config=(tyro.conf.EnumChoicesFromValues,),
+        description=DESCRIPTION,
+    )
 
 
 def task_presets(resolved: settings.Resolved, presets: dict[str, settings.Preset]) -> dict[str, dict]:
@@ -77,8 +92,9 @@ def task_presets(resolved: settings.Resolved, presets: dict[str, settings.Preset
         for key, value in preset.sections.get("planner", {}).items():
             where = f"{preset.origins['planner'][key]} [planner]"
             if key not in TASK_SETTINGS:
-                raise settings.ConfigError(f"{where}: {key!r} cannot be set per task (a preset's planner keys: "
-                                           f"{', '.join(TASK_SETTINGS)})")
+                raise settings.ConfigError(
+                    f"{where}: {key!r} cannot be set per task (a preset's planner keys: {', '.join(TASK_SETTINGS)})"
+                )
             checked = settings.coerce(value, keys[key].type, f"{where} {key}")
             if resolved.sources.get(key) == settings.DEFAULT:
                 values[key] = checked
@@ -87,16 +103,18 @@ def task_presets(resolved: settings.Resolved, presets: dict[str, settings.Preset
     return out
 
 
-def resolve_args(argv: list[str], file_data: dict | None = None, config_file: Path | None = None,
-                 env: str | None = None) -> settings.Resolved:
+def resolve_args(
+    argv: list[str], file_data: dict | None = None, config_file: Path | None = None, env: str | None = None
+) -> settings.Resolved:
     """The service's settings: built-in default < --config < flags, and per task its preset where neither set a key.
     `env`: the one task a launcher runs, whose preset is then a layer of the service's own settings (hp-run)."""
     if config_file is None and (path := settings.scan_flag(argv, "--config")) is not None:
         config_file = Path(path)
         file_data = settings.read_config_file(config_file)
     presets = settings.load_presets(checks={"planner": PlannerServiceConfig})
-    resolved = settings.resolve(PlannerServiceConfig, "planner", argv, _tyro_parse, presets.get(env) if env else None,
-                                config_file, file_data)
+    resolved = settings.resolve(
+        PlannerServiceConfig, "planner", argv, _tyro_parse, presets.get(env) if env else None, config_file, file_data
+    )
     try:
         parse_task_settings(resolved.config.task_settings)
         check_fail_open(resolved.config.zenoh)  # a fail-open fabric is refused before anything starts
@@ -110,7 +128,10 @@ def resolve_args(argv: list[str], file_data: dict | None = None, config_file: Pa
 
 
 def format_planner_config(resolved: settings.Resolved, header: str) -> str:
-    lines = [settings.format_config({"planner": resolved}, header), "# each task's preset, where no file or flag set the key:"]
+    lines = [
+        settings.format_config({"planner": resolved}, header),
+        "# each task's preset, where no file or flag set the key:",
+    ]
     presets = settings.load_presets()
     for task, values in resolved.config.task_presets.items():
         origin = sorted({presets[task].origins["planner"][k] for k in values})

@@ -2,14 +2,15 @@
 ingest thread then applies the episodes in arrival order: dedup by (worker, stream, seq),
 the task's planner buffers, the worker's training group. A gap in a worker's sequence numbers
 is handed to replay repair (recovery.py), which feeds what it recovers back through here."""
+
 from __future__ import annotations
 
 import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -27,6 +28,7 @@ MAX_LAST_HEARD = 100_000  # (task, worker) pairs whose last episode time is kept
 @dataclass(frozen=True)
 class MarkLost:
     """Ingest-thread order: seqs below `seq` of this worker's stream are gone for good (counted missing)."""
+
     task: str
     worker_id: str
     stream: str
@@ -36,15 +38,23 @@ class MarkLost:
 @dataclass(frozen=True)
 class Replayed:
     """An episode that came back by replay repair, not on the live path (counted apart: `replayed`)."""
+
     msg: m.EpisodeMsg
 
 
 class Ingest:
-    def __init__(self, book: TaskBook, settings_for: Callable[[str, int, float | None, float | None], PlannerSettings],
-                 max_payload_bytes: int,
-                 max_queue: int, on_qualified: Callable[[], None], on_gap: Callable[[str, str], None],
-                 max_queue_bytes: int = 256 * 2**20, goal_dim_for: Callable[[str], int | None] = lambda task: None,
-                 goals_source: Callable[[str], str] = lambda task: "its first episode") -> None:
+    def __init__(
+        self,
+        book: TaskBook,
+        settings_for: Callable[[str, int, float | None, float | None], PlannerSettings],
+        max_payload_bytes: int,
+        max_queue: int,
+        on_qualified: Callable[[], None],
+        on_gap: Callable[[str, str], None],
+        max_queue_bytes: int = 256 * 2**20,
+        goal_dim_for: Callable[[str], int | None] = lambda task: None,
+        goals_source: Callable[[str], str] = lambda task: "its first episode",
+    ) -> None:
         self.book = book
         self.settings_for = settings_for  # task, goal size, declared radius, angle -> a new task's planner settings
         # A task's goal size where the operator or the known-env table fixes it (TaskCatalog.goal_dim); None:
@@ -93,7 +103,7 @@ class Ingest:
     def _heard(self, task: str, worker_id: str) -> None:
         self.last_heard[(task, worker_id)] = time.monotonic()
         if len(self.last_heard) > MAX_LAST_HEARD:  # forget the half heard from longest ago
-            keep = sorted(self.last_heard.items(), key=lambda kv: kv[1])[len(self.last_heard) // 2:]
+            keep = sorted(self.last_heard.items(), key=lambda kv: kv[1])[len(self.last_heard) // 2 :]
             self.last_heard = dict(keep)
 
     def enqueue(self, item: m.EpisodeMsg | MarkLost, replayed: bool = False) -> None:
@@ -128,25 +138,38 @@ class Ingest:
             # episode that says otherwise cannot make itself the task's.
             want = ts.planner.s.goal_dim if ts.planner is not None else self.goal_dim_for(msg.task)
             if want is not None and want != d:
-                self.book.reject(msg.task, m.GOAL_SIZE_MISMATCH, f"episode of {msg.worker_id} has goal size {d}, "
-                                                                 f"the task's goals have {want}")
+                self.book.reject(
+                    msg.task,
+                    m.GOAL_SIZE_MISMATCH,
+                    f"episode of {msg.worker_id} has goal size {d}, the task's goals have {want}",
+                )
                 return
             radius, angle = ts.declared_thresholds(msg.info)
             if ts.planner is None:
                 ts.planner = TaskPlanner(self.settings_for(msg.task, d, radius, angle))
                 ts.bounds = GoalBounds(d)
                 s = ts.planner.s
-                log.info("new task %s: goal size %d, k %d, distance threshold %g%s, from %s", msg.task, d, s.k,
-                         s.distance_threshold,
-                         f", rotation threshold {s.rotation_threshold:g} rad" if s.rotation_threshold is not None else "",
-                         self.goals_source(msg.task))
-            if ((radius is not None and radius != ts.planner.s.distance_threshold)
-                    or (angle is not None and angle != ts.planner.s.rotation_threshold)):
+                log.info(
+                    "new task %s: goal size %d, k %d, distance threshold %g%s, from %s",
+                    msg.task,
+                    d,
+                    s.k,
+                    s.distance_threshold,
+                    f", rotation threshold {s.rotation_threshold:g} rad" if s.rotation_threshold is not None else "",
+                    self.goals_source(msg.task),
+                )
+            if (radius is not None and radius != ts.planner.s.distance_threshold) or (
+                angle is not None and angle != ts.planner.s.rotation_threshold
+            ):
                 ts.threshold_mismatch += 1  # the episode is still good; the task keeps its thresholds
             if not ts.bounds.admits(msg.achieved_goals):
                 lo, hi = ts.bounds.box()
-                self.book.reject(msg.task, m.IMPLAUSIBLE, f"achieved goals of {msg.worker_id} leave the task's plausible "
-                                                          f"range {np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()}")
+                self.book.reject(
+                    msg.task,
+                    m.IMPLAUSIBLE,
+                    f"achieved goals of {msg.worker_id} leave the task's plausible "
+                    f"range {np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()}",
+                )
                 return
             ts.bounds.observe(msg.achieved_goals)
             ts.received += 1

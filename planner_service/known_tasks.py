@@ -8,6 +8,7 @@ and thresholds from its first episode, and the planner takes at most `--max-unkn
 
 The values are what agent_worker.envs.env_info reads from each env (tests/test_planner_tasks.py checks them
 against it); the planner itself imports no env."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,9 +26,29 @@ _MAZE = TaskGoals(2, 0.45)
 _HAND = TaskGoals(7, 0.01, 0.1)  # position + quaternion; the Rotate* tasks judge orientation only
 
 KNOWN_TASKS: dict[str, TaskGoals] = {
-    **{f"{name}-v4": _FETCH for name in ("FetchReach", "FetchPush", "FetchSlide", "FetchPickAndPlace",
-                                         "RestrictedFetchPush", "RestrictedFetchPushStraight")},
+    **{
+        f"{name}-v4": _FETCH
+        for name in (
+            "FetchReach",
+            "FetchPush",
+            "FetchSlide",
+            "FetchPickAndPlace",
+            "RestrictedFetchPush",
+            "RestrictedFetchPushStraight",
+        )
+    },
     **{name: _MAZE for name in ("AntMazeU-v5", "AntMazeG-v5", "PointMazeU-v3", "PointMazeG-v3")},
-    **{f"HandManipulate{name}-v1": _HAND for name in ("Block", "BlockFull", "BlockRotateZ", "BlockRotateParallel",
-                                                      "BlockRotateXYZ", "Egg", "EggFull", "EggRotate")},
+    **{
+        f"HandManipulate{name}-v1": _HAND
+        for name in (
+            "Block",
+            "BlockFull",
+            "BlockRotateZ",
+            "BlockRotateParallel",
+            "BlockRotateXYZ",
+            "Egg",
+            "EggFull",
+            "EggRotate",
+        )
+    },
 }

@@ -17,7 +17,11 @@ def lstm_step(cell: nn.LSTMCell, x: torch.Tensor, state: tuple[torch.Tensor, tor
     if state is not None:
         gates = gates + F.linear(state[0], cell.weight_hh, cell.bias_hh)
     i, f, g, o = gates.float().chunk(4, dim=-1)
-    c = torch.sigmoid(i) * torch.tanh(g) if state is None else torch.sigmoid(f) * state[1] + torch.sigmoid(i) * torch.tanh(g)
+    c = (
+        torch.sigmoid(i) * torch.tanh(g)
+        if state is None
+        else torch.sigmoid(f) * state[1] + torch.sigmoid(i) * torch.tanh(g)
+    )
     return torch.sigmoid(o) * torch.tanh(c), c
 
 
@@ -69,10 +73,12 @@ class NumpyPlanner:
         sd = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in model.state_dict().items()}
         H = self.H = model.hidden_size
         scale = np.full(4 * H, 0.5)
-        scale[2 * H:3 * H] = 1.0  # gate order i, f, g, o; g uses tanh directly
+        scale[2 * H : 3 * H] = 1.0  # gate order i, f, g, o; g uses tanh directly
         self.enc_w = (sd["encoder.weight_ih"].T * scale).astype(np.float32)  # h0 = 0: no hidden term
         self.enc_b = ((sd["encoder.bias_ih"] + sd["encoder.bias_hh"]) * scale).astype(np.float32)
-        self.dec_w = (np.concatenate([sd["decoder.weight_ih"].T, sd["decoder.weight_hh"].T], 0) * scale).astype(np.float32)
+        self.dec_w = (np.concatenate([sd["decoder.weight_ih"].T, sd["decoder.weight_hh"].T], 0) * scale).astype(
+            np.float32
+        )
         self.dec_b = ((sd["decoder.bias_ih"] + sd["decoder.bias_hh"]) * scale).astype(np.float32)
         self.wh = sd["head.weight"].T.astype(np.float32).copy()
         self.bh = sd["head.bias"].astype(np.float32)
@@ -80,9 +86,9 @@ class NumpyPlanner:
     def _gates(self, t, c):
         H = self.H
         a = 0.5 + 0.5 * t  # i, f, (unused), o after the sigmoid identity
-        g = t[..., 2 * H:3 * H]
-        c = a[..., :H] * g if c is None else a[..., H:2 * H] * c + a[..., :H] * g
-        return a[..., 3 * H:] * np.tanh(c), c
+        g = t[..., 2 * H : 3 * H]
+        c = a[..., :H] * g if c is None else a[..., H : 2 * H] * c + a[..., :H] * g
+        return a[..., 3 * H :] * np.tanh(c), c
 
     def __call__(self, start: np.ndarray, goal: np.ndarray, k: int) -> np.ndarray:
         """start, goal: (B, d) normalised. Returns (B, k, d) means in decoding order."""

@@ -17,8 +17,9 @@ import dataclasses
 import enum
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -103,9 +104,15 @@ class PlannerSettings(PlannerHyperParams):
             self.k = 2 if self.has_quaternion else 4
 
     @classmethod
-    def for_task(cls, params: PlannerHyperParams, goal_dim: int, distance_threshold: float | None = None,
-                 rotation_threshold: float | None = None, overrides: dict[str, Any] | None = None,
-                 known: TaskGoals | None = None) -> "PlannerSettings":
+    def for_task(
+        cls,
+        params: PlannerHyperParams,
+        goal_dim: int,
+        distance_threshold: float | None = None,
+        rotation_threshold: float | None = None,
+        overrides: dict[str, Any] | None = None,
+        known: TaskGoals | None = None,
+    ) -> PlannerSettings:
         """`distance_threshold`, `rotation_threshold`: the task's own, as its first episode declared them (None:
         the service-wide ones). `known`: the task's goals from the known-env table (known_tasks.py), which win
         over what an episode declared. `overrides`: the operator's settings for this task (`--task-settings`),
@@ -136,9 +143,17 @@ class PlannerSettings(PlannerHyperParams):
 
 
 # What `--task-settings` may set for one task, and how each value is read.
-TASK_SETTINGS = {"goal_dim": int, "k": int, "strategy": Strategy, "warmup_episodes": int, "min_train_steps": int,
-                 "updates_per_episode": int, "qualify_factor": float, "distance_threshold": float,
-                 "rotation_threshold": float}
+TASK_SETTINGS = {
+    "goal_dim": int,
+    "k": int,
+    "strategy": Strategy,
+    "warmup_episodes": int,
+    "min_train_steps": int,
+    "updates_per_episode": int,
+    "qualify_factor": float,
+    "distance_threshold": float,
+    "rotation_threshold": float,
+}
 
 
 def parse_task_settings(specs: list[str]) -> dict[str, dict[str, Any]]:
@@ -156,8 +171,10 @@ def parse_task_settings(specs: list[str]) -> dict[str, dict[str, Any]]:
             name, eq, raw = item.partition("=")
             name = name.strip().replace("-", "_")
             if not eq or name not in TASK_SETTINGS:
-                raise ValueError(f"--task-settings {spec!r}: {item!r} is not field=value with a field among "
-                                 f"{', '.join(TASK_SETTINGS)}")
+                raise ValueError(
+                    f"--task-settings {spec!r}: {item!r} is not field=value with a field among "
+                    f"{', '.join(TASK_SETTINGS)}"
+                )
             try:
                 fields[name] = TASK_SETTINGS[name](raw.strip())
             except ValueError as exc:
@@ -278,7 +295,10 @@ class TaskPlanner:
             dropped, pending, done = self.counters["updates_dropped"], self.budget, self.train_steps
         snap = self._snap
         return {
-            "updates_owed": owed, "updates_done": done, "updates_dropped": dropped, "updates_pending": pending,
+            "updates_owed": owed,
+            "updates_done": done,
+            "updates_dropped": dropped,
+            "updates_pending": pending,
             "updates_per_episode": self.s.updates_per_episode,
             "updates_per_episode_made": done / self.qualified if self.qualified else None,
             "weights_behind_steps": done - (snap.version if snap is not None else 0),
@@ -368,8 +388,9 @@ class TaskPlanner:
         model mirrors them, so a restarted trainer starts from them."""
         with self.lock:  # a checkpoint may be reading the mirror
             self.model.load_state_dict({k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in params.items()})
-        self._snap = _Snapshot(NumpyPlanner(self.model), np.asarray(mean, np.float32), np.asarray(std, np.float32),
-                               version)
+        self._snap = _Snapshot(
+            NumpyPlanner(self.model), np.asarray(mean, np.float32), np.asarray(std, np.float32), version
+        )
 
     def note_trained(self, train_steps: int, spent: int, loss: float) -> None:
         """Progress the trainer process reports: its train step count, the updates it spent, its last loss."""
@@ -382,8 +403,7 @@ class TaskPlanner:
     @property
     def ready(self) -> bool:
         snap = self._snap
-        return (self.qualified >= self.s.warmup_episodes and snap is not None
-                and snap.version >= self.s.min_train_steps)
+        return self.qualified >= self.s.warmup_episodes and snap is not None and snap.version >= self.s.min_train_steps
 
     @property
     def model_version(self) -> int:
@@ -425,32 +445,43 @@ class TaskPlanner:
         if remote is not None:
             # The trainer may be a few steps past its last report: the checkpoint counts them as done.
             ahead = max(0, int(remote["train_steps"]) - st["train_steps"])
-            st.update(model=remote["model"], optim=remote["optim"], train_steps=st["train_steps"] + ahead,
-                      budget=max(0, st["budget"] - ahead))
+            st.update(
+                model=remote["model"],
+                optim=remote["optim"],
+                train_steps=st["train_steps"] + ahead,
+                budget=max(0, st["budget"] - ahead),
+            )
         return st
 
     def _state_unlocked(self) -> dict:
         return {
-            "settings_goal_dim": self.s.goal_dim, "settings_k": self.s.k,
+            "settings_goal_dim": self.s.goal_dim,
+            "settings_k": self.s.k,
             "settings_distance_threshold": float(self.s.distance_threshold),
             "settings_rotation_threshold": self.s.rotation_threshold,
             # What plan() needs besides the weights, so a checkpoint alone answers as the service did
             # (hindsight_planner.load_planner); restoring reads neither, the service's own flags win.
-            "settings_reverse_decoding": bool(self.s.reverse_decoding), "settings_clip": float(self.s.clip),
+            "settings_reverse_decoding": bool(self.s.reverse_decoding),
+            "settings_clip": float(self.s.clip),
             "model": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
             "optim": self.optim.state_dict(),
             "norm": {k: torch.as_tensor(v) for k, v in self.norm.state_dict().items()},
             "labels": torch.from_numpy(self.labels[: self.s.buffer_episodes].copy()),
             "rhos": torch.from_numpy(self.rhos.copy()),
-            "filled": int(self.filled), "ptr": int(self.ptr),
-            "train_steps": int(self.train_steps), "last_loss": float(self.last_loss),
-            "budget": int(self.budget), "counters": dict(self.counters),
+            "filled": int(self.filled),
+            "ptr": int(self.ptr),
+            "train_steps": int(self.train_steps),
+            "last_loss": float(self.last_loss),
+            "budget": int(self.budget),
+            "counters": dict(self.counters),
         }
 
     def load_state_dict(self, st: dict) -> None:
         if int(st["settings_goal_dim"]) != self.s.goal_dim or int(st["settings_k"]) != self.s.k:
-            raise ValueError(f"checkpoint is for goal_dim={st['settings_goal_dim']}, k={st['settings_k']}; "
-                             f"this planner has goal_dim={self.s.goal_dim}, k={self.s.k}")
+            raise ValueError(
+                f"checkpoint is for goal_dim={st['settings_goal_dim']}, k={st['settings_k']}; "
+                f"this planner has goal_dim={self.s.goal_dim}, k={self.s.k}"
+            )
         with self.lock:
             self.model.load_state_dict(st["model"])
             self.optim.load_state_dict(st["optim"])

@@ -9,13 +9,14 @@ others in fewer passes. (Answering in the callbacks instead, and batching there 
 another at work, measured far worse: a callback that answers a batch holds up Zenoh's receiving thread.)
 A bad request gets `reply_err` with a stable code, counted under its task (or as invalid when the task cannot
 be read). Status queries are answered in their callback."""
+
 from __future__ import annotations
 
 import collections
 import logging
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -31,9 +32,16 @@ MAX_BATCH = 256  # queries answered in one pass of the query thread
 
 
 class Queries:
-    def __init__(self, prefix: str, book: TaskBook, max_payload_bytes: int,
-                 live_workers: Callable[[], set[tuple[str, str]]], stop: threading.Event | None = None,
-                 max_pending: int = 2048, max_wait_ms: float = 25.0) -> None:
+    def __init__(
+        self,
+        prefix: str,
+        book: TaskBook,
+        max_payload_bytes: int,
+        live_workers: Callable[[], set[tuple[str, str]]],
+        stop: threading.Event | None = None,
+        max_pending: int = 2048,
+        max_wait_ms: float = 25.0,
+    ) -> None:
         self.prefix = prefix
         self.book = book
         self.max_payload_bytes = max_payload_bytes
@@ -95,8 +103,11 @@ class Queries:
                 # wait for its callback, the way back).
                 limit = self.max_wait_s if req.deadline_ms is None else 0.5e-3 * req.deadline_ms
                 if waited > limit:
-                    raise m.ProtocolError(m.OVERLOADED, f"the query waited {waited * 1e3:.0f} ms in the planner's queue "
-                                                        f"(limit {limit * 1e3:.0f} ms); ask again later")
+                    raise m.ProtocolError(
+                        m.OVERLOADED,
+                        f"the query waited {waited * 1e3:.0f} ms in the planner's queue "
+                        f"(limit {limit * 1e3:.0f} ms); ask again later",
+                    )
                 self._check(req)
                 by_task.setdefault(req.task, []).append((query, req))
             except m.ProtocolError as e:
@@ -134,8 +145,10 @@ class Queries:
             raise m.ProtocolError(m.UNKNOWN_TASK, f"no episodes of task {req.task!r} have been received")
         p = ts.planner
         if req.start.shape[0] != p.s.goal_dim:
-            raise m.ProtocolError(m.GOAL_SIZE_MISMATCH, f"task {req.task!r} has goal size {p.s.goal_dim}, "
-                                                        f"request has {req.start.shape[0]}")
+            raise m.ProtocolError(
+                m.GOAL_SIZE_MISMATCH,
+                f"task {req.task!r} has goal size {p.s.goal_dim}, request has {req.start.shape[0]}",
+            )
         if req.k is not None and req.k != p.s.k:
             raise m.ProtocolError(m.BAD_K, f"this planner is trained for k={p.s.k}, request asked k={req.k}")
 
@@ -145,13 +158,25 @@ class Queries:
         out = p.plan_many(np.stack([r.start for r in reqs]), np.stack([r.goal for r in reqs]))
         if out is None:
             ts.queries["not_ready"] += len(reqs)
-            return [codec.encode(m.SubgoalReply(ready=False, subgoals=np.zeros((0, p.s.goal_dim), np.float32),
-                                                model_version=p.model_version, train_steps=p.train_steps,
-                                                k=p.s.k))] * len(reqs)
+            return [
+                codec.encode(
+                    m.SubgoalReply(
+                        ready=False,
+                        subgoals=np.zeros((0, p.s.goal_dim), np.float32),
+                        model_version=p.model_version,
+                        train_steps=p.train_steps,
+                        k=p.s.k,
+                    )
+                )
+            ] * len(reqs)
         subgoals, version = out
         ts.queries["ok"] += len(reqs)
-        return [codec.encode(m.SubgoalReply(ready=True, subgoals=sg, model_version=version, train_steps=p.train_steps,
-                                            k=p.s.k)) for sg in subgoals]
+        return [
+            codec.encode(
+                m.SubgoalReply(ready=True, subgoals=sg, model_version=version, train_steps=p.train_steps, k=p.s.k)
+            )
+            for sg in subgoals
+        ]
 
     def answer(self, req: m.SubgoalRequest) -> bytes:
         """One request's reply bytes (raises ProtocolError): what the query thread answers, for one query."""
@@ -171,9 +196,13 @@ class Queries:
         workers = sorted(f"{t}/{w}" for t, w in self.live_workers())
         tasks = {t: ts.stats() for t, ts in list(self.book.tasks.items())}
         rss = rss_mib()
-        return m.StatusReply(tasks=tasks, workers=workers, uptime_s=round(time.monotonic() - self.started, 3),
-                             invalid=dict(self.book.invalid),
-                             memory={"rss_mib": None if rss is None else round(rss, 1), **self.memory})
+        return m.StatusReply(
+            tasks=tasks,
+            workers=workers,
+            uptime_s=round(time.monotonic() - self.started, 3),
+            invalid=dict(self.book.invalid),
+            memory={"rss_mib": None if rss is None else round(rss, 1), **self.memory},
+        )
 
     def on_status_query(self, query: zenoh.Query) -> None:
         try:
@@ -197,12 +226,19 @@ class Queries:
             groups = "".join(f" group {gid} {len(g['members'])}/{g['size']}" for gid, g in st["groups"].items())
             tr = st["training"]
             # Training that falls behind says so: the updates per episode it made, and what the cap dropped.
-            behind = "" if not tr or not tr["updates_dropped"] else (
-                f" behind: {tr['updates_per_episode_made']:.1f}/{tr['updates_per_episode']} updates per episode, "
-                f"{tr['updates_dropped']} dropped")
-            parts.append(f"{t}: eps {st['episodes_received']} qual {st['qualified']} buf {st['buffer_fill']} "
-                         f"steps {st['train_steps']} loss {loss} ready {st['ready']} rej {st['rejected_total']} "
-                         f"dup {st['duplicates']} miss {st['missing']} replayed {st['replayed']}{behind}{groups}")
+            behind = (
+                ""
+                if not tr or not tr["updates_dropped"]
+                else (
+                    f" behind: {tr['updates_per_episode_made']:.1f}/{tr['updates_per_episode']} updates per episode, "
+                    f"{tr['updates_dropped']} dropped"
+                )
+            )
+            parts.append(
+                f"{t}: eps {st['episodes_received']} qual {st['qualified']} buf {st['buffer_fill']} "
+                f"steps {st['train_steps']} loss {loss} ready {st['ready']} rej {st['rejected_total']} "
+                f"dup {st['duplicates']} miss {st['missing']} replayed {st['replayed']}{behind}{groups}"
+            )
         return f"status: workers {len(self.live_workers())}; " + ("; ".join(parts) if parts else "no tasks yet")
 
     def _error(self, query: zenoh.Query, code: str, message: str) -> None:

@@ -7,14 +7,15 @@
   gap shows up in its sequence numbers and, for quiet workers, every `repair_interval_s`.
   A gap that several replays do not fill is given up and counted as missing.
 """
+
 from __future__ import annotations
 
 import logging
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import zenoh
 
@@ -38,9 +39,15 @@ class UnusableCheckpoint(Exception):
 
 
 class Checkpoints:
-    def __init__(self, root: Path | None, book: TaskBook, ingest_lock: threading.Lock, keep_snapshots: bool,
-                 settings_for: Callable[[str, int, float | None, float | None], PlannerSettings],
-                 goal_dim_for: Callable[[str], int | None] = lambda task: None) -> None:
+    def __init__(
+        self,
+        root: Path | None,
+        book: TaskBook,
+        ingest_lock: threading.Lock,
+        keep_snapshots: bool,
+        settings_for: Callable[[str, int, float | None, float | None], PlannerSettings],
+        goal_dim_for: Callable[[str], int | None] = lambda task: None,
+    ) -> None:
         self.root = root
         self.book = book
         self.ingest_lock = ingest_lock
@@ -68,8 +75,12 @@ class Checkpoints:
                     aside = ckpt.set_aside(path).name
                 except OSError as move_error:
                     aside = f"nowhere ({move_error})"
-                log.error("could not restore the checkpoint of task %s: %s. Moved to %s; the task starts fresh",
-                          task, e, aside)
+                log.error(
+                    "could not restore the checkpoint of task %s: %s. Moved to %s; the task starts fresh",
+                    task,
+                    e,
+                    aside,
+                )
                 continue
             p = ts.planner
             log.info("restored %s: buffer %d, train steps %d, qualified %d", task, p.filled, p.train_steps, p.qualified)
@@ -80,20 +91,29 @@ class Checkpoints:
             saved = state["planner"]
             goal_dim = int(saved["settings_goal_dim"])
         except Exception as e:
-            raise UnusableCheckpoint(f"{path} is not a readable planner checkpoint "
-                                     f"({type(e).__name__}: {str(e)[:200]})") from None
+            raise UnusableCheckpoint(
+                f"{path} is not a readable planner checkpoint ({type(e).__name__}: {str(e)[:200]})"
+            ) from None
         want = self.goal_dim_for(task)
         if want is not None and want != goal_dim:
-            raise UnusableCheckpoint(f"{path} has goal size {goal_dim}, but {task}'s goals have {want} (the known-env "
-                                     f"table or --task-settings): the task was squatted by a wrong first episode")
+            raise UnusableCheckpoint(
+                f"{path} has goal size {goal_dim}, but {task}'s goals have {want} (the known-env "
+                f"table or --task-settings): the task was squatted by a wrong first episode"
+            )
         # Older checkpoints have no thresholds of their own: they keep the service-wide ones. A known task's come
         # from the table (settings_for), whatever its checkpoint was made with.
         radius, angle = saved.get("settings_distance_threshold"), saved.get("settings_rotation_threshold")
         p = TaskPlanner(self.settings_for(task, goal_dim, radius, angle))
         if radius is not None and (radius, angle) != (p.s.distance_threshold, p.s.rotation_threshold):
-            log.warning("checkpoint of %s was made with distance threshold %s, rotation threshold %s; it goes on "
-                        "with the task's own, %s and %s", task, radius, angle, p.s.distance_threshold,
-                        p.s.rotation_threshold)
+            log.warning(
+                "checkpoint of %s was made with distance threshold %s, rotation threshold %s; it goes on "
+                "with the task's own, %s and %s",
+                task,
+                radius,
+                angle,
+                p.s.distance_threshold,
+                p.s.rotation_threshold,
+            )
         try:
             p.load_state_dict(saved)
             bounds = GoalBounds(p.s.goal_dim)
@@ -101,11 +121,16 @@ class Checkpoints:
                 bounds.load(state["bounds"])
             tracker = SeqTracker()
             tracker.load(state["tracker"])
-            counts = (int(state["received"]), int(state["duplicates"]), int(state.get("replayed", 0)),
-                      Counter({k: int(v) for k, v in state["rejected"].items()}))
+            counts = (
+                int(state["received"]),
+                int(state["duplicates"]),
+                int(state.get("replayed", 0)),
+                Counter({k: int(v) for k, v in state["rejected"].items()}),
+            )
         except Exception as e:
-            raise UnusableCheckpoint(f"{path} does not fit {task}'s planner ({type(e).__name__}: "
-                                     f"{str(e)[:200]})") from None
+            raise UnusableCheckpoint(
+                f"{path} does not fit {task}'s planner ({type(e).__name__}: {str(e)[:200]})"
+            ) from None
         ts = self.book.create(task)
         ts.planner, ts.bounds, ts.tracker = p, bounds, tracker
         ts.received, ts.duplicates, ts.replayed, ts.rejected = counts  # older checkpoints did not count `replayed`
@@ -117,9 +142,16 @@ class Checkpoints:
             return
         remote = ts.planner.fetch_remote_state()  # a trainer process's answer: not under the ingest lock
         with self.ingest_lock:
-            state = {"planner": ts.planner.state_dict(remote), "tracker": ts.tracker.state(), "received": ts.received,
-                     "duplicates": ts.duplicates, "replayed": ts.replayed, "rejected": dict(ts.rejected), "task": ts.task,
-                     "bounds": ts.bounds.state()}
+            state = {
+                "planner": ts.planner.state_dict(remote),
+                "tracker": ts.tracker.state(),
+                "received": ts.received,
+                "duplicates": ts.duplicates,
+                "replayed": ts.replayed,
+                "rejected": dict(ts.rejected),
+                "task": ts.task,
+                "bounds": ts.bounds.state(),
+            }
         path = ckpt.save(self.root, ts.task, state)
         ts.last_ckpt_step = state["planner"]["train_steps"]
         if self.keep_snapshots:
@@ -130,8 +162,15 @@ class Checkpoints:
 class Repair:
     """Worker presence (liveliness tokens) and the replay-repair thread."""
 
-    def __init__(self, prefix: str, book: TaskBook, ingest: Ingest, repair_interval_s: float,
-                 max_payload_bytes: int, stop: threading.Event) -> None:
+    def __init__(
+        self,
+        prefix: str,
+        book: TaskBook,
+        ingest: Ingest,
+        repair_interval_s: float,
+        max_payload_bytes: int,
+        stop: threading.Event,
+    ) -> None:
         self.prefix = prefix
         self.book = book
         self.ingest = ingest
@@ -186,8 +225,11 @@ class Repair:
                 last_sweep = now
                 # Workers whose episodes are flowing need no sweep: a loss among them shows up as a hole (which
                 # triggers a repair) when the next one arrives. Sweep the quiet ones, for losses at the tail.
-                due |= {tw for tw in self.live_workers()
-                        if now - self.ingest.last_heard.get(tw, 0.0) >= self.repair_interval_s}
+                due |= {
+                    tw
+                    for tw in self.live_workers()
+                    if now - self.ingest.last_heard.get(tw, 0.0) >= self.repair_interval_s
+                }
             for task, wid in due:
                 if self.stop.is_set():
                     return
@@ -218,8 +260,12 @@ class Repair:
                 log.warning("gave up on seqs %d..%d of %s/%s", from_seq, holes_above - 1, task, worker_id)
                 return 0
         payload = codec.encode(m.ReplayRequest(from_seq=from_seq, max_count=m.MAX_REPLAY_EPISODES, stream=stream))
-        replies = self.session.get(keys.replay_key(self.prefix, task, worker_id), payload=payload, timeout=2.0,
-                                   consolidation=zenoh.ConsolidationMode.NONE)
+        replies = self.session.get(
+            keys.replay_key(self.prefix, task, worker_id),
+            payload=payload,
+            timeout=2.0,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
         got, first_seq, first_stream, read = 0, None, None, 0
         for r in replies:
             if r.ok is None:

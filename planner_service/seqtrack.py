@@ -98,8 +98,7 @@ class SeqTracker:
         return sum(st.jumps for st in self.streams.values())
 
     def state(self) -> dict:
-        return {"clock": self._clock,
-                "streams": [[w, s, *st.state()] for (w, s), st in self.streams.items()]}
+        return {"clock": self._clock, "streams": [[w, s, *st.state()] for (w, s), st in self.streams.items()]}
 
     def load(self, st: dict) -> None:
         self._clock = int(st["clock"])

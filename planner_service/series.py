@@ -5,6 +5,7 @@ buffer fill, train steps and train steps per second, the updates per qualified e
 cap dropped, how far the served weights lag the trainer (steps and seconds), whether it plans, and the subgoal
 queries answered, by outcome (ok, not_ready, error:<code>). The x-axis (step) is the task's episodes received,
 which a restored checkpoint carries on, as the workers' curves run over their episodes."""
+
 from __future__ import annotations
 
 import logging

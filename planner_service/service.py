@@ -12,6 +12,7 @@ checkpoint thread saves each task every `checkpoint_every` train steps); with `-
 training thread trains and checkpoints here; one repair thread asks live workers to replay episodes the
 service has not seen.
 """
+
 from __future__ import annotations
 
 import logging
@@ -50,29 +51,56 @@ class PlannerService:
         self.train_wake = threading.Event()
         # Per task: its preset's settings, then --task-settings over them. ValueError names a bad spec.
         explicit = parse_task_settings(config.task_settings)
-        self.task_settings = {task: {**config.task_presets.get(task, {}), **explicit.get(task, {})}
-                              for task in {*config.task_presets, *explicit}}
+        self.task_settings = {
+            task: {**config.task_presets.get(task, {}), **explicit.get(task, {})}
+            for task in {*config.task_presets, *explicit}
+        }
         self.catalog = TaskCatalog(config.planner, self.task_settings)
         self.book = TaskBook(config.max_tasks, config.max_unknown_tasks, self.catalog.declared)
         self.compute = resolve_compute(config.device, config.precision, auto_bf16=PLANNER_KEEPS_FP32)
-        self.ingest = Ingest(self.book, self._settings, config.max_payload_bytes, config.max_queue,
-                             on_qualified=self.train_wake.set, on_gap=lambda task, wid: self.repair.request(task, wid),
-                             max_queue_bytes=config.max_queue_bytes, goal_dim_for=self.catalog.goal_dim,
-                             goals_source=self.catalog.source)
-        self.repair = Repair(self.prefix, self.book, self.ingest, config.repair_interval_s, config.max_payload_bytes,
-                             self.stop)
-        self.checkpoints = Checkpoints(config.checkpoint_dir, self.book, self.ingest.lock, config.keep_snapshots,
-                                       self._settings, self.catalog.goal_dim)
-        self.queries = Queries(self.prefix, self.book, config.max_payload_bytes, self.repair.live_workers, self.stop,
-                               config.max_pending_queries, config.max_query_wait_ms)
-        self.trainer = (TrainerProcess(self.book, config.num_threads, config.log_level, config.trainer_priority)
-                        if config.trainer == "process" else None)
+        self.ingest = Ingest(
+            self.book,
+            self._settings,
+            config.max_payload_bytes,
+            config.max_queue,
+            on_qualified=self.train_wake.set,
+            on_gap=lambda task, wid: self.repair.request(task, wid),
+            max_queue_bytes=config.max_queue_bytes,
+            goal_dim_for=self.catalog.goal_dim,
+            goals_source=self.catalog.source,
+        )
+        self.repair = Repair(
+            self.prefix, self.book, self.ingest, config.repair_interval_s, config.max_payload_bytes, self.stop
+        )
+        self.checkpoints = Checkpoints(
+            config.checkpoint_dir,
+            self.book,
+            self.ingest.lock,
+            config.keep_snapshots,
+            self._settings,
+            self.catalog.goal_dim,
+        )
+        self.queries = Queries(
+            self.prefix,
+            self.book,
+            config.max_payload_bytes,
+            self.repair.live_workers,
+            self.stop,
+            config.max_pending_queries,
+            config.max_query_wait_ms,
+        )
+        self.trainer = (
+            TrainerProcess(self.book, config.num_threads, config.log_level, config.trainer_priority)
+            if config.trainer == "process"
+            else None
+        )
         self.series: PlannerSeries | None = None
         if config.tensorboard and (config.tensorboard_dir or config.checkpoint_dir):
             self.series = PlannerSeries(Path(config.tensorboard_dir or Path(config.checkpoint_dir) / "tb"))
         elif config.tensorboard:
-            log.warning("no TensorBoard series: give --tensorboard-dir or --checkpoint-dir (--no-tensorboard: none "
-                        "wanted)")
+            log.warning(
+                "no TensorBoard series: give --tensorboard-dir or --checkpoint-dir (--no-tensorboard: none wanted)"
+            )
         self.session: zenoh.Session | None = None
         self._decl: list = []
         self._threads: list[threading.Thread] = []
@@ -81,8 +109,9 @@ class PlannerService:
     def tasks(self) -> dict[str, TaskState]:
         return self.book.tasks
 
-    def _settings(self, task: str, goal_dim: int, distance_threshold: float | None = None,
-                  rotation_threshold: float | None = None) -> PlannerSettings:
+    def _settings(
+        self, task: str, goal_dim: int, distance_threshold: float | None = None, rotation_threshold: float | None = None
+    ) -> PlannerSettings:
         s = self.catalog.settings(task, goal_dim, distance_threshold, rotation_threshold)
         s.precision, s.device = self.compute.precision, self.compute.device
         return s
@@ -138,28 +167,39 @@ class PlannerService:
         self.checkpoints.restore()
         if self.trainer is not None:
             self.trainer.start()  # before the Zenoh session and the threads: see TrainerProcess.start
-        self.session = self.repair.session = zenoh.open(make_zenoh_config(self.cfg.zenoh, self.cfg.prefix,
-                                                                              self.cfg.max_payload_bytes))
+        self.session = self.repair.session = zenoh.open(
+            make_zenoh_config(self.cfg.zenoh, self.cfg.prefix, self.cfg.max_payload_bytes)
+        )
         s, p = self.session, self.prefix
         self._decl.append(s.declare_subscriber(keys.all_episodes_key(p), self.on_episode))
         self._decl.append(s.declare_queryable(keys.all_subgoals_key(p), self.queries.on_subgoal_query))
         self._decl.append(s.declare_queryable(keys.status_key(p), self.queries.on_status_query))
-        self._decl.append(s.liveliness().declare_subscriber(keys.worker_presence_pattern(p), self.repair.on_presence,
-                                                            history=True))
-        loops = [("ingest", self.ingest.run), ("queries", self.queries.run), ("repair", self.repair.run),
-                 ("checkpoint", self._checkpoint_loop) if self.trainer is not None else ("train", self._train_loop)]
+        self._decl.append(
+            s.liveliness().declare_subscriber(keys.worker_presence_pattern(p), self.repair.on_presence, history=True)
+        )
+        loops = [
+            ("ingest", self.ingest.run),
+            ("queries", self.queries.run),
+            ("repair", self.repair.run),
+            ("checkpoint", self._checkpoint_loop) if self.trainer is not None else ("train", self._train_loop),
+        ]
         for name, fn in loops:
             t = threading.Thread(target=fn, name=f"hp-{name}", daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("planner service up: mode %s, listen %s, connect %s, prefix %s, k %s, strategy %s, warm-up %d, "
-                 "training in %s, %s", self.cfg.zenoh.mode, listened_endpoints(self.cfg.zenoh) or "none",
-                 self.cfg.zenoh.connect, p,
-                 self.cfg.planner.k if self.cfg.planner.k is not None else "per task (2 for 7-D goals, else 4)",
-                 self.cfg.planner.strategy.value,
-                 self.cfg.planner.warmup_episodes,
-                 f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread",
-                 self.compute.describe())
+        log.info(
+            "planner service up: mode %s, listen %s, connect %s, prefix %s, k %s, strategy %s, warm-up %d, "
+            "training in %s, %s",
+            self.cfg.zenoh.mode,
+            listened_endpoints(self.cfg.zenoh) or "none",
+            self.cfg.zenoh.connect,
+            p,
+            self.cfg.planner.k if self.cfg.planner.k is not None else "per task (2 for 7-D goals, else 4)",
+            self.cfg.planner.strategy.value,
+            self.cfg.planner.warmup_episodes,
+            f"trainer process {self.trainer.pid}" if self.trainer is not None else "a thread",
+            self.compute.describe(),
+        )
         if self.series is not None:
             log.info("TensorBoard series in %s (tensorboard --logdir %s)", self.series.log_dir, self.series.log_dir)
 

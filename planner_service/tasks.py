@@ -2,6 +2,7 @@
 
 The book is shared by the service's parts: ingest writes it, queries and status read it,
 recovery saves and restores it. Counters only grow; nothing a worker sends goes uncounted."""
+
 from __future__ import annotations
 
 import logging
@@ -12,9 +13,9 @@ from collections import Counter, OrderedDict
 from collections.abc import Callable
 from typing import Any
 
-from planner_service.plausible import GoalBounds
 from planner_service.known_tasks import KNOWN_TASKS, TaskGoals
 from planner_service.planner import PlannerHyperParams, PlannerSettings, TaskPlanner
+from planner_service.plausible import GoalBounds
 from planner_service.seqtrack import SeqTracker
 from protocol import keys
 
@@ -113,11 +114,14 @@ class TaskState:
             "rotation_threshold": p.s.rotation_threshold if p else None,
             "bad_threshold_info": self.bad_threshold_info,
             "threshold_mismatch": self.threshold_mismatch,
-            "goal_bounds": None if self.bounds is None or not self.bounds.learned else
-            [[float(a), float(b)] for a, b in zip(*self.bounds.box())],
+            "goal_bounds": None
+            if self.bounds is None or not self.bounds.learned
+            else [[float(a), float(b)] for a, b in zip(*self.bounds.box())],
             "queries": dict(self.queries),
-            "groups": {gid: {"size": g["size"], "members": dict(sorted(g["members"].items(), key=lambda wr: wr[1]))}
-                       for gid, g in self.groups.items()},
+            "groups": {
+                gid: {"size": g["size"], "members": dict(sorted(g["members"].items(), key=lambda wr: wr[1]))}
+                for gid, g in self.groups.items()
+            },
             "bad_group_info": self.bad_group_info,
         }
 
@@ -128,8 +132,12 @@ class TaskCatalog:
     table, else what its first episode declared, else the service-wide ones. A task the operator named (in
     the table or in `--task-settings`) is declared; the rest are unknown, and capped (TaskBook)."""
 
-    def __init__(self, params: PlannerHyperParams, task_settings: dict[str, dict[str, Any]] | None = None,
-                 known: dict[str, TaskGoals] = KNOWN_TASKS) -> None:
+    def __init__(
+        self,
+        params: PlannerHyperParams,
+        task_settings: dict[str, dict[str, Any]] | None = None,
+        known: dict[str, TaskGoals] = KNOWN_TASKS,
+    ) -> None:
         self.params = params
         self.task_settings = task_settings or {}
         self.known = known
@@ -151,10 +159,17 @@ class TaskCatalog:
             return "--task-settings"
         return "the known-env table" if task in self.known else "its first episode (unknown task)"
 
-    def settings(self, task: str, goal_dim: int, distance_threshold: float | None = None,
-                 rotation_threshold: float | None = None) -> PlannerSettings:
-        return PlannerSettings.for_task(self.params, goal_dim, distance_threshold, rotation_threshold,
-                                        self.task_settings.get(task), self.known.get(task))
+    def settings(
+        self, task: str, goal_dim: int, distance_threshold: float | None = None, rotation_threshold: float | None = None
+    ) -> PlannerSettings:
+        return PlannerSettings.for_task(
+            self.params,
+            goal_dim,
+            distance_threshold,
+            rotation_threshold,
+            self.task_settings.get(task),
+            self.known.get(task),
+        )
 
 
 class TaskBook:
@@ -168,8 +183,12 @@ class TaskBook:
     LOG_FIRST = 5
     LOG_EVERY_S = 10.0
 
-    def __init__(self, max_tasks: int = 64, max_unknown_tasks: int | None = None,
-                 declared: Callable[[str], bool] = lambda task: False) -> None:
+    def __init__(
+        self,
+        max_tasks: int = 64,
+        max_unknown_tasks: int | None = None,
+        declared: Callable[[str], bool] = lambda task: False,
+    ) -> None:
         self.tasks: dict[str, TaskState] = {}
         self.max_tasks = max_tasks
         self.max_unknown_tasks = max_unknown_tasks  # None: no cap of their own
@@ -203,10 +222,15 @@ class TaskBook:
         """Why a new task of this name cannot be made (None: it can)."""
         if len(self.tasks) >= self.max_tasks:
             return f"the planner serves {self.max_tasks} tasks already (--max-tasks)"
-        if self.max_unknown_tasks is not None and not self.declared(task) and \
-                self.unknown_tasks() >= self.max_unknown_tasks:
-            return (f"{task!r} is neither a known env nor in --task-settings, and the planner serves "
-                    f"{self.max_unknown_tasks} such tasks already (--max-unknown-tasks)")
+        if (
+            self.max_unknown_tasks is not None
+            and not self.declared(task)
+            and self.unknown_tasks() >= self.max_unknown_tasks
+        ):
+            return (
+                f"{task!r} is neither a known env nor in --task-settings, and the planner serves "
+                f"{self.max_unknown_tasks} such tasks already (--max-unknown-tasks)"
+            )
         return None
 
     def reject(self, task: str | None, code: str, message: str) -> None:
@@ -218,9 +242,16 @@ class TaskBook:
             self.invalid[code] += 1
         if self._logged[code] < self.LOG_FIRST:
             self._logged[code] += 1
-            more = " (further ones of this code are summed every %.0f s)" if self._logged[code] == self.LOG_FIRST else ""
-            log.warning("rejected (task %s): %s: %s" + more, ascii(task), code, ascii(message[:300]),
-                        *([self.LOG_EVERY_S] if more else []))
+            more = (
+                " (further ones of this code are summed every %.0f s)" if self._logged[code] == self.LOG_FIRST else ""
+            )
+            log.warning(
+                "rejected (task %s): %s: %s" + more,
+                ascii(task),
+                code,
+                ascii(message[:300]),
+                *([self.LOG_EVERY_S] if more else []),
+            )
         else:
             self._unlogged[code] += 1
         self.log_summary()
@@ -230,7 +261,10 @@ class TaskBook:
         now = time.monotonic()
         if self._unlogged and (force or now - self._last_summary >= self.LOG_EVERY_S):
             counts, self._unlogged = self._unlogged, Counter()
-            log.warning("rejected in the last %.0f s: %s", now - self._last_summary,
-                        ", ".join(f"{c} {n}" for c, n in sorted(counts.items())))
+            log.warning(
+                "rejected in the last %.0f s: %s",
+                now - self._last_summary,
+                ", ".join(f"{c} {n}" for c, n in sorted(counts.items())),
+            )
         if force or now - self._last_summary >= self.LOG_EVERY_S:
             self._last_summary = now

@@ -22,6 +22,7 @@ as the checkpoints do. No pickle.
     trainer -> service: hello, weights {task, version, params, mean, std}, trained {task, train_steps, spent,
                         loss}, state {task, id, state}
 """
+
 from __future__ import annotations
 
 import argparse
@@ -135,8 +136,19 @@ class TrainerProcess:
         if fork:
             proc = _ForkedChild(mine, theirs, self.num_threads, self.priority)
         else:
-            cmd = [sys.executable, "-m", "planner_service.trainer", "--fd", str(theirs.fileno()),
-                   "--num-threads", str(self.num_threads), "--log-level", self.log_level, "--priority", self.priority]
+            cmd = [
+                sys.executable,
+                "-m",
+                "planner_service.trainer",
+                "--fd",
+                str(theirs.fileno()),
+                "--num-threads",
+                str(self.num_threads),
+                "--log-level",
+                self.log_level,
+                "--priority",
+                self.priority,
+            ]
             proc = subprocess.Popen(cmd, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
         theirs.close()
         with self._send_lock:
@@ -144,8 +156,12 @@ class TrainerProcess:
             self._attached = set()  # the new child knows no task yet: the send loop attaches them all again
             self._trained = set()
             self._child_up.clear()
-        log.info("trainer process %d started (%s, %s priority)", proc.pid, "forked" if fork else "a fresh interpreter",
-                 self.priority)
+        log.info(
+            "trainer process %d started (%s, %s priority)",
+            proc.pid,
+            "forked" if fork else "a fresh interpreter",
+            self.priority,
+        )
 
     def _send(self, obj: dict) -> None:
         data = _pack(obj)
@@ -174,15 +190,20 @@ class TrainerProcess:
                 p.trainer = {"where": "process", "pid": self.pid, "restarts": self.restarts, "up": False}
                 if self._child_up.is_set():  # after the assignment: a hello in between marks this dict, or is seen
                     p.trainer = {**p.trainer, "up": True}
-                self._send({"op": "attach", "task": task, "settings": settings_to_dict(p.s),
-                            "state": _tensors(state)})
+                self._send({"op": "attach", "task": task, "settings": settings_to_dict(p.s), "state": _tensors(state)})
                 self._attached.add(task)
                 continue
             rows = p.take_outbox()
             if rows:
-                self._send({"op": "rows", "task": task, "rows": _arr(np.stack([r for r, _, _ in rows])),
-                            "rhos": _arr(np.array([rho for _, rho, _ in rows], np.float32)),
-                            "updates": int(sum(n for _, _, n in rows))})
+                self._send(
+                    {
+                        "op": "rows",
+                        "task": task,
+                        "rows": _arr(np.stack([r for r, _, _ in rows])),
+                        "rhos": _arr(np.array([rho for _, rho, _ in rows], np.float32)),
+                        "updates": int(sum(n for _, _, n in rows)),
+                    }
+                )
 
     def _recv_loop(self) -> None:
         # Reads until the child's end closes, stopping or not: a child blocked on a full socket never stops.
@@ -209,8 +230,12 @@ class TrainerProcess:
                 if ts.planner is not None and ts.planner.trainer.get("pid") == self.pid:
                     ts.planner.trainer = {**ts.planner.trainer, "up": True}
         elif op == "weights" and p is not None:
-            p.install_snapshot({k: _unarr(v) for k, v in msg["params"].items()}, _unarr(msg["mean"]),
-                               _unarr(msg["std"]), int(msg["version"]))
+            p.install_snapshot(
+                {k: _unarr(v) for k, v in msg["params"].items()},
+                _unarr(msg["mean"]),
+                _unarr(msg["std"]),
+                int(msg["version"]),
+            )
         elif op == "trained" and p is not None:
             p.note_trained(msg["train_steps"], msg["spent"], msg["loss"])
             self._trained.add(msg["task"])
@@ -229,8 +254,12 @@ class TrainerProcess:
                 self._proc.kill()
                 code = self._proc.wait()
         self.restarts += 1
-        log.error("trainer process %s died (exit code %s); starting another from the service's state (restart %d)",
-                  self.pid, code, self.restarts)
+        log.error(
+            "trainer process %s died (exit code %s); starting another from the service's state (restart %d)",
+            self.pid,
+            code,
+            self.restarts,
+        )
         for waiter in list(self._waiting.values()):
             waiter[0].set()  # a checkpoint waiting for its state falls back to this side's
         time.sleep(RESTART_BACKOFF_S)
@@ -355,8 +384,16 @@ class _TrainerSide(TaskPlanner):
     def publish(self) -> None:
         super().publish()  # this side's snapshot marks what was published (train_step() publishes when it has none)
         params, mean, std = self.weights()
-        self.send({"op": "weights", "task": self.task, "version": self.train_steps,
-                   "params": {k: _arr(v) for k, v in params.items()}, "mean": _arr(mean), "std": _arr(std)})
+        self.send(
+            {
+                "op": "weights",
+                "task": self.task,
+                "version": self.train_steps,
+                "params": {k: _arr(v) for k, v in params.items()},
+                "mean": _arr(mean),
+                "std": _arr(std),
+            }
+        )
         self.sent_version = self.train_steps
 
 
@@ -383,8 +420,14 @@ def serve(conn: Connection) -> None:
                 tasks[msg["task"]].add_rows(_unarr(msg["rows"]), _unarr(msg["rhos"]), msg["updates"])
             elif op == "state" and msg["task"] in tasks:
                 st = tasks[msg["task"]].state_dict()
-                send({"op": "state", "task": msg["task"], "id": msg["id"],
-                      "state": _tensors({k: st[k] for k in ("model", "optim", "train_steps")})})
+                send(
+                    {
+                        "op": "state",
+                        "task": msg["task"],
+                        "id": msg["id"],
+                        "state": _tensors({k: st[k] for k in ("model", "optim", "train_steps")}),
+                    }
+                )
             busy = any(p.budget > 0 for p in tasks.values())
         for task, p in tasks.items():
             n = p.available_budget(TRAIN_CHUNK)
@@ -394,8 +437,7 @@ def serve(conn: Connection) -> None:
             if n == 0 and p.filled and p.sent_version != p.train_steps:
                 p.publish()  # idle: let the served weights catch up with the last steps
             if n:
-                send({"op": "trained", "task": task, "train_steps": p.train_steps, "spent": n,
-                      "loss": p.last_loss})
+                send({"op": "trained", "task": task, "train_steps": p.train_steps, "spent": n, "loss": p.last_loss})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,10 +33,18 @@ class Plan:
 
 
 class PlannerClient:
-    def __init__(self, session: zenoh.Session, task: str, *, prefix: str = "hp", worker_id: str | None = None,
-                 timeout_s: float = 0.05, episode_cache_size: int = 10_000,
-                 max_payload_bytes: int = codec.DEFAULT_MAX_PAYLOAD_BYTES,
-                 plausible: Callable[[np.ndarray], bool] | None = None):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        task: str,
+        *,
+        prefix: str = "hp",
+        worker_id: str | None = None,
+        timeout_s: float = 0.05,
+        episode_cache_size: int = 10_000,
+        max_payload_bytes: int = codec.DEFAULT_MAX_PAYLOAD_BYTES,
+        plausible: Callable[[np.ndarray], bool] | None = None,
+    ):
         self.session = session
         self.task = keys.check_chunk(task, "task")
         self.prefix = keys.check_prefix(prefix)
@@ -45,9 +53,17 @@ class PlannerClient:
         self.stream = secrets.token_hex(4)  # one per client instance: a restarted worker starts a new stream
         # error.bad_reply: replies that are no answer to their request (not a reply message, subgoals of another
         # shape, NaN, outside `plausible`), from whatever answered on the subgoal key; the query goes on without.
-        self.counters: dict[str, int] = {"ok": 0, "not_ready": 0, "timeout": 0, "error": 0, "no_reply": 0,
-                                         "published": 0, "replayed": 0, "replay_wildcard_ignored": 0,
-                                         "error.bad_reply": 0}
+        self.counters: dict[str, int] = {
+            "ok": 0,
+            "not_ready": 0,
+            "timeout": 0,
+            "error": 0,
+            "no_reply": 0,
+            "published": 0,
+            "replayed": 0,
+            "replay_wildcard_ignored": 0,
+            "error.bad_reply": 0,
+        }
         self.last_error: m.ErrorReply | None = None
         # Whether a reply's subgoals (k, goal size) lie where this task's goals can be (the worker's learned box);
         # None: any finite values.
@@ -67,9 +83,11 @@ class PlannerClient:
     def _announce(self, worker_id: str) -> None:
         self.worker_id = worker_id
         self._token = self.session.liveliness().declare_token(
-            keys.worker_presence_key(self.prefix, self.task, worker_id))
-        self._replay_q = self.session.declare_queryable(keys.replay_key(self.prefix, self.task, worker_id),
-                                                        self._on_replay)
+            keys.worker_presence_key(self.prefix, self.task, worker_id)
+        )
+        self._replay_q = self.session.declare_queryable(
+            keys.replay_key(self.prefix, self.task, worker_id), self._on_replay
+        )
 
     def _on_replay(self, query: zenoh.Query) -> None:
         try:
@@ -96,12 +114,14 @@ class PlannerClient:
             log.warning("replay query failed: %s", e)
 
     # ------------------------------------------------------------ subgoals
-    def plan(self, start: np.ndarray, goal: np.ndarray, k: int | None = None,
-             timeout_s: float | None = None) -> Plan | None:
+    def plan(
+        self, start: np.ndarray, goal: np.ndarray, k: int | None = None, timeout_s: float | None = None
+    ) -> Plan | None:
         return self.plan_many(np.asarray(start)[None], np.asarray(goal)[None], k=k, timeout_s=timeout_s)[0]
 
-    def plan_many(self, starts: np.ndarray, goals: np.ndarray, k: int | None = None,
-                  timeout_s: float | None = None) -> list[Plan | None]:
+    def plan_many(
+        self, starts: np.ndarray, goals: np.ndarray, k: int | None = None, timeout_s: float | None = None
+    ) -> list[Plan | None]:
         starts = np.atleast_2d(np.asarray(starts, np.float32))
         goals = np.atleast_2d(np.asarray(goals, np.float32))
         if starts.shape != goals.shape:
@@ -176,13 +196,14 @@ class PlannerClient:
         sg = msg.subgoals
         want_k = k if k is not None else msg.k
         if not 1 <= want_k <= codec.MAX_K or sg.shape != (want_k, goal_dim):
-            return (f"subgoals of shape {list(sg.shape)} for a request of goal size {goal_dim} and k "
-                    f"{k if k is not None else 'unset'} (the reply says k {msg.k})")
+            return (
+                f"subgoals of shape {list(sg.shape)} for a request of goal size {goal_dim} and k "
+                f"{k if k is not None else 'unset'} (the reply says k {msg.k})"
+            )
         if not np.isfinite(sg).all():
             return "subgoals contain NaN or inf"
         if self.plausible is not None and not self.plausible(sg):
-            return (f"subgoals outside the task's plausible goals (largest magnitude "
-                    f"{float(np.abs(sg).max()):.3g})")
+            return f"subgoals outside the task's plausible goals (largest magnitude {float(np.abs(sg).max()):.3g})"
         return None
 
     def _bad_reply(self, why: str) -> None:
@@ -190,8 +211,12 @@ class PlannerClient:
         self.last_error = m.ErrorReply(code="bad_reply", message=why)
         # Logged the first times and then every 1,000th: a rogue queryable answers every query.
         if n <= 5 or n % 1000 == 0:
-            log.warning("bad subgoal reply on %s (%d so far; the episode acts on its own goal): %s",
-                        self._subgoals_key, n, why[:300])
+            log.warning(
+                "bad subgoal reply on %s (%d so far; the episode acts on its own goal): %s",
+                self._subgoals_key,
+                n,
+                why[:300],
+            )
 
     def _count_error_code(self, code: str) -> None:
         # Beside the total, one counter per code: a worker's first queries, sent before the
@@ -212,17 +237,27 @@ class PlannerClient:
         with self._lock:
             seq = self._seq
             self._seq += 1
-            msg = m.EpisodeMsg(task=self.task, worker_id=self.worker_id, seq=seq, achieved_goals=ag,
-                               desired_goal=np.asarray(desired_goal, np.float32), success=bool(success),
-                               length=ag.shape[0] - 1, stream=self.stream, info=dict(extra))
+            msg = m.EpisodeMsg(
+                task=self.task,
+                worker_id=self.worker_id,
+                seq=seq,
+                achieved_goals=ag,
+                desired_goal=np.asarray(desired_goal, np.float32),
+                success=bool(success),
+                length=ag.shape[0] - 1,
+                stream=self.stream,
+                info=dict(extra),
+            )
             data = codec.encode(msg)
             if len(data) > self.max_payload_bytes:
                 raise ValueError(f"episode of {len(data)} bytes exceeds max_payload_bytes={self.max_payload_bytes}")
             self._cache.append((seq, data))
             if self._publisher is None:
                 self._publisher = self.session.declare_publisher(
-                    keys.episodes_key(self.prefix, self.task), congestion_control=zenoh.CongestionControl.BLOCK,
-                    reliability=zenoh.Reliability.RELIABLE)
+                    keys.episodes_key(self.prefix, self.task),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE,
+                )
             # Put under the lock the replay handler takes to read the cache: a replay can then never send an
             # episode ahead of its live put (the planner would count it as fetched by repair, the put a duplicate).
             self._publisher.put(data)

@@ -41,9 +41,16 @@ def _unpack(payload: bytes, max_payload_bytes: int) -> dict:
     if n == 0:
         raise ProtocolError(m.NOT_MSGPACK, "empty payload")
     try:
-        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, ext_hook=_ext_hook,
-                              max_bin_len=max_payload_bytes, max_str_len=MAX_STR_LEN * 64,
-                              max_array_len=MAX_ARRAY_LEN * 16, max_map_len=MAX_MAP_LEN * 16)
+        obj = msgpack.unpackb(
+            bytes(payload),
+            raw=False,
+            strict_map_key=True,
+            ext_hook=_ext_hook,
+            max_bin_len=max_payload_bytes,
+            max_str_len=MAX_STR_LEN * 64,
+            max_array_len=MAX_ARRAY_LEN * 16,
+            max_map_len=MAX_MAP_LEN * 16,
+        )
     except ProtocolError:
         raise
     except Exception as e:  # ExtraData, FormatError, ValueError, UnicodeDecodeError, ...
@@ -115,7 +122,9 @@ def decode_array(val: Any, name: str, *, ndim: int, finite: bool = True) -> np.n
     np_dt = np.dtype(DTYPE_WHITELIST[dt])
     n = math.prod(shape)
     if n * np_dt.itemsize != len(data):
-        raise ProtocolError(m.BAD_SHAPE, f"field {name!r}: shape {shape} x {np_dt.itemsize} bytes != {len(data)} bytes of data")
+        raise ProtocolError(
+            m.BAD_SHAPE, f"field {name!r}: shape {shape} x {np_dt.itemsize} bytes != {len(data)} bytes of data"
+        )
     with np.errstate(over="ignore", invalid="ignore"):
         arr = np.frombuffer(data, dtype=np_dt).reshape(shape).astype(np.float32)
     if finite and not np.isfinite(arr).all():
@@ -130,26 +139,47 @@ def _pack(d: dict) -> bytes:
 # ---------------------------------------------------------------- encode
 def encode(msg) -> bytes:
     if isinstance(msg, m.EpisodeMsg):
-        d = {"v": msg.v, "type": m.T_EPISODE, "task": msg.task, "worker_id": msg.worker_id, "seq": int(msg.seq),
-             "achieved_goals": encode_array(msg.achieved_goals), "desired_goal": encode_array(msg.desired_goal),
-             "success": bool(msg.success), "length": int(msg.length)}
+        d = {
+            "v": msg.v,
+            "type": m.T_EPISODE,
+            "task": msg.task,
+            "worker_id": msg.worker_id,
+            "seq": int(msg.seq),
+            "achieved_goals": encode_array(msg.achieved_goals),
+            "desired_goal": encode_array(msg.desired_goal),
+            "success": bool(msg.success),
+            "length": int(msg.length),
+        }
         if msg.stream:
             d["stream"] = msg.stream
         if msg.info:
             d["info"] = dict(msg.info)
         return _pack(d)
     if isinstance(msg, m.SubgoalRequest):
-        d = {"v": msg.v, "type": m.T_SUBGOAL_REQUEST, "task": msg.task, "start": encode_array(msg.start),
-             "goal": encode_array(msg.goal)}
+        d = {
+            "v": msg.v,
+            "type": m.T_SUBGOAL_REQUEST,
+            "task": msg.task,
+            "start": encode_array(msg.start),
+            "goal": encode_array(msg.goal),
+        }
         if msg.k is not None:
             d["k"] = int(msg.k)
         if msg.deadline_ms is not None:
             d["deadline_ms"] = float(msg.deadline_ms)
         return _pack(d)
     if isinstance(msg, m.SubgoalReply):
-        return _pack({"v": msg.v, "type": m.T_SUBGOAL_REPLY, "ready": bool(msg.ready),
-                      "subgoals": encode_array(msg.subgoals), "model_version": int(msg.model_version),
-                      "train_steps": int(msg.train_steps), "k": int(msg.k)})
+        return _pack(
+            {
+                "v": msg.v,
+                "type": m.T_SUBGOAL_REPLY,
+                "ready": bool(msg.ready),
+                "subgoals": encode_array(msg.subgoals),
+                "model_version": int(msg.model_version),
+                "train_steps": int(msg.train_steps),
+                "k": int(msg.k),
+            }
+        )
     if isinstance(msg, m.ErrorReply):
         return _pack({"v": msg.v, "type": m.T_ERROR, "code": msg.code, "message": msg.message})
     if isinstance(msg, m.StatusReply):
@@ -157,8 +187,15 @@ def encode(msg) -> bytes:
         d["type"] = m.T_STATUS
         return _pack(d)
     if isinstance(msg, m.ReplayRequest):
-        return _pack({"v": msg.v, "type": m.T_REPLAY_REQUEST, "from_seq": int(msg.from_seq),
-                      "max_count": int(msg.max_count), "stream": msg.stream})
+        return _pack(
+            {
+                "v": msg.v,
+                "type": m.T_REPLAY_REQUEST,
+                "from_seq": int(msg.from_seq),
+                "max_count": int(msg.max_count),
+                "stream": msg.stream,
+            }
+        )
     raise TypeError(f"cannot encode {type(msg).__name__}")
 
 
@@ -172,10 +209,12 @@ def decode_episode(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLO
     seq = _get_seq(obj, "seq")
     success = _get(obj, "success", bool)
     length = _get(obj, "length", int)
-    ag = decode_array(obj.get("achieved_goals") if "achieved_goals" in obj else _missing("achieved_goals"),
-                      "achieved_goals", ndim=2)
-    dg = decode_array(obj.get("desired_goal") if "desired_goal" in obj else _missing("desired_goal"),
-                      "desired_goal", ndim=1)
+    ag = decode_array(
+        obj.get("achieved_goals") if "achieved_goals" in obj else _missing("achieved_goals"), "achieved_goals", ndim=2
+    )
+    dg = decode_array(
+        obj.get("desired_goal") if "desired_goal" in obj else _missing("desired_goal"), "desired_goal", ndim=1
+    )
     if ag.shape[0] < 2:
         raise ProtocolError(m.EMPTY_EPISODE, f"an episode needs at least 2 achieved goals (T >= 1), got {ag.shape[0]}")
     if ag.shape[0] - 1 > MAX_EPISODE_STEPS:
@@ -191,8 +230,17 @@ def decode_episode(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLO
     for kk, vv in info.items():
         if not isinstance(kk, str) or not isinstance(vv, (str, int, float, bool)):
             raise ProtocolError(m.BAD_FIELD, "info must map strings to scalars (str, int, float, bool)")
-    return m.EpisodeMsg(task=task, worker_id=worker_id, seq=seq, achieved_goals=ag, desired_goal=dg,
-                        success=success, length=length, stream=stream, info=dict(info))
+    return m.EpisodeMsg(
+        task=task,
+        worker_id=worker_id,
+        seq=seq,
+        achieved_goals=ag,
+        desired_goal=dg,
+        success=success,
+        length=length,
+        stream=stream,
+        info=dict(info),
+    )
 
 
 def _get_seq(obj: dict, name: str) -> int:
@@ -222,8 +270,9 @@ def decode_subgoal_request(payload: bytes, *, max_payload_bytes: int = DEFAULT_M
     deadline = _get(obj, "deadline_ms", (int, float), required=False, default=None)
     if deadline is not None and (isinstance(deadline, bool) or not (math.isfinite(deadline) and deadline > 0)):
         raise ProtocolError(m.BAD_FIELD, f"deadline_ms must be a positive number of ms, got {deadline!r}")
-    return m.SubgoalRequest(task=task, start=start, goal=goal, k=k,
-                            deadline_ms=None if deadline is None else float(deadline))
+    return m.SubgoalRequest(
+        task=task, start=start, goal=goal, k=k, deadline_ms=None if deadline is None else float(deadline)
+    )
 
 
 def decode_reply(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES):
@@ -234,8 +283,13 @@ def decode_reply(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD
         return m.ErrorReply(code=_get_str(obj, "code"), message=_get(obj, "message", str))
     _expect_type(obj, m.T_SUBGOAL_REPLY)
     sg = decode_array(obj["subgoals"] if "subgoals" in obj else _missing("subgoals"), "subgoals", ndim=2)
-    return m.SubgoalReply(ready=_get(obj, "ready", bool), subgoals=sg, model_version=_get(obj, "model_version", int),
-                          train_steps=_get(obj, "train_steps", int), k=_get(obj, "k", int))
+    return m.SubgoalReply(
+        ready=_get(obj, "ready", bool),
+        subgoals=sg,
+        model_version=_get(obj, "model_version", int),
+        train_steps=_get(obj, "train_steps", int),
+        k=_get(obj, "k", int),
+    )
 
 
 decode_subgoal_reply = decode_reply
@@ -260,9 +314,13 @@ def decode_status(payload: bytes, *, max_payload_bytes: int = DEFAULT_MAX_PAYLOA
     if obj.get("type") == m.T_ERROR:
         raise ProtocolError(obj.get("code", m.INTERNAL), obj.get("message", ""))
     _expect_type(obj, m.T_STATUS)
-    return m.StatusReply(tasks=_get(obj, "tasks", dict), workers=_get(obj, "workers", list),
-                         uptime_s=float(_get(obj, "uptime_s", (int, float))), invalid=_get(obj, "invalid", dict, required=False, default={}),
-                         memory=_get(obj, "memory", dict, required=False, default={}))
+    return m.StatusReply(
+        tasks=_get(obj, "tasks", dict),
+        workers=_get(obj, "workers", list),
+        uptime_s=float(_get(obj, "uptime_s", (int, float))),
+        invalid=_get(obj, "invalid", dict, required=False, default={}),
+        memory=_get(obj, "memory", dict, required=False, default={}),
+    )
 
 
 def decode_replay_request(payload: bytes) -> m.ReplayRequest:
@@ -271,8 +329,11 @@ def decode_replay_request(payload: bytes) -> m.ReplayRequest:
     max_count = _get(obj, "max_count", int)
     if not 0 <= max_count <= m.MAX_REPLAY_EPISODES:
         raise ProtocolError(m.BAD_FIELD, f"max_count must be in 0..{m.MAX_REPLAY_EPISODES}, got {max_count}")
-    return m.ReplayRequest(from_seq=_get_seq(obj, "from_seq"), max_count=max_count,
-                           stream=_get_str(obj, "stream", required=False, default="", chunk=True))
+    return m.ReplayRequest(
+        from_seq=_get_seq(obj, "from_seq"),
+        max_count=max_count,
+        stream=_get_str(obj, "stream", required=False, default="", chunk=True),
+    )
 
 
 def error_bytes(code: str, message: str) -> bytes:

@@ -91,7 +91,7 @@ def parse_task(prefix: str, key: str) -> str | None:
     key = str(key)
     if not key.startswith(head):
         return None
-    rest = key[len(head):].split("/")
+    rest = key[len(head) :].split("/")
     return rest[0] if len(rest) >= 2 and _NAME.fullmatch(rest[0]) else None
 
 
@@ -101,7 +101,7 @@ def parse_presence(prefix: str, key: str) -> tuple[str, str] | None:
     key = str(key)
     if not key.startswith(head):
         return None
-    rest = key[len(head):].split("/")
+    rest = key[len(head) :].split("/")
     if len(rest) == 3 and rest[1] == "workers" and _NAME.fullmatch(rest[0]) and _NAME.fullmatch(rest[2]):
         return rest[0], rest[2]
     return None

@@ -45,9 +45,25 @@ INTERNAL = "internal"
 BAD_KEY = "bad_key"
 IMPLAUSIBLE = "implausible"
 TOO_MANY_TASKS = "too_many_tasks"
-ERROR_CODES = (NOT_MSGPACK, BAD_VERSION, BAD_TYPE, BAD_FIELD, BAD_SHAPE, BAD_DTYPE, NON_FINITE, EMPTY_EPISODE,
-               TOO_LARGE, UNKNOWN_TASK, GOAL_SIZE_MISMATCH, BAD_K, OVERLOADED, INTERNAL, BAD_KEY, TOO_MANY_TASKS,
-               IMPLAUSIBLE)
+ERROR_CODES = (
+    NOT_MSGPACK,
+    BAD_VERSION,
+    BAD_TYPE,
+    BAD_FIELD,
+    BAD_SHAPE,
+    BAD_DTYPE,
+    NON_FINITE,
+    EMPTY_EPISODE,
+    TOO_LARGE,
+    UNKNOWN_TASK,
+    GOAL_SIZE_MISMATCH,
+    BAD_K,
+    OVERLOADED,
+    INTERNAL,
+    BAD_KEY,
+    TOO_MANY_TASKS,
+    IMPLAUSIBLE,
+)
 
 
 @dataclass
@@ -105,8 +121,14 @@ class StatusReply:
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
-        return {"v": self.v, "tasks": self.tasks, "workers": self.workers, "uptime_s": self.uptime_s,
-                "invalid": self.invalid, "memory": self.memory}
+        return {
+            "v": self.v,
+            "tasks": self.tasks,
+            "workers": self.workers,
+            "uptime_s": self.uptime_s,
+            "invalid": self.invalid,
+            "memory": self.memory,
+        }
 
 
 # A replay request asks for at most this many episodes, a worker answers with at most this many and the planner

@@ -38,8 +38,12 @@ def run(config: RouterConfig, stop: threading.Event) -> None:
         raise SystemExit(f"hp-router: --mode must be router, got {config.zenoh.mode!r}")
     log = logging.getLogger("hp.router")
     with zenoh.open(make_zenoh_config(config.zenoh, config.prefix)) as session:
-        log.info("router %s listening on %s, meshing with %s", session.zid(), config.zenoh.listen or "nothing",
-                 config.zenoh.connect or "nobody")
+        log.info(
+            "router %s listening on %s, meshing with %s",
+            session.zid(),
+            config.zenoh.listen or "nothing",
+            config.zenoh.connect or "nobody",
+        )
         stop.wait()
     log.info("router stopped")
 

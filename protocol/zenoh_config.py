@@ -73,8 +73,9 @@ class ZenohSettings:
     """TLS, authentication and access control (all off by default)."""
 
 
-def make_zenoh_config(settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX,
-                      max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> zenoh.Config:
+def make_zenoh_config(
+    settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
+) -> zenoh.Config:
     """`prefix`: the key prefix the access control (if on) guards; `max_payload_bytes`: the largest payload
     this process accepts (Zenoh drops a longer message while reassembling it, before it is copied)."""
     cfg = zenoh.Config()
@@ -85,8 +86,9 @@ def make_zenoh_config(settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX
     return cfg
 
 
-def zenohd_config_file(settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX,
-                       max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> str:
+def zenohd_config_file(
+    settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
+) -> str:
     """The same settings as a configuration file for zenohd (`zenohd -c FILE`): what a separate router,
     e.g. compose's, needs to enforce the fabric's TLS, authentication and access control. The password
     of `user` and every path in it are written as they are: keep the file as private as the keys."""
@@ -100,16 +102,19 @@ def zenohd_config_file(settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFI
     return json.dumps(tree, indent=2) + "\n"
 
 
-def zenoh_config_entries(settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX,
-                         max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> dict[str, object]:
+def zenoh_config_entries(
+    settings: ZenohSettings, prefix: str = keys.DEFAULT_PREFIX, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
+) -> dict[str, object]:
     """Our settings as Zenoh configuration entries: key path -> JSON value, in the order they apply."""
     if settings.mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {settings.mode!r}")
-    entries: dict[str, object] = {"mode": settings.mode,
-                                  "scouting/multicast/enabled": bool(settings.multicast_scouting),
-                                  # Zenoh's default is 1 GiB: our own payload check runs only after Zenoh has
-                                  # reassembled and copied a message, so a few large puts could exhaust memory.
-                                  "transport/link/rx/max_message_size": max_message_bytes(max_payload_bytes)}
+    entries: dict[str, object] = {
+        "mode": settings.mode,
+        "scouting/multicast/enabled": bool(settings.multicast_scouting),
+        # Zenoh's default is 1 GiB: our own payload check runs only after Zenoh has
+        # reassembled and copied a message, so a few large puts could exhaust memory.
+        "transport/link/rx/max_message_size": max_message_bytes(max_payload_bytes),
+    }
     listen = listened_endpoints(settings)
     if listen or settings.mode == "peer":
         # A peer otherwise listens on every interface on a random port; ours only dial out.
@@ -143,11 +148,15 @@ def _security_entries(settings: ZenohSettings, prefix: str) -> dict[str, object]
         if s.tls_cert is None or s.tls_key is None:
             raise ValueError("TLS needs tls_cert and tls_key besides tls_ca (mutual TLS: every side proves who it is)")
         side = "listen" if listen else "connect"
-        tls = {"root_ca_certificate": str(s.tls_ca), "enable_mtls": True,
-               f"{side}_certificate": str(s.tls_cert), f"{side}_private_key": str(s.tls_key),
-               # A link whose peer's certificate expires is closed: an expired (or rotated-out) identity
-               # cannot stay connected on the strength of a handshake it made earlier.
-               "close_link_on_expiration": True}
+        tls = {
+            "root_ca_certificate": str(s.tls_ca),
+            "enable_mtls": True,
+            f"{side}_certificate": str(s.tls_cert),
+            f"{side}_private_key": str(s.tls_key),
+            # A link whose peer's certificate expires is closed: an expired (or rotated-out) identity
+            # cannot stay connected on the strength of a handshake it made earlier.
+            "close_link_on_expiration": True,
+        }
         if listen and connect:  # a process that listens and dials out presents its certificate both ways
             tls.update(connect_certificate=str(s.tls_cert), connect_private_key=str(s.tls_key))
         entries["transport/link/tls"] = tls
@@ -165,8 +174,12 @@ def _security_entries(settings: ZenohSettings, prefix: str) -> dict[str, object]
         entries["transport/auth/usrpwd"] = usrpwd
     if s.access_control:
         entries["access_control"] = hp_access_control(
-            prefix, workers=s.worker_identities, groups=s.group_identities, controllers=s.controller_identities,
-            planner=s.planner_identity)
+            prefix,
+            workers=s.worker_identities,
+            groups=s.group_identities,
+            controllers=s.controller_identities,
+            planner=s.planner_identity,
+        )
     return entries
 
 
@@ -179,13 +192,17 @@ def check_fail_open(settings: ZenohSettings) -> None:
         return
     listen = listened_endpoints(settings)
     if listen and s.tls_ca is not None and not s.access_control:
-        raise ValueError("a TLS listener without --access-control gives every certificate holder every right; "
-                         "add --access-control (with the identities it admits), or --insecure to run it anyway")
+        raise ValueError(
+            "a TLS listener without --access-control gives every certificate holder every right; "
+            "add --access-control (with the identities it admits), or --insecure to run it anyway"
+        )
     exposed = [e for e in listen if not e.startswith(("tls/", "quic/")) and not endpoint_is_local(e)]
     if exposed:
-        raise ValueError(f"plain (not TLS) listen endpoint on a non-loopback address: {', '.join(exposed)}: anyone "
-                         f"who reaches it joins the fabric; listen on 127.0.0.1, use TLS (--tls-ca ...), "
-                         f"or pass --insecure")
+        raise ValueError(
+            f"plain (not TLS) listen endpoint on a non-loopback address: {', '.join(exposed)}: anyone "
+            f"who reaches it joins the fabric; listen on 127.0.0.1, use TLS (--tls-ca ...), "
+            f"or pass --insecure"
+        )
 
 
 def endpoint_is_local(endpoint: str) -> bool:
@@ -211,8 +228,14 @@ QUERY_IDENTITY = "hp-query"  # ... of the hp-query controller
 WATCH_IDENTITY = "hp-run-watch"  # ... of hp-run's status watcher
 
 
-def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, *, workers: list[str] = (), groups: list[str] = (),
-                      controllers: list[str] = (), planner: str | None = None) -> dict:
+def hp_access_control(
+    prefix: str = keys.DEFAULT_PREFIX,
+    *,
+    workers: list[str] = (),
+    groups: list[str] = (),
+    controllers: list[str] = (),
+    planner: str | None = None,
+) -> dict:
     """The router's access control: everything a remote session does is denied unless its identity (the
     certificate's common name AND the user name, one subject each: both must match) is one of
     - `workers`: an agent worker whose name is its worker id. It puts episodes (on any task), announces its
@@ -230,18 +253,23 @@ def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, *, workers: list[str] =
     if len(set(names)) != len(names):
         raise ValueError(f"an identity may have one role only: {sorted({n for n in names if names.count(n) > 1})}")
     if not names:
-        raise ValueError("access control with no identity (--worker-identities, --group-identities, "
-                         "--controller-identities, --planner-identity) lets no one in")
+        raise ValueError(
+            "access control with no identity (--worker-identities, --group-identities, "
+            "--controller-identities, --planner-identity) lets no one in"
+        )
 
     def rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dict:
         return {"id": rid, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": key_exprs}
 
     plans = [f"{p}/*/subgoals", f"{p}/status"]
-    ask_plans = [rule("ask-plans", ["query"], "ingress", plans), rule("ask-plans-replies", ["reply"], "egress", plans),
-                 # A worker host's router (docs/multi-host.md) asks on its workers' behalf and routes their queries
-                 # only to queryables it was told of: denied the planner's, its workers' queries got no reply.
-                 # Egress only: it learns where the planner is, it cannot serve in its place.
-                 rule("learn-plans-queryable", ["declare_queryable"], "egress", plans)]
+    ask_plans = [
+        rule("ask-plans", ["query"], "ingress", plans),
+        rule("ask-plans-replies", ["reply"], "egress", plans),
+        # A worker host's router (docs/multi-host.md) asks on its workers' behalf and routes their queries
+        # only to queryables it was told of: denied the planner's, its workers' queries got no reply.
+        # Egress only: it learns where the planner is, it cannot serve in its place.
+        rule("learn-plans-queryable", ["declare_queryable"], "egress", plans),
+    ]
     episodes = [
         rule("put-episodes", ["put"], "ingress", [f"{p}/*/episodes"]),
         # A worker's publisher sends only where it knows a subscriber (Zenoh's write-side filtering): denied
@@ -252,9 +280,11 @@ def hp_access_control(prefix: str = keys.DEFAULT_PREFIX, *, workers: list[str] =
 
     def own(rid: str, worker_id: str) -> list[dict]:
         replay, presence = f"{p}/*/replay/{worker_id}", f"{p}/*/workers/{worker_id}"
-        return [rule(f"{rid}-presence", ["liveliness_token"], "ingress", [presence]),
-                rule(f"{rid}-replay-serve", ["declare_queryable", "reply"], "ingress", [replay]),
-                rule(f"{rid}-replay-asked", ["query"], "egress", [replay])]
+        return [
+            rule(f"{rid}-presence", ["liveliness_token"], "ingress", [presence]),
+            rule(f"{rid}-replay-serve", ["declare_queryable", "reply"], "ingress", [replay]),
+            rule(f"{rid}-replay-asked", ["query"], "egress", [replay]),
+        ]
 
     rules, subjects, policies = [*ask_plans, *episodes], [], []
 

@@ -14,6 +14,7 @@ the namespaces, which takes their veths and the bridge with them.
 
 Also a CLI, for a look by hand: `python -m tests.multihost up` (prints the hosts and waits; Ctrl-C tears down),
 `python -m tests.multihost sweep`."""
+
 from __future__ import annotations
 
 import json
@@ -46,12 +47,17 @@ def unavailable_reason() -> str | None:
     if made.returncode != 0:
         return f"`ip netns add` fails here: {made.stderr.strip()}"
     try:
-        veth = subprocess.run(["ip", "-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1"],
-                              capture_output=True, text=True, check=False)
+        veth = subprocess.run(
+            ["ip", "-n", probe, "link", "add", "v0", "type", "veth", "peer", "name", "v1"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
         if veth.returncode != 0:
             return f"veth pairs are not available: {veth.stderr.strip()}"
-        bridge = subprocess.run(["ip", "-n", probe, "link", "add", "br0", "type", "bridge"], capture_output=True, text=True,
-                                check=False)
+        bridge = subprocess.run(
+            ["ip", "-n", probe, "link", "add", "br0", "type", "bridge"], capture_output=True, text=True, check=False
+        )
         if bridge.returncode != 0:
             return f"Linux bridges are not available: {bridge.stderr.strip()}"
     finally:
@@ -161,14 +167,26 @@ class Hosts:
     def popen(self, host: str, argv: list[str], log: Path, **env: str) -> subprocess.Popen:
         """`argv` run on `host` (ip netns exec: the process is argv itself, in that namespace), output to `log`."""
         with open(log, "ab") as out:  # the child keeps its own copy of the descriptor
-            proc = subprocess.Popen(["ip", "netns", "exec", self.hosts[host].ns, *argv], env=self.env(**env),
-                                    stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
+            proc = subprocess.Popen(
+                ["ip", "netns", "exec", self.hosts[host].ns, *argv],
+                env=self.env(**env),
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                cwd=ROOT,
+            )
         self._procs.append(proc)
         return proc
 
     def run(self, host: str, argv: list[str], timeout_s: float = 60) -> subprocess.CompletedProcess:
-        return subprocess.run(["ip", "netns", "exec", self.hosts[host].ns, *argv], env=self.env(), capture_output=True,
-                              text=True, timeout=timeout_s, cwd=ROOT, check=False)
+        return subprocess.run(
+            ["ip", "netns", "exec", self.hosts[host].ns, *argv],
+            env=self.env(),
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            cwd=ROOT,
+            check=False,
+        )
 
     def cut(self, host: str) -> None:
         _ip("-n", self.switch, "link", "set", self.hosts[host].switch_port, "down")
@@ -213,10 +231,40 @@ WORKERS = ("b-member", "c-member", "b-lone", "c-lone")  # the worker ids the tes
 CONTROLLER = "controller"  # hp-query asking for the planner's status
 RENDEZVOUS_PORT = 29500  # host b: the training group's store (rank 0)
 TASK = "FetchReach-v4"
-TINY_WORKER = ["--env", TASK, "--cycles", "2", "--updates", "2", "--batch-size", "16", "--test-episodes", "1",
-               "--hidden", "16", "--buffer-size", "5000", "--no-tensorboard", "--no-progress", "--plan-timeout-s", "0.5"]
-TINY_PLANNER = ["--warmup-episodes", "4", "--min-train-steps", "20", "--qualify-factor", "0.5", "--trainer", "thread",
-                "--status-log-interval-s", "2", "--repair-interval-s", "0.5"]
+TINY_WORKER = [
+    "--env",
+    TASK,
+    "--cycles",
+    "2",
+    "--updates",
+    "2",
+    "--batch-size",
+    "16",
+    "--test-episodes",
+    "1",
+    "--hidden",
+    "16",
+    "--buffer-size",
+    "5000",
+    "--no-tensorboard",
+    "--no-progress",
+    "--plan-timeout-s",
+    "0.5",
+]
+TINY_PLANNER = [
+    "--warmup-episodes",
+    "4",
+    "--min-train-steps",
+    "20",
+    "--qualify-factor",
+    "0.5",
+    "--trainer",
+    "thread",
+    "--status-log-interval-s",
+    "2",
+    "--repair-interval-s",
+    "0.5",
+]
 
 
 class HpSystem:
@@ -242,8 +290,11 @@ class HpSystem:
             # own router on 127.0.0.1). Host a sees each worker host's router as a group identity (it speaks for
             # any of that host's workers); a worker host's router sees host a as the planner.
             names = ("localhost", "127.0.0.1", *(h.address for h in hosts.hosts.values()))
-            self.pki = make_run_pki(work / "pki", servers={"planner": names, **{r: names for r in ROUTERS}},
-                                    clients=(*ROUTERS, *WORKERS, CONTROLLER))
+            self.pki = make_run_pki(
+                work / "pki",
+                servers={"planner": names, **{r: names for r in ROUTERS}},
+                clients=(*ROUTERS, *WORKERS, CONTROLLER),
+            )
 
     def identity(self, name: str, router: bool = False) -> list[str]:
         """The secure-fabric flags of a process with identity `name` (a router also checks who connects)."""
@@ -254,8 +305,17 @@ class HpSystem:
         if router and name == "planner":
             flags += ["--users-file", str(self.pki.users_file), "--access-control", "--group-identities", *ROUTERS]
         elif router:  # a worker host's router: its own workers and controller, and host a (the planner) upstream
-            flags += ["--users-file", str(self.pki.users_file), "--access-control", "--worker-identities", *WORKERS,
-                      "--controller-identities", CONTROLLER, "--planner-identity", "planner"]
+            flags += [
+                "--users-file",
+                str(self.pki.users_file),
+                "--access-control",
+                "--worker-identities",
+                *WORKERS,
+                "--controller-identities",
+                CONTROLLER,
+                "--planner-identity",
+                "planner",
+            ]
         if not router or name != "planner":  # a router that dials another authenticates like any session
             flags += ["--user", name, "--password-file", str(ident.password_file)]
         return flags
@@ -264,18 +324,58 @@ class HpSystem:
         return self.work / f"{name}.log"
 
     def planner_argv(self) -> list[str]:
-        return [sys.executable, "-m", "planner_service", "--mode", "router", "--listen", self.planner_address,
-                *self.identity("planner", router=True), *TINY_PLANNER]
+        return [
+            sys.executable,
+            "-m",
+            "planner_service",
+            "--mode",
+            "router",
+            "--listen",
+            self.planner_address,
+            *self.identity("planner", router=True),
+            *TINY_PLANNER,
+        ]
 
     def router_argv(self, host: str) -> list[str]:
-        return [sys.executable, "-m", "protocol.router", "--listen", self.local_router, "--connect",
-                self.planner_address, *self.identity(f"router-{host}", router=True)]
+        return [
+            sys.executable,
+            "-m",
+            "protocol.router",
+            "--listen",
+            self.local_router,
+            "--connect",
+            self.planner_address,
+            *self.identity(f"router-{host}", router=True),
+        ]
 
     def member_argv(self, host: str, rank: int, epochs: int) -> list[str]:
-        return [sys.executable, "-m", "agent_worker", *TINY_WORKER, "--epochs", str(epochs), "--seed", str(rank),
-                "--planner", "on", "--connect", self.local_router, *self.identity(f"{host}-member"), "--worker-id", f"{host}-member",
-                "--run-dir", str(self.run_dir(host)), "--group-size", "2", "--group-rank", str(rank),
-                "--group-rendezvous", self.rendezvous, "--group-timeout-s", str(self.group_timeout_s)]
+        return [
+            sys.executable,
+            "-m",
+            "agent_worker",
+            *TINY_WORKER,
+            "--epochs",
+            str(epochs),
+            "--seed",
+            str(rank),
+            "--planner",
+            "on",
+            "--connect",
+            self.local_router,
+            *self.identity(f"{host}-member"),
+            "--worker-id",
+            f"{host}-member",
+            "--run-dir",
+            str(self.run_dir(host)),
+            "--group-size",
+            "2",
+            "--group-rank",
+            str(rank),
+            "--group-rendezvous",
+            self.rendezvous,
+            "--group-timeout-s",
+            str(self.group_timeout_s),
+        ]
 
     def run_dir(self, host: str) -> Path:
         return self.work / f"run-{host}"
@@ -290,16 +390,33 @@ class HpSystem:
 
     def start_member(self, host: str, rank: int, epochs: int) -> subprocess.Popen:
         # gloo's own connections go out of the host's interface to the switch (GLOO_SOCKET_IFNAME).
-        self.members[host] = self.hosts.popen(host, self.member_argv(host, rank, epochs), self.log(f"member-{host}"),
-                                              GLOO_SOCKET_IFNAME=IFNAME)
+        self.members[host] = self.hosts.popen(
+            host, self.member_argv(host, rank, epochs), self.log(f"member-{host}"), GLOO_SOCKET_IFNAME=IFNAME
+        )
         return self.members[host]
 
     def start_lone_worker(self, host: str, epochs: int) -> subprocess.Popen:
         """A worker of no group on `host` (`<host>-lone`): it trains on through a partition, so what it
         publishes while cut off is still there to be replayed when the link is back."""
-        argv = [sys.executable, "-m", "agent_worker", *TINY_WORKER, "--epochs", str(epochs), "--seed", "7",
-                "--planner", "on", "--connect", self.local_router, *self.identity(f"{host}-lone"),
-                "--worker-id", f"{host}-lone", "--run-dir", str(self.run_dir(f"{host}-lone"))]
+        argv = [
+            sys.executable,
+            "-m",
+            "agent_worker",
+            *TINY_WORKER,
+            "--epochs",
+            str(epochs),
+            "--seed",
+            "7",
+            "--planner",
+            "on",
+            "--connect",
+            self.local_router,
+            *self.identity(f"{host}-lone"),
+            "--worker-id",
+            f"{host}-lone",
+            "--run-dir",
+            str(self.run_dir(f"{host}-lone")),
+        ]
         self.members[f"{host}-lone"] = self.hosts.popen(host, argv, self.log(f"lone-{host}"))
         return self.members[f"{host}-lone"]
 
@@ -317,10 +434,23 @@ class HpSystem:
 
     def status(self, via: str = "b", timeout_s: float = 5) -> dict | None:
         """The planner's status, asked from `via` through that host's own router (None: no answer)."""
-        proc = self.hosts.run(via, [sys.executable, "-m", "protocol.query_cli", "--status", "--task", TASK,
-                                    "--connect", self.local_router, *self.identity(CONTROLLER),
-                                    "--timeout-s", str(timeout_s)],
-                              timeout_s=timeout_s + 90)
+        proc = self.hosts.run(
+            via,
+            [
+                sys.executable,
+                "-m",
+                "protocol.query_cli",
+                "--status",
+                "--task",
+                TASK,
+                "--connect",
+                self.local_router,
+                *self.identity(CONTROLLER),
+                "--timeout-s",
+                str(timeout_s),
+            ],
+            timeout_s=timeout_s + 90,
+        )
         if proc.returncode != 0:
             return None
         return json.loads(proc.stdout)

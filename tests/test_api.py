@@ -1,5 +1,6 @@
 """hindsight_planner's loaders: a worker checkpoint's policy acts as the worker's test policy does, a planner
 checkpoint plans as the live service does for the same weights, and a bad checkpoint is named with its fault."""
+
 from __future__ import annotations
 
 import json
@@ -77,8 +78,11 @@ def test_a_missing_corrupt_or_foreign_policy_checkpoint_is_named_with_what_is_wr
     shutil.copyfile(worker_run / "worker-0" / "checkpoint" / "policy.pt", ckpt / "policy.pt")
     meta = json.loads((ckpt / "meta.json").read_text())
     (ckpt / "meta.json").write_text(json.dumps({**meta, "env": "FetchPush-v4", "obs_dim": 25}))
-    with pytest.raises(CheckpointError, match=r"policy\.pt: its actor maps 13 inputs to 4 actions, but meta\.json "
-                                              r"says FetchPush-v4: observation 25 \+ goal 3"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"policy\.pt: its actor maps 13 inputs to 4 actions, but meta\.json "
+        r"says FetchPush-v4: observation 25 \+ goal 3",
+    ):
         load_policy(ckpt)
     (ckpt / "meta.json").write_text("{not json")
     with pytest.raises(CheckpointError, match=r"meta\.json: not valid JSON"):

@@ -1,6 +1,7 @@
 """Subgoal replies that are no answer to their request: in plain mode any local process can declare a queryable on
 a task's subgoal key. Each bad reply (garbage bytes, subgoals of another size or k, NaN, values far outside the
 task's goals) is counted as `error.bad_reply`; the episode acts on its own goal and the worker trains on."""
+
 from __future__ import annotations
 
 import json
@@ -26,8 +27,9 @@ GOAL_DIM = 3
 
 def reply(subgoals, k: int | None = None) -> bytes:
     sg = np.asarray(subgoals, np.float32)
-    return codec.encode(m.SubgoalReply(ready=True, subgoals=sg, model_version=1, train_steps=1,
-                                       k=k if k is not None else len(sg)))
+    return codec.encode(
+        m.SubgoalReply(ready=True, subgoals=sg, model_version=1, train_steps=1, k=k if k is not None else len(sg))
+    )
 
 
 def line(start: np.ndarray, goal: np.ndarray, k: int = 4) -> np.ndarray:
@@ -117,11 +119,39 @@ def test_a_worker_trains_through_a_rogue_queryable_and_counts_its_replies(rogue_
     rogue = RogueQueryable(rogue_port, [*BAD, "good"])
     try:
         run_dir = tmp_path / "worker"
-        cmd = [sys.executable, "-m", "agent_worker", "--env", TASK, "--planner", "on",
-               "--connect", f"tcp/127.0.0.1:{rogue_port}", "--epochs", "2", "--cycles", "4", "--rollouts", "2",
-               "--updates", "2", "--batch-size", "16", "--hidden", "16", "--test-episodes", "2",
-               "--plan-timeout-s", "2.0", "--run-dir", str(run_dir), "--no-progress", "--no-tensorboard",
-               "--worker-id", "w0"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "agent_worker",
+            "--env",
+            TASK,
+            "--planner",
+            "on",
+            "--connect",
+            f"tcp/127.0.0.1:{rogue_port}",
+            "--epochs",
+            "2",
+            "--cycles",
+            "4",
+            "--rollouts",
+            "2",
+            "--updates",
+            "2",
+            "--batch-size",
+            "16",
+            "--hidden",
+            "16",
+            "--test-episodes",
+            "2",
+            "--plan-timeout-s",
+            "2.0",
+            "--run-dir",
+            str(run_dir),
+            "--no-progress",
+            "--no-tensorboard",
+            "--worker-id",
+            "w0",
+        ]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         processes.append(proc)
         out, _ = proc.communicate(timeout=280)

@@ -1,4 +1,5 @@
 """bench/experiments.py's run bookkeeping and bench/planner_start.py's replay reading (no training)."""
+
 import json
 import sys
 import threading
@@ -9,23 +10,44 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from experiments import (STOPPED_EARLY, Args, RunPool, finished, met_stop_rule, method_label, run_command,  # noqa: E402
-                         main, run_lock, runs_for, set_aside_unresumable_epochs)
+from ant_flips import flip_stats  # noqa: E402
+from experiments import (  # noqa: E402
+    STOPPED_EARLY,
+    Args,
+    RunPool,
+    finished,
+    main,
+    met_stop_rule,
+    method_label,
+    run_command,
+    run_lock,
+    runs_for,
+    set_aside_unresumable_epochs,
+)
+from maze_reach import play, start_corridor  # noqa: E402
+from planner_start import (  # noqa: E402
+    episodes_in_order,
+    interleave_members,
+    kept_episodes_in_order,
+    planner_start_episode,
+    qualified_flags,
+)
+from push_progress import push_progress  # noqa: E402
+from subgoal_stats import subgoal_reach  # noqa: E402
+
 from agent_worker.config import StoredGoal  # noqa: E402
 from launcher.hp_run import parse_args  # noqa: E402
-from planner_start import episodes_in_order, interleave_members, kept_episodes_in_order, planner_start_episode, qualified_flags  # noqa: E402
-from push_progress import push_progress  # noqa: E402
-from ant_flips import flip_stats  # noqa: E402
-from maze_reach import play, start_corridor  # noqa: E402
-from subgoal_stats import subgoal_reach  # noqa: E402
 
 
 def write_metrics(run_dir: Path, worker: int, successes: list[float]) -> None:
     f = run_dir / f"worker-{worker}" / "metrics.jsonl"
     f.parent.mkdir(parents=True, exist_ok=True)
-    f.write_text("".join(json.dumps({"epoch": i, "episodes": 100 * (i + 1), "test_success": s,
-                                     "env_steps_per_s": 100.0}) + "\n"
-                         for i, s in enumerate(successes)))
+    f.write_text(
+        "".join(
+            json.dumps({"epoch": i, "episodes": 100 * (i + 1), "test_success": s, "env_steps_per_s": 100.0}) + "\n"
+            for i, s in enumerate(successes)
+        )
+    )
 
 
 def test_a_warmup_variant_gets_its_own_run_directories():
@@ -62,8 +84,14 @@ def test_test_episodes_reach_the_workers_beside_the_methods_own_worker_flags():
 
 
 def test_a_set_gamma_reaches_every_methods_workers_and_needs_a_folder_of_its_own(tmp_path):
-    args = Args(tasks=["PointMazeG-v3"], methods=["her", "her-ebp", "hp-route"], seeds=[1], test_episodes=20,
-                gamma=0.98, out=tmp_path / "g")
+    args = Args(
+        tasks=["PointMazeG-v3"],
+        methods=["her", "her-ebp", "hp-route"],
+        seeds=[1],
+        test_episodes=20,
+        gamma=0.98,
+        out=tmp_path / "g",
+    )
     for run in runs_for(args):
         cmd = run_command(args, run.task, 1, list(run.flags), run.run_dir)
         worker_args = parse_args(cmd[3:]).run.worker_args.split()
@@ -71,13 +99,28 @@ def test_a_set_gamma_reaches_every_methods_workers_and_needs_a_folder_of_its_own
     with pytest.raises(SystemExit, match="folder of their own"):
         main(Args(tasks=["PointMazeG-v3"], seeds=[1], gamma=0.98, aggregate_only=True))
     with pytest.raises(SystemExit, match="default settings"):
-        main(Args(tasks=["PointMazeG-v3"], seeds=[1], gamma=0.98, aggregate_only=True, out=tmp_path / "g",
-                  her_runs_from=tmp_path / "bench"))
+        main(
+            Args(
+                tasks=["PointMazeG-v3"],
+                seeds=[1],
+                gamma=0.98,
+                aggregate_only=True,
+                out=tmp_path / "g",
+                her_runs_from=tmp_path / "bench",
+            )
+        )
 
 
 def test_a_set_ant_gear_reaches_every_methods_workers_on_the_ant_mazes_alone_in_a_folder_of_its_own(tmp_path):
-    args = Args(tasks=["AntMazeU-v5"], methods=["her", "hp-route"], seeds=[0], test_episodes=20, gamma=0.98,
-                ant_gear=60.0, out=tmp_path / "g")
+    args = Args(
+        tasks=["AntMazeU-v5"],
+        methods=["her", "hp-route"],
+        seeds=[0],
+        test_episodes=20,
+        gamma=0.98,
+        ant_gear=60.0,
+        out=tmp_path / "g",
+    )
     for run in runs_for(args):
         cmd = run_command(args, run.task, 0, list(run.flags), run.run_dir)
         worker_args = parse_args(cmd[3:]).run.worker_args.split()
@@ -85,20 +128,35 @@ def test_a_set_ant_gear_reaches_every_methods_workers_on_the_ant_mazes_alone_in_
     with pytest.raises(SystemExit, match="experiments-gamma0.98-ant-gear60"):
         main(Args(tasks=["AntMazeU-v5"], seeds=[0], gamma=0.98, ant_gear=60.0, aggregate_only=True))
     with pytest.raises(SystemExit, match="ant mazes alone"):
-        main(Args(tasks=["AntMazeU-v5", "PointMazeU-v3"], seeds=[0], ant_gear=60.0, aggregate_only=True,
-                  out=tmp_path / "g"))
+        main(
+            Args(
+                tasks=["AntMazeU-v5", "PointMazeU-v3"],
+                seeds=[0],
+                ant_gear=60.0,
+                aggregate_only=True,
+                out=tmp_path / "g",
+            )
+        )
 
 
 def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
     for seed in (0, 1):  # the issue-2 benchmark has seed 0 and 1 only
         (tmp_path / "bench" / f"seed{seed}").mkdir(parents=True)
         (tmp_path / "bench" / f"seed{seed}" / "metrics.jsonl").write_text("{}\n")
-    args = Args(tasks=["FetchPush-v4", "FetchReach-v4"], seeds=[0, 1, 2], ablation_k=True, warmup_episodes=50,
-                her_runs_from=tmp_path / "bench", out=tmp_path / "out")
+    args = Args(
+        tasks=["FetchPush-v4", "FetchReach-v4"],
+        seeds=[0, 1, 2],
+        ablation_k=True,
+        warmup_episodes=50,
+        her_runs_from=tmp_path / "bench",
+        out=tmp_path / "out",
+    )
     plan = {(r.task, r.label, r.seed): r for r in runs_for(args)}
     assert len(plan) == 2 * 6 * 3
     k0 = plan[("FetchPush-v4", "k0", 0)]
-    assert k0.reused_metrics == tmp_path / "bench" / "seed0" / "metrics.jsonl" and k0.metrics_files() == [k0.reused_metrics]
+    assert k0.reused_metrics == tmp_path / "bench" / "seed0" / "metrics.jsonl" and k0.metrics_files() == [
+        k0.reused_metrics
+    ]
     assert plan[("FetchPush-v4", "k0", 2)].reused_metrics is None  # no benchmark run of seed 2: it runs
     reach_k0 = plan[("FetchReach-v4", "k0", 0)]
     assert reach_k0.reused_metrics is None  # only for the first task; there it is the her arm's run
@@ -106,8 +164,9 @@ def test_the_k_ablation_reuses_the_her_and_hp_time_arms(tmp_path):
     assert "--planner" in k0.flags and "off" in k0.flags
     k4 = plan[("FetchPush-v4", "k4-w50", 1)]
     assert k4.run_dir == tmp_path / "out" / "FetchPush-v4" / "hp-time-w50" / "seed1"
-    hp_time = runs_for(Args(tasks=["FetchPush-v4"], methods=["hp-time"], seeds=[1], warmup_episodes=50,
-                            out=tmp_path / "out"))[0]
+    hp_time = runs_for(
+        Args(tasks=["FetchPush-v4"], methods=["hp-time"], seeds=[1], warmup_episodes=50, out=tmp_path / "out")
+    )[0]
     assert (hp_time.run_dir, hp_time.flags) == (k4.run_dir, k4.flags)
     assert plan[("FetchPush-v4", "k3-w50", 1)].run_dir.parent.name == "k3-w50"
 
@@ -170,8 +229,11 @@ def test_a_wrapped_replay_is_refused_by_the_planner_start_and_read_oldest_first_
 def test_subgoal_panels_say_when_the_worker_first_used_that_model():
     from visualize_subgoals import episodes_at_train_step, panel_title
 
-    metrics = [{"episodes": 100, "planner_version": -1}, {"episodes": 200, "planner_version": 1500},
-               {"episodes": 300, "planner_version": 4100}]
+    metrics = [
+        {"episodes": 100, "planner_version": -1},
+        {"episodes": 200, "planner_version": 1500},
+        {"episodes": 300, "planner_version": 4100},
+    ]
     assert episodes_at_train_step(metrics, 1000) == 200
     assert episodes_at_train_step(metrics, 2000) == 300
     assert episodes_at_train_step(metrics, 5000) is None
@@ -192,8 +254,9 @@ def test_the_wall_check_finds_the_maze_cell_of_each_subgoal_as_the_env_does():
     cells = [(r, c) for r in range(rows) for c in range(cols)]
     rng = np.random.default_rng(0)
     # A point anywhere in each cell (not only at its centre), in a (rows, cols, 2) batch, as plans are (pairs, k, 2).
-    points = np.stack([maze.cell_rowcol_to_xy(np.array(rc)) + rng.uniform(-0.49, 0.49, 2) * maze.maze_size_scaling
-                       for rc in cells]).reshape(rows, cols, 2)
+    points = np.stack(
+        [maze.cell_rowcol_to_xy(np.array(rc)) + rng.uniform(-0.49, 0.49, 2) * maze.maze_size_scaling for rc in cells]
+    ).reshape(rows, cols, 2)
     expected = np.array([[cell == 1 for cell in row] for row in maze.maze_map])
     np.testing.assert_array_equal(in_wall(points, maze), expected)
     assert [tuple(maze.cell_xy_to_rowcol(p)) for p in points.reshape(-1, 2)] == cells  # the env's own verdict
@@ -204,15 +267,18 @@ def test_the_wall_check_finds_the_maze_cell_of_each_subgoal_as_the_env_does():
 def stand_in(ready: Path) -> list[str]:
     """A stand-in for hp-run: exits 0 on SIGTERM, as hp-run does once its workers have checkpointed;
     touches `ready` once its handler is installed."""
-    code = ("import pathlib, signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); "
-            f"pathlib.Path({str(ready)!r}).touch(); time.sleep(60)")
+    code = (
+        "import pathlib, signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); "
+        f"pathlib.Path({str(ready)!r}).touch(); time.sleep(60)"
+    )
     return [sys.executable, "-c", code]
 
 
 def start_in_thread(pool: RunPool, args: Args, run_dir: Path) -> tuple[threading.Thread, dict]:
     result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(rc=pool.run_until_done(args, stand_in(run_dir / "ready"),
-                                                                                  run_dir)))
+    thread = threading.Thread(
+        target=lambda: result.update(rc=pool.run_until_done(args, stand_in(run_dir / "ready"), run_dir))
+    )
     thread.start()
     deadline = time.monotonic() + 30
     while not (run_dir / "ready").exists() and time.monotonic() < deadline:
@@ -247,7 +313,9 @@ def test_push_progress_tells_pushes_towards_the_goal_from_pushes_away():
     towards = steps * [0.0, 0.20, 0.0]  # 20 cm straight at the goal
     away = steps * [0.0, -0.15, 0.0]  # 15 cm the other way
     still = np.zeros((11, 3))
-    short = np.vstack([steps[:6] * [0.0, 0.30, 0.0], np.tile([0.0, 0.27, 0.0], (5, 1))])  # 5 steps, then padding at the goal
+    short = np.vstack(
+        [steps[:6] * [0.0, 0.30, 0.0], np.tile([0.0, 0.27, 0.0], (5, 1))]
+    )  # 5 steps, then padding at the goal
     achieved = np.stack([towards, away, still, short])
     lengths = np.array([10, 10, 10, 5])
     goals = np.array([[0.0, 0.27, 0.0]] * 4)
@@ -260,8 +328,9 @@ def test_push_progress_tells_pushes_towards_the_goal_from_pushes_away():
 
 
 def test_flip_stats_count_only_the_steps_each_episode_played():
-    flipped = np.array([[False, False, True, True, True],
-                        [False, False, False, True, True]])  # the second one's last 2 steps are padding
+    flipped = np.array(
+        [[False, False, True, True, True], [False, False, False, True, True]]
+    )  # the second one's last 2 steps are padding
     r = flip_stats(flipped, np.array([4, 2]))
     assert r["ended_upside_down"] == 0.5 and r["ever_flipped"] == 0.5 and r["median_first_flip_step"] == 2
     assert r["steps_upside_down"] == pytest.approx(3 / 8)
@@ -306,17 +375,26 @@ def test_subgoal_reach_counts_the_subgoals_passed_before_the_object_moves():
 
 
 def test_a_subgoal_storing_variant_passes_the_flag_to_its_workers_only():
-    args = Args(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[0], warmup_episodes=50,
-                stored_goal=StoredGoal.SUBGOAL, out=Path("/tmp/x"))
+    args = Args(
+        tasks=["RestrictedFetchPush-v4"],
+        methods=["her", "hp-time"],
+        seeds=[0],
+        warmup_episodes=50,
+        stored_goal=StoredGoal.SUBGOAL,
+        out=Path("/tmp/x"),
+    )
     her, hp = runs_for(args)
-    assert her.run_dir == Path("/tmp/x/RestrictedFetchPush-v4/her/seed0") and not any("stored-goal" in f for f in her.flags)
+    assert her.run_dir == Path("/tmp/x/RestrictedFetchPush-v4/her/seed0") and not any(
+        "stored-goal" in f for f in her.flags
+    )
     assert hp.run_dir == Path("/tmp/x/RestrictedFetchPush-v4/hp-time-w50-sg/seed0")
     assert "--worker-args=--stored-goal subgoal" in hp.flags
 
 
 def test_the_plan_runs_the_methods_of_one_seed_together():
-    plan = runs_for(Args(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[2, 0],
-                         warmup_episodes=50))
+    plan = runs_for(
+        Args(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[2, 0], warmup_episodes=50)
+    )
     assert [(r.seed, r.label) for r in plan] == [(2, "her"), (2, "hp-time-w50"), (0, "her"), (0, "hp-time-w50")]
 
 
@@ -332,26 +410,56 @@ def test_a_command_for_some_of_the_runs_leaves_the_report_of_all_of_them_alone(t
         write_metrics(task_dir / "hp-time-w50" / f"seed{seed}", 0, [0.0, 0.0])
     main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[0, 1], epochs=2, out=tmp_path))
     assert not (task_dir / "report.md").exists() and "hp-time-w50/seed0" in capsys.readouterr().out
-    main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[0, 1], epochs=2,
-              warmup_episodes=50, out=tmp_path))
+    main(
+        Args(
+            tasks=["RestrictedFetchPush-v4"],
+            methods=["her", "hp-time"],
+            seeds=[0, 1],
+            epochs=2,
+            warmup_episodes=50,
+            out=tmp_path,
+        )
+    )
     summary = json.loads((task_dir / "summary.json").read_text())
     assert summary["her"]["success_mean"][-1] == pytest.approx(0.15)
     # --aggregate-only takes the seeds it is given, on purpose.
-    main(Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[1], epochs=2, out=tmp_path, aggregate_only=True))
+    main(
+        Args(tasks=["RestrictedFetchPush-v4"], methods=["her"], seeds=[1], epochs=2, out=tmp_path, aggregate_only=True)
+    )
     assert json.loads((task_dir / "summary.json").read_text())["her"]["success_mean"][-1] == pytest.approx(0.2)
 
 
 def test_the_direct_report_takes_hp_runs_without_subgoals_and_her_runs_as_they_are(tmp_path):
     from experiments import ReportedSuccess, main
+
     task_dir = tmp_path / "RestrictedFetchPush-v4"
     write_metrics(task_dir / "her" / "seed0", 0, [0.0, 0.2])
     hp = task_dir / "hp-time-w50" / "seed0" / "worker-0" / "metrics.jsonl"
     hp.parent.mkdir(parents=True)
-    hp.write_text("".join(json.dumps({"epoch": i, "episodes": 100 * (i + 1), "test_success": 0.3,
-                                      "test_success_direct": d, "env_steps_per_s": 100.0}) + "\n"
-                          for i, d in enumerate([0.5, 0.9])))
-    args = dict(tasks=["RestrictedFetchPush-v4"], methods=["her", "hp-time"], seeds=[0], epochs=2,
-                warmup_episodes=50, out=tmp_path, aggregate_only=True)
+    hp.write_text(
+        "".join(
+            json.dumps(
+                {
+                    "epoch": i,
+                    "episodes": 100 * (i + 1),
+                    "test_success": 0.3,
+                    "test_success_direct": d,
+                    "env_steps_per_s": 100.0,
+                }
+            )
+            + "\n"
+            for i, d in enumerate([0.5, 0.9])
+        )
+    )
+    args = dict(
+        tasks=["RestrictedFetchPush-v4"],
+        methods=["her", "hp-time"],
+        seeds=[0],
+        epochs=2,
+        warmup_episodes=50,
+        out=tmp_path,
+        aggregate_only=True,
+    )
     main(Args(**args, report_success=ReportedSuccess.DIRECT))
     direct = json.loads((tmp_path / "RestrictedFetchPush-v4-direct" / "summary.json").read_text())
     assert direct["hp-time-w50"]["success_per_run"] == [[0.5, 0.9]]
@@ -373,13 +481,22 @@ def test_a_run_held_by_another_command_is_not_run_twice(tmp_path):
 
 def test_the_comparison_and_the_k_ablation_do_not_hold_back_each_others_report(tmp_path, capsys):
     from experiments import main
+
     task_dir = tmp_path / "FetchPush-v4"
     for method in ("her", "hp-time-w50", "hp-route-w50", "k1-w50", "k2-w50", "k3-w50", "k5-w50"):
         write_metrics(task_dir / method / "seed0", 0, [0.0, 0.5])  # every run done, so nothing is started
     main(Args(tasks=["FetchPush-v4"], seeds=[0], epochs=2, ablation_k=True, warmup_episodes=50, out=tmp_path))
     assert (tmp_path / "FetchPush-v4-k-ablation" / "report.md").exists()  # hp-route is not one of its runs
-    main(Args(tasks=["FetchPush-v4"], methods=["her", "hp-time", "hp-route"], seeds=[0], epochs=2,
-              warmup_episodes=50, out=tmp_path))
+    main(
+        Args(
+            tasks=["FetchPush-v4"],
+            methods=["her", "hp-time", "hp-route"],
+            seeds=[0],
+            epochs=2,
+            warmup_episodes=50,
+            out=tmp_path,
+        )
+    )
     assert (task_dir / "report.md").exists()  # nor are the ablation's k<N> runs the comparison's
     write_metrics(task_dir / "k1-w50" / "seed1", 0, [0.0, 0.5])  # but another seed of a k is the ablation's
     (tmp_path / "FetchPush-v4-k-ablation" / "report.md").unlink()
@@ -391,14 +508,26 @@ def test_the_comparison_and_the_k_ablation_do_not_hold_back_each_others_report(t
 
 def test_the_k_ablation_report_averages_each_seed_over_the_budget(tmp_path):
     from experiments import main
+
     task_dir = tmp_path / "FetchPush-v4"
     write_metrics(task_dir / "her" / "seed0", 0, [0.0, 0.2, 0.4, 0.6])
     write_metrics(task_dir / "k1-w50" / "seed0", 0, [0.0, 1.0, 1.0, 1.0])
     write_metrics(task_dir / "k2-w50" / "seed0", 0, [0.0, 0.9, 0.9, 1.0])
     write_metrics(task_dir / "k3-w50" / "seed0", 0, [0.0, 0.1])  # still running: no figure yet
     write_metrics(task_dir / "hp-time-w50" / "seed0", 0, [0.1, 0.9, 0.9, 0.9])
-    main(Args(tasks=["FetchPush-v4"], seeds=[0], epochs=6, ablation_k=True, warmup_episodes=50, out=tmp_path,
-              aggregate_only=True, stop_at_success=0.9, stop_patience=3))
+    main(
+        Args(
+            tasks=["FetchPush-v4"],
+            seeds=[0],
+            epochs=6,
+            ablation_k=True,
+            warmup_episodes=50,
+            out=tmp_path,
+            aggregate_only=True,
+            stop_at_success=0.9,
+            stop_patience=3,
+        )
+    )
     out = tmp_path / "FetchPush-v4-k-ablation"
     rows = {r["k"]: r for r in json.loads((out / "k_ablation.json").read_text())}
     assert sorted(rows) == [0, 1, 2, 3, 4] and rows[0]["budget_episodes"] == 600
@@ -421,6 +550,7 @@ def test_epochs_no_checkpoint_covers_are_set_aside_before_the_stop_rule_can_read
 
 def test_a_run_another_command_finished_after_this_one_began_is_not_launched(tmp_path, monkeypatch, capsys):
     from experiments import main
+
     task_dir = tmp_path / "RestrictedFetchPush-v4"
     launched = []
 

@@ -1,5 +1,6 @@
 """A worker checkpoint is saved as one transaction: a crash at any moment of a save leaves either the
 previous checkpoint or the new one, every file of it, never new weights beside an old replay and meta."""
+
 from __future__ import annotations
 
 import os
@@ -14,7 +15,8 @@ from agent_worker import checkpoint
 
 def save(directory: Path, generation: int) -> None:
     checkpoint.save_checkpoint(
-        directory, {"epoch": generation, "episodes": 10 * generation},
+        directory,
+        {"epoch": generation, "episodes": 10 * generation},
         {"w": torch.full((3,), float(generation))},
         {"optim_step": torch.tensor(generation)},
         {"obs": np.full((4, 2), generation, dtype=np.float32)},

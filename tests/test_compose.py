@@ -1,9 +1,10 @@
 """docker-compose.yml and the Dockerfile, checked statically (no Docker engine here):
 every service command is a real invocation of our CLIs with flags they accept, the
 router image is pinned to our Zenoh wheel, and the image's entry points exist."""
+
 import importlib
-import json
 import importlib.metadata
+import json
 import re
 import tomllib
 from pathlib import Path
@@ -30,8 +31,11 @@ def test_router_pinned_to_our_zenoh_version_with_multicast_off():
     # (Zenoh keeps its wire protocol within a minor); pyproject allows any 1.10.x.
     image, tag = router["image"].split(":")
     assert image == "eclipse/zenoh"
-    pinned = next(d for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
-                  if d.startswith("eclipse-zenoh"))
+    pinned = next(
+        d
+        for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+        if d.startswith("eclipse-zenoh")
+    )
     assert Version(tag) in SpecifierSet(pinned.removeprefix("eclipse-zenoh")), (tag, pinned)
     assert Version(tag).release[:2] == Version(importlib.metadata.version("eclipse-zenoh")).release[:2]
     assert "--no-multicast-scouting" in router["command"]
@@ -54,6 +58,7 @@ def test_the_pki_service_makes_every_file_the_others_name_and_a_router_config_ze
     argv = [interpolate(a) for a in COMPOSE["services"]["pki"]["command"]]
     assert argv[:3] == ["python", "-m", "launcher.certs"]
     import tyro
+
     config = tyro.cli(PkiConfig, args=argv[3:])
     assert config.out == Path("/pki")
     config.out = tmp_path
@@ -80,7 +85,7 @@ def agent_argv() -> tuple[list[str], list[str]]:
     assert argv[0] == "torchrun"
     cut = argv.index("-m")
     assert argv[cut + 1] == "agent_worker"
-    return argv[1:cut], ["hp-worker", *argv[cut + 2:]]
+    return argv[1:cut], ["hp-worker", *argv[cut + 2 :]]
 
 
 def test_agents_form_one_training_group_through_torchrun_and_the_rendezvous_service():
@@ -114,7 +119,11 @@ def test_service_commands_parse_with_our_clis(service):
     identity = "agent" if service == "agent" else "planner"
     d = Path("/pki") / identity
     assert (security.user, security.tls_ca, security.tls_cert, security.password_file) == (
-        identity, d / "ca.pem", d / f"{identity}.pem", d / f"{identity}.password")
+        identity,
+        d / "ca.pem",
+        d / f"{identity}.pem",
+        d / f"{identity}.password",
+    )
     assert f"pki-{identity}:/pki/{identity}:ro" in spec["volumes"]
 
 
@@ -173,9 +182,10 @@ def pki_volumes() -> dict[str, str]:
 def test_each_service_mounts_only_its_own_identity_and_an_agent_cannot_read_the_planners_key(tmp_path):
     """The pki service's command writes into a directory per volume, as compose would; then, for every service,
     the files its volumes hold are all it can read: the agent reaches no key but its own."""
+    import tyro
+
     from launcher.certs import PkiConfig, write_fabric_pki
 
-    import tyro
     config = tyro.cli(PkiConfig, args=[interpolate(a) for a in COMPOSE["services"]["pki"]["command"]][3:])
     config.out = tmp_path
     write_fabric_pki(config, log=lambda msg: None)
@@ -198,8 +208,9 @@ def test_each_service_mounts_only_its_own_identity_and_an_agent_cannot_read_the_
     assert readable("rendezvous") == set()
     assert not {"planner.key", "planner.password", "router.key", "users.txt", "ca.key"} & agent
     # nothing but the pki service mounts the CA's key
-    assert [s for s, spec in COMPOSE["services"].items() if any(v.startswith("pki-ca:") for v in spec.get("volumes", []))] \
-        == ["pki"]
+    assert [
+        s for s, spec in COMPOSE["services"].items() if any(v.startswith("pki-ca:") for v in spec.get("volumes", []))
+    ] == ["pki"]
 
 
 def test_services_run_as_distinct_users_without_privileges():
@@ -216,7 +227,7 @@ def test_services_run_as_distinct_users_without_privileges():
     assert len(set(others.values())) == len(others), others
     # the pki service gives each identity's files to the user of the service that mounts them
     argv = [interpolate(a) for a in services["pki"]["command"]]
-    owners = dict(o.split(":") for o in argv[argv.index("--owners") + 1:])
+    owners = dict(o.split(":") for o in argv[argv.index("--owners") + 1 :])
     for name, spec in services.items():
         for v in spec.get("volumes", []):
             identity = pki_volumes().get(v.split(":")[0])

@@ -13,6 +13,7 @@ being tested, and the test fails with the reason (`environment_outcome`). Marker
 (`pytest -m compose_live` runs only it; `-m 'not compose_live'` leaves it out; the unit tests of the decision
 at the end of this file carry no marker).
 """
+
 from __future__ import annotations
 
 import json
@@ -33,7 +34,10 @@ from protocol.zenoh_config import FabricSecurity, ZenohSettings, make_zenoh_conf
 
 ROOT = Path(__file__).resolve().parents[1]
 # Beside the repository (a checkout in /work/<name>), or the project machines' shared tools.
-DOCKER_HERE_CANDIDATES = (ROOT.parent / "shared" / "tools" / "docker-here.sh", Path("/work/shared/tools/docker-here.sh"))
+DOCKER_HERE_CANDIDATES = (
+    ROOT.parent / "shared" / "tools" / "docker-here.sh",
+    Path("/work/shared/tools/docker-here.sh"),
+)
 DOCKER_HERE = next((p for p in DOCKER_HERE_CANDIDATES if p.exists()), DOCKER_HERE_CANDIDATES[0])
 WHEEL_INDEX_PORT = 8765  # fixed: the build argument is part of the layer cache's key
 TASK = "FetchReach-v4"
@@ -41,7 +45,7 @@ EPOCHS = 6  # enough for both restarts to land mid-run (the agent restart lands 
 
 
 def environment_outcome(ci: str | None, helper_present: bool) -> str:
-    """"fail" or "skip": what an environment that cannot run the stack makes of this test. Under CI (`CI=true`,
+    """ "fail" or "skip": what an environment that cannot run the stack makes of this test. Under CI (`CI=true`,
     as CI services set it) with docker-here.sh present, the stack is what CI is there to run: a skip would
     leave it green without the stack having run."""
     return "fail" if (ci or "").strip().lower() == "true" and helper_present else "skip"
@@ -50,8 +54,10 @@ def environment_outcome(ci: str | None, helper_present: bool) -> str:
 def environment_failure(reason: str) -> None:
     """Skips the test, or under CI with the helper fails it (environment_outcome), with the reason."""
     if environment_outcome(os.environ.get("CI"), DOCKER_HERE.exists()) == "fail":
-        pytest.fail(f"CI=true and {DOCKER_HERE} is here, yet the environment cannot run the compose stack: {reason}",
-                    pytrace=False)
+        pytest.fail(
+            f"CI=true and {DOCKER_HERE} is here, yet the environment cannot run the compose stack: {reason}",
+            pytrace=False,
+        )
     pytest.skip(reason)
 
 
@@ -91,16 +97,20 @@ def engine():
         version = router_version(compose)
         up = _run(["bash", str(DOCKER_HERE), "up", version], 1800, check=False)
         if up.returncode != 0 or not _engine_runs():
-            environment_failure(f"`docker-here.sh up {version}` could not make an engine and the images "
-                                f"(exit {up.returncode}): {up.stderr[-800:]}")
+            environment_failure(
+                f"`docker-here.sh up {version}` could not make an engine and the images "
+                f"(exit {up.returncode}): {up.stderr[-800:]}"
+            )
     elif not running_before:
         environment_failure("no Docker engine runs here (and no docker-here.sh to start one)")
     started_here = not running_before
     if _run(["docker", "compose", "version"], 30, check=False).returncode != 0:
         environment_failure("the docker CLI has no compose v2 plugin")
     for image in ("python:3.11-slim", compose["services"]["router"]["image"]):  # the base images: local, or pullable
-        if _run(["docker", "image", "inspect", image], 30, check=False).returncode != 0 and \
-                _run(["docker", "pull", image], 600, check=False).returncode != 0:
+        if (
+            _run(["docker", "image", "inspect", image], 30, check=False).returncode != 0
+            and _run(["docker", "pull", image], 600, check=False).returncode != 0
+        ):
             environment_failure(f"{image} is neither on this engine nor pullable (no registry reachable?)")
     index = None
     if DOCKER_HERE.exists():  # no image registry nor PyTorch index here: the host's CPU wheel, served locally
@@ -123,14 +133,26 @@ class Stack:
         if index:  # the build reaches the host's loopback index only with host networking
             override = tmp / "build-override.yml"
             build = {"context": str(ROOT), "network": "host", "args": {"PIP_EXTRA_INDEX_URL": index}}
-            ours = [name for name, spec in yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"].items()
-                    if "build" in spec]  # every service built from our Dockerfile
+            ours = [
+                name
+                for name, spec in yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"].items()
+                if "build" in spec
+            ]  # every service built from our Dockerfile
             override.write_text(json.dumps({"services": {s: {"build": build} for s in ours}}))
             files += ["-f", str(override)]
         self.base = ["docker", "compose", "-p", self.project, *files]
-        self.env = {**os.environ, "HP_ENV": TASK, "HP_EPOCHS": str(EPOCHS), "HP_CYCLES": "5", "HP_GROUP_SIZE": "2",
-                    "HP_GROUP_ID": "live", "HP_WARMUP_EPISODES": "10", "HP_MIN_TRAIN_STEPS": "20",
-                    "HP_CHECKPOINT_EVERY": "50", "HP_ROUTER_PORT": str(self.port)}
+        self.env = {
+            **os.environ,
+            "HP_ENV": TASK,
+            "HP_EPOCHS": str(EPOCHS),
+            "HP_CYCLES": "5",
+            "HP_GROUP_SIZE": "2",
+            "HP_GROUP_ID": "live",
+            "HP_WARMUP_EPISODES": "10",
+            "HP_MIN_TRAIN_STEPS": "20",
+            "HP_CHECKPOINT_EVERY": "50",
+            "HP_ROUTER_PORT": str(self.port),
+        }
 
     def __call__(self, *args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
         return _run([*self.base, *args], timeout, env=self.env, check=check)
@@ -153,8 +175,10 @@ def _wait(pred, timeout_s: float, what: str, stack: Stack, interval_s: float = 2
             return value
         time.sleep(interval_s)
     tails = {s: stack.logs(s)[-2500:] for s in ("planner", "agent")}
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}\n" +
-                         "\n".join(f"--- {s} ---\n{t}" for s, t in tails.items()))
+    raise AssertionError(
+        f"timed out after {timeout_s:.0f} s waiting for {what}\n"
+        + "\n".join(f"--- {s} ---\n{t}" for s, t in tails.items())
+    )
 
 
 @pytest.mark.compose_live
@@ -173,9 +197,17 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
         # volume no running service mounts; copied out of the finished pki container).
         pki = tmp_path / "pki"
         _run(["docker", "cp", f"{stack.container('pki')}:/pki/hp-query", str(pki)], 60)
-        settings = ZenohSettings(mode="client", connect=[f"tls/localhost:{stack.port}"], security=FabricSecurity(
-            tls_ca=pki / "ca.pem", tls_cert=pki / "hp-query.pem", tls_key=pki / "hp-query.key", user="hp-query",
-            password_file=pki / "hp-query.password"))
+        settings = ZenohSettings(
+            mode="client",
+            connect=[f"tls/localhost:{stack.port}"],
+            security=FabricSecurity(
+                tls_ca=pki / "ca.pem",
+                tls_cert=pki / "hp-query.pem",
+                tls_key=pki / "hp-query.key",
+                user="hp-query",
+                password_file=pki / "hp-query.password",
+            ),
+        )
         # Each service sees its own identity only, as its own user: an agent cannot read the planner's key.
         agent = stack.container("agent", 1)
         assert _run(["docker", "exec", agent, "id", "-u"], 30).stdout.strip() == "10002"
@@ -186,12 +218,17 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
         with pytest.raises(zenoh.ZError):  # and nothing else gets in
             zenoh.open(make_zenoh_config(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{stack.port}"])))
         with zenoh.open(make_zenoh_config(settings)) as session, PlannerClient(session, TASK) as client:
+
             def task_status() -> dict | None:
                 st = client.status(timeout_s=3.0)
                 return st and st["tasks"].get(TASK)
 
-            t = _wait(lambda: (t := task_status()) and t["queries"].get("ok", 0) > 0 and t, 900,
-                      "the agents' first plans", stack)
+            t = _wait(
+                lambda: (t := task_status()) and t["queries"].get("ok", 0) > 0 and t,
+                900,
+                "the agents' first plans",
+                stack,
+            )
             assert t["ready"] and t["groups"]["live"]["size"] == 2, t
             assert sorted(t["groups"]["live"]["members"].values()) == [0, 1]
 
@@ -203,8 +240,12 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
             stack("rm", "-f", "planner")
             stack("up", "-d", "--no-deps", "planner", timeout=300)
             _wait(lambda: "restored " + TASK in stack.logs("planner"), 300, "the planner's restore", stack)
-            t = _wait(lambda: (t := task_status()) and t["episodes_received"] >= before and t["missing"] == 0 and t,
-                      600, f">= {before} episodes and none missing after the restart", stack)
+            t = _wait(
+                lambda: (t := task_status()) and t["episodes_received"] >= before and t["missing"] == 0 and t,
+                600,
+                f">= {before} episodes and none missing after the restart",
+                stack,
+            )
 
             # One agent container restarted mid-run: the group re-forms and both resume their own runs.
             resumed_before = stack.logs("agent").count("resumed from")
@@ -215,6 +256,7 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
         # Every agent finishes its epochs and exits 0 (restart: on-failure leaves it down).
         def exited() -> bool:
             return all(stack.inspect(stack.container("agent", i), "{{.State.Status}}") == "exited" for i in (1, 2))
+
         _wait(exited, 1200, "both agents to finish", stack, interval_s=5)
         for i in (1, 2):
             assert stack.inspect(stack.container("agent", i), "{{.State.ExitCode}}") == "0", stack.logs("agent")[-3000:]
@@ -236,11 +278,20 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
 
 
 # ---- the decision above, without Docker ------------------------------------------------------------------------
-@pytest.mark.parametrize("ci, helper, outcome", [
-    ("true", True, "fail"), ("TRUE", True, "fail"), (" true\n", True, "fail"),
-    ("true", False, "skip"),  # CI elsewhere: no helper to make an engine, nothing to hold it to
-    (None, True, "skip"), ("", True, "skip"), ("false", True, "skip"), ("1", True, "skip"), (None, False, "skip"),
-])
+@pytest.mark.parametrize(
+    "ci, helper, outcome",
+    [
+        ("true", True, "fail"),
+        ("TRUE", True, "fail"),
+        (" true\n", True, "fail"),
+        ("true", False, "skip"),  # CI elsewhere: no helper to make an engine, nothing to hold it to
+        (None, True, "skip"),
+        ("", True, "skip"),
+        ("false", True, "skip"),
+        ("1", True, "skip"),
+        (None, False, "skip"),
+    ],
+)
 def test_an_environment_that_cannot_run_the_stack_fails_only_under_ci_with_the_helper(ci, helper, outcome):
     assert environment_outcome(ci, helper) == outcome
 

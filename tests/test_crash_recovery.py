@@ -3,6 +3,7 @@ hp-run's supervision giving up. What must hold: a killed save resumes from the c
 no temporary file behind once the next save is done; a checkpoint that cannot be read stops hp-worker with the
 file's name and exit code 4, which hp-run does not restart; under torchrun (compose) the worker sets it aside
 and starts fresh instead of looping; hp-run stops after --max-restarts with what to run to resume."""
+
 from __future__ import annotations
 
 import json
@@ -23,10 +24,35 @@ from agent_worker.ddpg import DDPGHyperParams
 from agent_worker.loop import Worker
 from hp_common.atomic import TEMP_MARK, atomic_write, remove_stale_temp_files
 
-TINY_FLAGS = ["--env", "FetchReach-v4", "--cycles", "2", "--updates", "2", "--batch-size", "16", "--hidden", "16",
-              "--test-episodes", "2", "--buffer-size", "5000", "--no-progress", "--no-tensorboard"]
-TINY = dict(env="FetchReach-v4", cycles=2, updates=2, batch_size=16, test_episodes=2, ddpg=DDPGHyperParams(hidden=16),
-            buffer_size=5000, progress=False, tensorboard=False)
+TINY_FLAGS = [
+    "--env",
+    "FetchReach-v4",
+    "--cycles",
+    "2",
+    "--updates",
+    "2",
+    "--batch-size",
+    "16",
+    "--hidden",
+    "16",
+    "--test-episodes",
+    "2",
+    "--buffer-size",
+    "5000",
+    "--no-progress",
+    "--no-tensorboard",
+]
+TINY = dict(
+    env="FetchReach-v4",
+    cycles=2,
+    updates=2,
+    batch_size=16,
+    test_episodes=2,
+    ddpg=DDPGHyperParams(hidden=16),
+    buffer_size=5000,
+    progress=False,
+    tensorboard=False,
+)
 
 # Runs hp-worker with a replay save that writes half its file, then waits to be killed: the SIGKILL lands
 # inside atomic_write, between the temporary file's first bytes and its rename, on the second save.
@@ -57,14 +83,21 @@ def temp_files(directory: Path) -> list[str]:
 def test_a_worker_killed_mid_save_resumes_and_its_next_save_leaves_no_temp_file(tmp_path, processes):
     run_dir = tmp_path / "run"
     ckpt = run_dir / "checkpoint"
-    proc = subprocess.Popen([sys.executable, "-c", SLOW_SECOND_REPLAY_SAVE, *TINY_FLAGS, "--epochs", "3",
-                             "--run-dir", str(run_dir)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SLOW_SECOND_REPLAY_SAVE, *TINY_FLAGS, "--epochs", "3", "--run-dir", str(run_dir)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     processes.append(proc)
     deadline = time.monotonic() + 240
     # The first save's replay has a temporary file too, for a moment: the second's is the one beside a checkpoint.
-    while not (ckpt.is_dir() and checkpoint.has_checkpoint(ckpt)
-               and any(n.startswith(".replay.npz") for n in temp_files(ckpt))):
-        assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read() if proc.poll() is not None else ""
+    while not (
+        ckpt.is_dir() and checkpoint.has_checkpoint(ckpt) and any(n.startswith(".replay.npz") for n in temp_files(ckpt))
+    ):
+        assert proc.poll() is None and time.monotonic() < deadline, (
+            proc.stdout.read() if proc.poll() is not None else ""
+        )
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -150,8 +183,9 @@ def test_a_meta_file_without_its_fields_is_a_corrupt_checkpoint(trained_run, tmp
 
 
 @pytest.mark.timeout(300)
-def test_under_torchrun_a_corrupt_checkpoint_is_set_aside_and_the_worker_starts_fresh(trained_run, tmp_path,
-                                                                                       monkeypatch):
+def test_under_torchrun_a_corrupt_checkpoint_is_set_aside_and_the_worker_starts_fresh(
+    trained_run, tmp_path, monkeypatch
+):
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
     damage(run_dir, checkpoint.POLICY_FILE)
@@ -177,8 +211,19 @@ def hp_run(tmp_path, monkeypatch, code: int, *flags: str) -> tuple[int, Path, st
 
     monkeypatch.setattr(launcher, "worker_command", lambda *args, **kw: fake_worker(code))
     run_dir = tmp_path / "hp"
-    args = ["--env", "FetchReach-v4", "--planner", "off", "--run-dir", str(run_dir), "--stop-timeout-s", "5",
-            "--group-timeout-s", "5", *flags]
+    args = [
+        "--env",
+        "FetchReach-v4",
+        "--planner",
+        "off",
+        "--run-dir",
+        str(run_dir),
+        "--stop-timeout-s",
+        "5",
+        "--group-timeout-s",
+        "5",
+        *flags,
+    ]
     monkeypatch.setattr(sys, "argv", ["hp-run", *args])
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}  # main() installs its own
     try:

@@ -2,6 +2,7 @@
 workers on FetchReach-v4, as separate processes. Every published episode is counted by the
 planner, workers get plans after the warm-up, killing the planner leaves the workers
 training, and after its restart plans resume and no episode is missing."""
+
 import json
 import signal
 import subprocess
@@ -10,8 +11,8 @@ import time
 import pytest
 import zenoh
 
-from launcher.hp_run import parse_args, planner_command, wait_for_port, worker_command
 from agent_worker.metrics import read_metrics
+from launcher.hp_run import parse_args, planner_command, wait_for_port, worker_command
 from protocol.client import PlannerClient
 from protocol.zenoh_config import ZenohSettings, make_zenoh_config
 from tests.conftest import free_port, wait_for
@@ -30,11 +31,27 @@ def start(cmd, log_path, processes):
 def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = parse_args(["--env", TASK, "--workers", "2", "--epochs", str(EPOCHS), "--cycles", "4", "--warmup-episodes", "6",
-                      "--port", str(port), "--run-dir", str(tmp_path),
-                      "--worker-args=--updates 4 --batch-size 64 --hidden 64 --test-episodes 2",
-                      "--planner-args=--qualify-factor 0.5 --updates-per-episode 4 --checkpoint-every 1000000 "
-                      "--min-train-steps 20"])
+    cfg = parse_args(
+        [
+            "--env",
+            TASK,
+            "--workers",
+            "2",
+            "--epochs",
+            str(EPOCHS),
+            "--cycles",
+            "4",
+            "--warmup-episodes",
+            "6",
+            "--port",
+            str(port),
+            "--run-dir",
+            str(tmp_path),
+            "--worker-args=--updates 4 --batch-size 64 --hidden 64 --test-episodes 2",
+            "--planner-args=--qualify-factor 0.5 --updates-per-episode 4 --checkpoint-every 1000000 "
+            "--min-train-steps 20",
+        ]
+    )
     (tmp_path / "planner").mkdir()
     planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log", processes)
     wait_for_port(port, 60, planner)
@@ -42,8 +59,13 @@ def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
     rendezvous = free_port()  # the two workers are one training group, as hp-run starts them
     for i in range(2):
         (tmp_path / f"worker-{i}").mkdir()
-        workers.append(start(worker_command(cfg, i, endpoint, tmp_path, rendezvous), tmp_path / f"worker-{i}" / "stdout.log",
-                             processes))
+        workers.append(
+            start(
+                worker_command(cfg, i, endpoint, tmp_path, rendezvous),
+                tmp_path / f"worker-{i}" / "stdout.log",
+                processes,
+            )
+        )
     metrics = [tmp_path / f"worker-{i}" / "metrics.jsonl" for i in range(2)]
 
     # The test's own session rides out the planner's restart like a worker does.
@@ -72,8 +94,12 @@ def test_planner_and_two_workers_survive_a_planner_kill(tmp_path, processes):
         planner = start(planner_command(cfg, endpoint, tmp_path), tmp_path / "planner" / "planner.log", processes)
         restarted_at = time.time()
         # Plans resume: each worker finishes an epoch after the restart in which it used plans.
-        assert wait_for(lambda: all(any(r["time"] > restarted_at and r["plan_share"] > 0 for r in read_metrics(m))
-                                    for m in metrics), timeout_s=240), [read_metrics(m)[-1] for m in metrics]
+        assert wait_for(
+            lambda: all(
+                any(r["time"] > restarted_at and r["plan_share"] > 0 for r in read_metrics(m)) for m in metrics
+            ),
+            timeout_s=240,
+        ), [read_metrics(m)[-1] for m in metrics]
         # Stop the workers the way hp-run does: SIGTERM, they finish the cycle and checkpoint.
         for w in workers:
             w.send_signal(signal.SIGTERM)

@@ -1,4 +1,5 @@
 """HER+EBP's trajectory energy and energy-prioritised replay, on hand-made trajectories. Pure numpy."""
+
 import numpy as np
 import pytest
 
@@ -53,31 +54,54 @@ def test_replay_probabilities_follow_the_power_of_the_energy():
 
 def test_the_buffer_replays_episodes_in_proportion_to_their_energy():
     T = 10
-    buf = HerReplayBuffer(100 * T, T, obs_dim=2, goal_dim=3, action_dim=1,
-                          compute_reward=lambda a, g, i: -(np.linalg.norm(a - g, axis=-1) > 0.05).astype(np.float32),
-                          seed=0, prioritize=Prioritize.ENERGY, clip_energy=10.0)
+    buf = HerReplayBuffer(
+        100 * T,
+        T,
+        obs_dim=2,
+        goal_dim=3,
+        action_dim=1,
+        compute_reward=lambda a, g, i: -(np.linalg.norm(a - g, axis=-1) > 0.05).astype(np.float32),
+        seed=0,
+        prioritize=Prioritize.ENERGY,
+        clip_energy=10.0,
+    )
     pushes = [still(T)]  # no energy: never replayed once others have some
     for speed in (0.01, 0.02):
         ag = still(T)
         ag[1:, 0] += speed
         pushes.append(ag)
     for i, ag in enumerate(pushes):
-        buf.add(Episode(obs=np.full((T + 1, 2), float(i), np.float32), achieved_goals=ag.astype(np.float32),
-                        desired_goals=np.zeros((T, 3), np.float32), actions=np.zeros((T, 1), np.float32)))
+        buf.add(
+            Episode(
+                obs=np.full((T + 1, 2), float(i), np.float32),
+                achieved_goals=ag.astype(np.float32),
+                desired_goals=np.zeros((T, 3), np.float32),
+                actions=np.zeros((T, 1), np.float32),
+            )
+        )
     energies = buf.energies[:3]
-    assert energies[0] == 0.0 and energies[2] == pytest.approx(4 * energies[1], rel=1e-4)  # twice the speed, 4 x the energy
+    assert energies[0] == 0.0 and energies[2] == pytest.approx(
+        4 * energies[1], rel=1e-4
+    )  # twice the speed, 4 x the energy
     drawn = buf.sample(20_000)["obs"][:, 0].astype(int)
     share = np.bincount(drawn, minlength=3) / len(drawn)
     expected = replay_probabilities(energies)
     assert share[0] == 0.0 and np.allclose(share, expected, atol=0.01)
     uniform = HerReplayBuffer(100 * T, T, 2, 3, 1, buf.compute_reward, seed=0)
     for i, ag in enumerate(pushes):
-        uniform.add(Episode(obs=np.full((T + 1, 2), float(i), np.float32), achieved_goals=ag.astype(np.float32),
-                            desired_goals=np.zeros((T, 3), np.float32), actions=np.zeros((T, 1), np.float32)))
+        uniform.add(
+            Episode(
+                obs=np.full((T + 1, 2), float(i), np.float32),
+                achieved_goals=ag.astype(np.float32),
+                desired_goals=np.zeros((T, 3), np.float32),
+                actions=np.zeros((T, 1), np.float32),
+            )
+        )
     assert np.allclose(np.bincount(uniform.sample(20_000)["obs"][:, 0].astype(int)) / 20_000, 1 / 3, atol=0.02)
     # A checkpoint restores the priorities.
-    again = HerReplayBuffer(100 * T, T, 2, 3, 1, buf.compute_reward, seed=0, prioritize=Prioritize.ENERGY,
-                            clip_energy=10.0)
+    again = HerReplayBuffer(
+        100 * T, T, 2, 3, 1, buf.compute_reward, seed=0, prioritize=Prioritize.ENERGY, clip_energy=10.0
+    )
     again.load_state_dict(buf.state_dict())
     np.testing.assert_allclose(again.energies[:3], energies)
 
@@ -87,9 +111,20 @@ def test_a_worker_trains_with_energy_prioritised_replay():
     from agent_worker.ddpg import DDPGHyperParams
     from agent_worker.loop import Worker
 
-    w = Worker(WorkerConfig(env="FetchPickAndPlace-v4", prioritize=Prioritize.ENERGY, cycles=3, updates=2,
-                            batch_size=16, test_episodes=2, progress=False, tensorboard=False,
-                            ddpg=DDPGHyperParams(hidden=16), buffer_size=10_000))
+    w = Worker(
+        WorkerConfig(
+            env="FetchPickAndPlace-v4",
+            prioritize=Prioritize.ENERGY,
+            cycles=3,
+            updates=2,
+            batch_size=16,
+            test_episodes=2,
+            progress=False,
+            tensorboard=False,
+            ddpg=DDPGHyperParams(hidden=16),
+            buffer_size=10_000,
+        )
+    )
     assert w.buffer.prioritize is Prioritize.ENERGY and w.buffer.clip_energy == 0.5  # the authors' value for Fetch
     metrics = w.train_epoch()
     n = w.buffer.n_episodes

@@ -1,5 +1,6 @@
 """Env ids: the Fetch tasks out of the box, our restricted push, clear errors otherwise; env state that a
 checkpoint carries."""
+
 import json
 import sys
 from pathlib import Path
@@ -88,9 +89,16 @@ def _turned(q: np.ndarray, angle: float, axis: np.ndarray) -> np.ndarray:
     return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
 
 
-@pytest.mark.parametrize("env_id", ["HandManipulateBlockRotateZ-v1", "HandManipulateBlockRotateParallel-v1",
-                                    "HandManipulateBlockRotateXYZ-v1", "HandManipulateBlockFull-v1",
-                                    "HandManipulateEggFull-v1"])
+@pytest.mark.parametrize(
+    "env_id",
+    [
+        "HandManipulateBlockRotateZ-v1",
+        "HandManipulateBlockRotateParallel-v1",
+        "HandManipulateBlockRotateXYZ-v1",
+        "HandManipulateBlockFull-v1",
+        "HandManipulateEggFull-v1",
+    ],
+)
 def test_the_hand_geometry_calls_reached_what_the_env_rewards(env_id):
     """Subgoal switching judges a Hand goal as the env's reward does: the same position rule (ignored or within
     0.01) and the whole rotation, z included (the Parallel tasks judge z too: gymnasium-robotics sets
@@ -105,8 +113,12 @@ def test_the_hand_geometry_calls_reached_what_the_env_rewards(env_id):
         goal = np.asarray(unwrapped._sample_goal(), np.float64)
         axis = np.array([0.0, 0.0, 1.0]) if i % 2 else rng.normal(size=3)
         offset = rng.normal(size=3)
-        moved = np.concatenate([goal[:3] + rng.uniform(0, 0.02) * offset / np.linalg.norm(offset),
-                                _turned(goal[3:], rng.uniform(0, 0.2), axis)])
+        moved = np.concatenate(
+            [
+                goal[:3] + rng.uniform(0, 0.02) * offset / np.linalg.norm(offset),
+                _turned(goal[3:], rng.uniform(0, 0.2), axis),
+            ]
+        )
         desired.append(goal)
         achieved.append(moved)
     desired, achieved = np.stack(desired), np.stack(achieved)

@@ -1,5 +1,6 @@
 """export_policy: the policy with its normaliser folded in, as a torch.export program and as ONNX, acts as
 load_policy's policy does."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,8 +18,10 @@ def random_observations(n: int, obs_dim: int, goal_dim: int) -> tuple[np.ndarray
     """n observations and goals over many scales: inside the normaliser's range, and far outside the clips."""
     rng = np.random.default_rng(1)
     scale = np.geomspace(0.01, 1000.0, n)[:, None]
-    return ((rng.standard_normal((n, obs_dim)) * scale).astype(np.float32),
-            (rng.standard_normal((n, goal_dim)) * scale).astype(np.float32))
+    return (
+        (rng.standard_normal((n, obs_dim)) * scale).astype(np.float32),
+        (rng.standard_normal((n, goal_dim)) * scale).astype(np.float32),
+    )
 
 
 def test_the_exported_programs_act_as_the_loaded_policy_on_1000_random_observations(tmp_path):
@@ -47,5 +50,10 @@ def test_the_exported_programs_act_as_the_loaded_policy_on_1000_random_observati
     onnx_actions = session.run(["action"], {"observation": obs, "goal": goals})[0]
     np.testing.assert_allclose(onnx_actions, expected, rtol=0, atol=TOLERANCE)
     # The normaliser is in the file: a policy whose normaliser differs acts otherwise on the same inputs.
-    assert np.abs(onnx_actions - policy.net.actor(torch.from_numpy(np.concatenate([obs, goals], 1)).clamp(-5, 5))
-                  .detach().numpy()).max() > 1e-2
+    assert (
+        np.abs(
+            onnx_actions
+            - policy.net.actor(torch.from_numpy(np.concatenate([obs, goals], 1)).clamp(-5, 5)).detach().numpy()
+        ).max()
+        > 1e-2
+    )

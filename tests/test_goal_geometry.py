@@ -1,5 +1,6 @@
 """Goal geometry (hp_common.goal_geometry): positions by distance, orientations by the angle between them
 with q and -q one orientation, the planner's sign convention, and the moved-or-turned rule. Pure numpy."""
+
 import numpy as np
 
 from hp_common.goal_geometry import GoalGeometry, canonical, goal_errors, moved, reached, rotation_angle
@@ -15,8 +16,15 @@ def random_quats(rng, n):
 def quat_mul(a, b):
     w1, x1, y1, z1 = np.moveaxis(a, -1, 0)
     w2, x2, y2, z2 = np.moveaxis(b, -1, 0)
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=-1,
+    )
 
 
 def test_the_angle_is_that_of_the_relative_rotation_and_blind_to_the_sign():

@@ -4,6 +4,7 @@ Real groups of separate processes: every member ends with the same weights, targ
 optimiser state and normalisers; a group of one is the lone worker step for step; a member
 killed with SIGKILL stops the rest at once with their checkpoints intact, and hp-run restarts
 the group from them."""
+
 import hashlib
 import ipaddress
 import json
@@ -27,22 +28,59 @@ from agent_worker.metrics import read_metrics
 from hp_common.normalizer import RunningNormalizer
 from tests.conftest import free_port, wait_for
 
-TINY = ["--env", "FetchReach-v4", "--cycles", "3", "--updates", "5", "--batch-size", "32", "--test-episodes", "2",
-        "--hidden", "32", "--buffer-size", "10000", "--no-tensorboard", "--no-progress"]
+TINY = [
+    "--env",
+    "FetchReach-v4",
+    "--cycles",
+    "3",
+    "--updates",
+    "5",
+    "--batch-size",
+    "32",
+    "--test-episodes",
+    "2",
+    "--hidden",
+    "32",
+    "--buffer-size",
+    "10000",
+    "--no-tensorboard",
+    "--no-progress",
+]
 
 
 def member(rank: int, size: int, port: int, run_dir, *extra: str, timeout_s: int = 60) -> list[str]:
-    return [sys.executable, "-m", "agent_worker", *TINY, "--seed", str(rank), "--run-dir", str(run_dir / f"w{rank}"),
-            "--group-size", str(size), "--group-rank", str(rank), "--group-rendezvous", f"tcp://127.0.0.1:{port}",
-            "--group-timeout-s", str(timeout_s), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "agent_worker",
+        *TINY,
+        "--seed",
+        str(rank),
+        "--run-dir",
+        str(run_dir / f"w{rank}"),
+        "--group-size",
+        str(size),
+        "--group-rank",
+        str(rank),
+        "--group-rendezvous",
+        f"tcp://127.0.0.1:{port}",
+        "--group-timeout-s",
+        str(timeout_s),
+        *extra,
+    ]
 
 
 def start_group(size: int, run_dir, *extra: str, timeout_s: int = 60) -> list[subprocess.Popen]:
     port = free_port()
     run_dir.mkdir(parents=True, exist_ok=True)
-    return [subprocess.Popen(member(r, size, port, run_dir, *extra, timeout_s=timeout_s),
-                             stdout=open(run_dir / f"{r}.log", "a"),
-                             stderr=subprocess.STDOUT) for r in range(size)]
+    return [
+        subprocess.Popen(
+            member(r, size, port, run_dir, *extra, timeout_s=timeout_s),
+            stdout=open(run_dir / f"{r}.log", "a"),
+            stderr=subprocess.STDOUT,
+        )
+        for r in range(size)
+    ]
 
 
 def tensor_checksums(state: dict, prefix: str = "") -> dict[str, str]:
@@ -69,9 +107,20 @@ def test_normaliser_group_path_is_the_plain_update():
 
 
 def test_a_group_of_one_is_the_lone_worker_step_for_step(tmp_path):
-    config = WorkerConfig(env="FetchReach-v4", epochs=1, cycles=3, updates=5, batch_size=32, test_episodes=2,
-                          progress=False, tensorboard=False, ddpg=DDPGHyperParams(hidden=32), buffer_size=10_000,
-                          seed=4, run_dir=tmp_path)
+    config = WorkerConfig(
+        env="FetchReach-v4",
+        epochs=1,
+        cycles=3,
+        updates=5,
+        batch_size=32,
+        test_episodes=2,
+        progress=False,
+        tensorboard=False,
+        ddpg=DDPGHyperParams(hidden=32),
+        buffer_size=10_000,
+        seed=4,
+        run_dir=tmp_path,
+    )
     lone = Worker(config).train_epoch()
     group = TorchGroup(f"tcp://127.0.0.1:{free_port()}", 0, 1, timeout_s=30)
     try:
@@ -89,11 +138,21 @@ def test_a_group_of_one_is_the_lone_worker_step_for_step(tmp_path):
 @pytest.mark.timeout(300)
 def test_three_members_hold_identical_state_after_real_updates(tmp_path, processes):
     processes += start_group(3, tmp_path, "--epochs", "2")
-    assert [p.wait(timeout=240) for p in processes] == [0, 0, 0], [(tmp_path / f"{r}.log").read_text()[-2000:] for r in range(3)]
+    assert [p.wait(timeout=240) for p in processes] == [0, 0, 0], [
+        (tmp_path / f"{r}.log").read_text()[-2000:] for r in range(3)
+    ]
     states = [load_training(tmp_path / f"w{r}" / "checkpoint") for r in range(3)]
     sums = [tensor_checksums({k: v for k, v in s.items() if k != "torch_rng"}) for s in states]
-    for name in ("actor.net.0.weight", "critic.net.6.bias", "actor_target.net.0.weight", "critic_target.net.0.weight",
-                 "critic_opt.state.0.exp_avg_sq", "actor_opt.state.7.exp_avg", "obs_norm.sumsq", "goal_norm.count"):
+    for name in (
+        "actor.net.0.weight",
+        "critic.net.6.bias",
+        "actor_target.net.0.weight",
+        "critic_target.net.0.weight",
+        "critic_opt.state.0.exp_avg_sq",
+        "actor_opt.state.7.exp_avg",
+        "obs_norm.sumsq",
+        "goal_norm.count",
+    ):
         assert name in sums[0], sorted(sums[0])
     assert sums[1] == sums[0] and sums[2] == sums[0]
     # Each member kept its own episodes: the normalisers counted all three members' samples.
@@ -112,9 +171,12 @@ def test_three_members_hold_identical_state_after_real_updates(tmp_path, process
 @pytest.mark.timeout(300)
 def test_members_with_other_settings_refuse_to_train_together(tmp_path, processes):
     port = free_port()
-    processes += [subprocess.Popen(member(0, 2, port, tmp_path, "--epochs", "1"), stderr=subprocess.PIPE, text=True),
-              subprocess.Popen(member(1, 2, port, tmp_path, "--epochs", "1", "--updates", "7"), stderr=subprocess.PIPE,
-                               text=True)]
+    processes += [
+        subprocess.Popen(member(0, 2, port, tmp_path, "--epochs", "1"), stderr=subprocess.PIPE, text=True),
+        subprocess.Popen(
+            member(1, 2, port, tmp_path, "--epochs", "1", "--updates", "7"), stderr=subprocess.PIPE, text=True
+        ),
+    ]
     outs = [p.communicate(timeout=120)[1] for p in processes]
     assert [p.returncode for p in processes] == [2, 2]
     assert all("disagree on settings" in out for out in outs), outs
@@ -164,19 +226,43 @@ def test_a_member_asked_to_stop_stops_the_group_and_the_others_exit_to_be_restar
     processes.clear()  # restarted together, they go on from that cycle
     processes += start_group(2, tmp_path, "--epochs", str(metas[0]["epoch"] + 1))
     assert [p.wait(timeout=200) for p in processes] == [0, 0]
-    assert "at epoch %d cycle %d" % (metas[0]["epoch"], metas[0]["epoch_progress"]["cycle"]) in \
-        (tmp_path / "w0" / "worker.log").read_text()
+    assert (
+        f"at epoch {metas[0]['epoch']} cycle {metas[0]['epoch_progress']['cycle']}"
+        in (tmp_path / "w0" / "worker.log").read_text()
+    )
 
 
 @pytest.mark.timeout(600)
 def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
     out_path = tmp_path / "hp-run.out"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "8", "--cycles", "3",
-         "--warmup-episodes", "4", "--port", "0", "--run-dir", str(tmp_path / "run"), "--group-timeout-s", "60",
-         "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard",
-         "--planner-args=--qualify-factor 0.5 --min-train-steps 20"],
-        stdout=open(out_path, "w"), stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "launcher",
+            "--env",
+            "FetchReach-v4",
+            "--workers",
+            "2",
+            "--epochs",
+            "8",
+            "--cycles",
+            "3",
+            "--warmup-episodes",
+            "4",
+            "--port",
+            "0",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--group-timeout-s",
+            "60",
+            "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard",
+            "--planner-args=--qualify-factor 0.5 --min-train-steps 20",
+        ],
+        stdout=open(out_path, "w"),
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     run = tmp_path / "run"
     try:
         assert wait_for(lambda: len(read_metrics(run / "worker-0" / "metrics.jsonl")) >= 2, timeout_s=200)
@@ -185,11 +271,15 @@ def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
         # command line: the planner is the oldest of the two, and the trainer exits with it.
         pids = subprocess.run(["pgrep", "-f", f"planner_service.*{run}"], capture_output=True, text=True).stdout.split()
         assert len(pids) == 2, pids
-        pids = subprocess.run(["pgrep", "-o", "-f", f"planner_service.*{run}"], capture_output=True, text=True).stdout.split()
+        pids = subprocess.run(
+            ["pgrep", "-o", "-f", f"planner_service.*{run}"], capture_output=True, text=True
+        ).stdout.split()
         subprocess.run(["kill", "-9", pids[0]], check=True)
         assert wait_for(lambda: "planner restarted" in summary(), timeout_s=60), summary()
         # Kill a member: the other stops, hp-run restarts the group, the run finishes.
-        pids = subprocess.run(["pgrep", "-f", f"agent_worker.*{run / 'worker-1'}"], capture_output=True, text=True).stdout.split()
+        pids = subprocess.run(
+            ["pgrep", "-f", f"agent_worker.*{run / 'worker-1'}"], capture_output=True, text=True
+        ).stdout.split()
         assert len(pids) == 1, pids
         subprocess.run(["kill", "-9", pids[0]], check=True)
         assert proc.wait(timeout=400) == 0, summary()
@@ -200,8 +290,17 @@ def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
     # One line per epoch of the group, with the planner's warm-up progress (or the model it plans with).
     lines = [line for line in out.splitlines() if line.startswith("group of 2 epoch")]
     assert len(lines) >= 8 and all("| planner: " in x for x in lines), out
-    assert sum(bool(re.search(r"planner: (warm-up \d+/4 qualified episodes|training \d+/20 steps|plans v\d+ \(\d+ qualified)", x))
-               for x in lines) >= 4, out  # the lines printed while the planner was down say "not answering"
+    assert (
+        sum(
+            bool(
+                re.search(
+                    r"planner: (warm-up \d+/4 qualified episodes|training \d+/20 steps|plans v\d+ \(\d+ qualified)", x
+                )
+            )
+            for x in lines
+        )
+        >= 4
+    ), out  # the lines printed while the planner was down say "not answering"
     assert "the planner exited (killed by SIGKILL); restarting it from its checkpoint" in out
     assert "the training group lost a member (worker-1 killed by SIGKILL)" in out and "restarting the group" in out
     for i in range(2):  # both members finished every epoch, each epoch written once
@@ -219,8 +318,22 @@ def test_hp_run_names_a_taken_port_and_the_flag_to_change_it(tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        proc = subprocess.run([sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--port", str(port),
-                               "--run-dir", str(tmp_path)], capture_output=True, text=True, timeout=120)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "launcher",
+                "--env",
+                "FetchReach-v4",
+                "--port",
+                str(port),
+                "--run-dir",
+                str(tmp_path),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert proc.returncode == 2
     assert f"port {port} on 127.0.0.1 is taken" in proc.stderr and "--port 0" in proc.stderr
     assert not (tmp_path / "worker-0").exists()
@@ -229,8 +342,19 @@ def test_hp_run_names_a_taken_port_and_the_flag_to_change_it(tmp_path):
 def test_a_checkpoint_of_another_group_size_is_refused(tmp_path):
     from agent_worker.group import GroupMismatch
 
-    config = WorkerConfig(env="FetchReach-v4", epochs=1, cycles=1, updates=1, batch_size=8, test_episodes=1,
-                          progress=False, tensorboard=False, ddpg=DDPGHyperParams(hidden=8), buffer_size=1000, run_dir=tmp_path)
+    config = WorkerConfig(
+        env="FetchReach-v4",
+        epochs=1,
+        cycles=1,
+        updates=1,
+        batch_size=8,
+        test_episodes=1,
+        progress=False,
+        tensorboard=False,
+        ddpg=DDPGHyperParams(hidden=8),
+        buffer_size=1000,
+        run_dir=tmp_path,
+    )
     Worker(config).save(tmp_path / "ckpt")
 
     class PairOfRankZero(LoneGroup):  # restore() looks only at the size; no collective is reached
@@ -246,11 +370,34 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
     (each in its own directory, as each container has its own) form one group; a member SIGKILLed after
     its first checkpoint makes both agents restart the group, which resumes from the checkpoints."""
     port = free_port()
-    processes.append(subprocess.Popen([sys.executable, "-m", "agent_worker", "rendezvous", "--host", "127.0.0.1",
-                                   "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nnodes=2", "--nproc-per-node=1", "--rdzv-backend=c10d",
-                f"--rdzv-endpoint=127.0.0.1:{port}", "--rdzv-conf=is_host=false", "--rdzv-id=test", "--max-restarts=2",
-                "-m", "agent_worker", *TINY, "--epochs", "4", "--seed", "-1", "--group-timeout-s", "90"]
+    processes.append(
+        subprocess.Popen(
+            [sys.executable, "-m", "agent_worker", "rendezvous", "--host", "127.0.0.1", "--port", str(port)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    )
+    torchrun = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes=2",
+        "--nproc-per-node=1",
+        "--rdzv-backend=c10d",
+        f"--rdzv-endpoint=127.0.0.1:{port}",
+        "--rdzv-conf=is_host=false",
+        "--rdzv-id=test",
+        "--max-restarts=2",
+        "-m",
+        "agent_worker",
+        *TINY,
+        "--epochs",
+        "4",
+        "--seed",
+        "-1",
+        "--group-timeout-s",
+        "90",
+    ]
     # A hang of both agents after the kill was seen once (1 run in ~30), cause not confirmed. The likeliest
     # one known: without torchrun's shared store its rank 0 agent picks MASTER_PORT by binding port 0 and
     # closing it (torch's get_free_port), and another process of this suite (tests run in parallel) can
@@ -259,17 +406,30 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
     # an error well within this test's waits, with the agents' logs, instead of a hang.
     for node in ("a", "b"):
         (tmp_path / node).mkdir()
-        processes.append(subprocess.Popen(torchrun, cwd=tmp_path / node, stdout=open(tmp_path / f"{node}.log", "w"),
-                                          stderr=subprocess.STDOUT,
-                                          env={**os.environ, "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1"}))
+        processes.append(
+            subprocess.Popen(
+                torchrun,
+                cwd=tmp_path / node,
+                stdout=open(tmp_path / f"{node}.log", "w"),
+                stderr=subprocess.STDOUT,
+                env={**os.environ, "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1"},
+            )
+        )
     agents = processes[1:]
-    assert wait_for(lambda: all((d := next(iter((tmp_path / n / "runs").glob("*")), None)) is not None
-                                and (d / "checkpoint" / "meta.json").is_file() for n in ("a", "b")), timeout_s=200)
+    assert wait_for(
+        lambda: all(
+            (d := next(iter((tmp_path / n / "runs").glob("*")), None)) is not None
+            and (d / "checkpoint" / "meta.json").is_file()
+            for n in ("a", "b")
+        ),
+        timeout_s=200,
+    )
     run_dirs = [next(iter((tmp_path / n / "runs").glob("*"))) for n in ("a", "b")]
     assert run_dirs[0].name.endswith("-l0")  # <host>-l<local rank>: the id a restart keeps
     member_pid = subprocess.run(["pgrep", "-P", str(agents[1].pid)], capture_output=True, text=True).stdout.split()
     assert len(member_pid) == 1, member_pid
     subprocess.run(["kill", "-9", member_pid[0]], check=True)
+
     def logs() -> list[str]:
         return [(tmp_path / f"{n}.log").read_text()[-3000:] for n in "ab"]
 
@@ -281,8 +441,10 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
     for d in run_dirs:
         assert [r["epoch"] for r in read_metrics(d / "metrics.jsonl")] == list(range(4))
         assert "resumed from" in (d / "worker.log").read_text()
-    sums = [tensor_checksums({k: v for k, v in load_training(d / "checkpoint").items() if k != "torch_rng"})
-            for d in run_dirs]
+    sums = [
+        tensor_checksums({k: v for k, v in load_training(d / "checkpoint").items() if k != "torch_rng"})
+        for d in run_dirs
+    ]
     assert sums[0] == sums[1]
 
 
@@ -291,13 +453,33 @@ def test_hp_run_restarts_a_dead_independent_worker_alone(tmp_path):
     out_path = tmp_path / "hp-run.out"
     run = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--independent", "--planner", "off",
-         "--epochs", "6", "--cycles", "2", "--run-dir", str(run),
-         "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard"],
-        stdout=open(out_path, "w"), stderr=subprocess.STDOUT)
+        [
+            sys.executable,
+            "-m",
+            "launcher",
+            "--env",
+            "FetchReach-v4",
+            "--workers",
+            "2",
+            "--independent",
+            "--planner",
+            "off",
+            "--epochs",
+            "6",
+            "--cycles",
+            "2",
+            "--run-dir",
+            str(run),
+            "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard",
+        ],
+        stdout=open(out_path, "w"),
+        stderr=subprocess.STDOUT,
+    )
     try:
         assert wait_for(lambda: len(read_metrics(run / "worker-1" / "metrics.jsonl")) >= 2, timeout_s=200)
-        pids = subprocess.run(["pgrep", "-f", f"agent_worker.*{run / 'worker-1'}"], capture_output=True, text=True).stdout.split()
+        pids = subprocess.run(
+            ["pgrep", "-f", f"agent_worker.*{run / 'worker-1'}"], capture_output=True, text=True
+        ).stdout.split()
         assert len(pids) == 1, pids
         subprocess.run(["kill", "-9", pids[0]], check=True)
         assert proc.wait(timeout=250) == 0, out_path.read_text()
@@ -315,8 +497,26 @@ def test_hp_run_restarts_a_dead_independent_worker_alone(tmp_path):
         assert [r["epoch"] for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl")] == list(range(6))
 
 
-QUICK = ["--env", "FetchReach-v4", "--epochs", "1", "--cycles", "1", "--updates", "2", "--batch-size", "16",
-         "--test-episodes", "1", "--hidden", "16", "--buffer-size", "2000", "--no-tensorboard", "--no-progress"]
+QUICK = [
+    "--env",
+    "FetchReach-v4",
+    "--epochs",
+    "1",
+    "--cycles",
+    "1",
+    "--updates",
+    "2",
+    "--batch-size",
+    "16",
+    "--test-episodes",
+    "1",
+    "--hidden",
+    "16",
+    "--buffer-size",
+    "2000",
+    "--no-tensorboard",
+    "--no-progress",
+]
 
 
 @pytest.mark.timeout(900)
@@ -330,10 +530,31 @@ def test_a_finished_group_exits_cleanly_every_time(tmp_path, processes):
         port = free_port()
         run = tmp_path / f"g{attempt}"
         run.mkdir()
-        group = [subprocess.Popen([sys.executable, "-m", "agent_worker", *QUICK, "--seed", str(r),
-                                   "--run-dir", str(run / f"w{r}"), "--group-size", str(size), "--group-rank", str(r),
-                                   "--group-rendezvous", f"tcp://127.0.0.1:{port}", "--group-timeout-s", "60"],
-                                  stdout=open(run / f"{r}.log", "w"), stderr=subprocess.STDOUT) for r in range(size)]
+        group = [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "agent_worker",
+                    *QUICK,
+                    "--seed",
+                    str(r),
+                    "--run-dir",
+                    str(run / f"w{r}"),
+                    "--group-size",
+                    str(size),
+                    "--group-rank",
+                    str(r),
+                    "--group-rendezvous",
+                    f"tcp://127.0.0.1:{port}",
+                    "--group-timeout-s",
+                    "60",
+                ],
+                stdout=open(run / f"{r}.log", "w"),
+                stderr=subprocess.STDOUT,
+            )
+            for r in range(size)
+        ]
         processes += group
         codes = [p.wait(timeout=300) for p in group]
         if codes != [0] * size:
@@ -352,14 +573,14 @@ def _listening_addresses(pid: int) -> list[str]:
         if target.startswith("socket:["):
             inodes.add(target[8:-1])
     found = []
-    for table, width in (("tcp", 8), ("tcp6", 32)):
+    for table in ("tcp", "tcp6"):
         for row in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
             cols = row.split()
             if cols[3] == "0A" and cols[9] in inodes:  # 0A: LISTEN
                 addr_hex, port_hex = cols[1].split(":")
                 raw = bytes.fromhex(addr_hex)
                 # /proc writes each 32-bit word of the address in host (little-endian) order
-                raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+                raw = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
                 found.append(f"{ipaddress.ip_address(raw)}:{int(port_hex, 16)}")
     return found
 

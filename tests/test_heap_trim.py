@@ -1,4 +1,5 @@
 """hp_common.memory: the planner hands memory freed in the heap back to the OS (glibc malloc_trim)."""
+
 import pytest
 
 from hp_common.memory import can_trim_heap, rss_mib, trim_heap

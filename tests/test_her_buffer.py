@@ -1,5 +1,6 @@
 """HER replay: future goals come from the same episode at or after t, rewards are
 recomputed through compute_reward, and ring overwrites never mix episodes."""
+
 import numpy as np
 import pytest
 

@@ -3,6 +3,7 @@ each) with the reference hyperparameters, as a group of two (hp-run's default; k
 worker (marked slow: a group of one is the lone worker step for step, tests/test_group.py, so CI's minute
 is better spent on the group). Each stops at the first epoch that reaches 0.9: the epochs after it could
 not change the verdict."""
+
 import pytest
 
 from agent_worker.config import WorkerConfig
@@ -13,8 +14,11 @@ from agent_worker.loop import Worker
 @pytest.mark.learning
 @pytest.mark.timeout(900)
 def test_fetchreach_reaches_90_percent_within_5_short_epochs(tmp_path):
-    worker = Worker(WorkerConfig(env="FetchReach-v4", epochs=5, cycles=10, seed=0, run_dir=tmp_path,
-                                 progress=False, tensorboard=False))
+    worker = Worker(
+        WorkerConfig(
+            env="FetchReach-v4", epochs=5, cycles=10, seed=0, run_dir=tmp_path, progress=False, tensorboard=False
+        )
+    )
     curve: list[float] = []
     while len(curve) < 5 and not (curve and curve[-1] >= 0.9):
         metrics = worker.train_epoch()
@@ -36,9 +40,29 @@ def test_a_group_of_two_reaches_90_percent_within_5_short_epochs(tmp_path):
 
     from agent_worker.metrics import read_metrics
 
-    proc = subprocess.Popen([sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--planner",
-                             "off", "--epochs", "5", "--cycles", "10", "--run-dir", str(tmp_path),
-                             "--worker-args=--no-tensorboard"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "launcher",
+            "--env",
+            "FetchReach-v4",
+            "--workers",
+            "2",
+            "--planner",
+            "off",
+            "--epochs",
+            "5",
+            "--cycles",
+            "10",
+            "--run-dir",
+            str(tmp_path),
+            "--worker-args=--no-tensorboard",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     rows = lambda i: read_metrics(tmp_path / f"worker-{i}" / "metrics.jsonl")  # noqa: E731
     try:
         while proc.poll() is None and not any(r["group_test_success"] >= 0.9 for r in rows(0)):

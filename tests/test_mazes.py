@@ -1,6 +1,7 @@
 """The mazes' 0/1 path: reward range, success key, success radius and gamma read from the env; our maze
 ids' episode semantics; a TD target that keeps the maze's positive reward (pure, no Zenoh); and a short
 PointMaze U learning run through hp-run with the planner on."""
+
 import tempfile
 
 import numpy as np
@@ -36,19 +37,42 @@ def test_maze_geometry_is_read_from_the_env(env_id):
     assert td_target_range(info.reward_range, info.default_gamma) == (0.0, 1.0 / (1.0 - info.default_gamma))
 
 
-@pytest.mark.parametrize("env_id, target_every", [("FetchReach-v4", 0), ("HandManipulateBlockRotateZ-v1", 0),
-                                                   ("PointMazeU-v3", 1), ("AntMazeU-v5", 1), ("AntMaze_UMaze-v5", 1)])
+@pytest.mark.parametrize(
+    "env_id, target_every",
+    [
+        ("FetchReach-v4", 0),
+        ("HandManipulateBlockRotateZ-v1", 0),
+        ("PointMazeU-v3", 1),
+        ("AntMazeU-v5", 1),
+        ("AntMaze_UMaze-v5", 1),
+    ],
+)
 def test_target_networks_follow_every_update_on_the_mazes_only(env_id, target_every):
     """The reference's once-per-cycle target update stays the default for Fetch and Hand; the mazes update
     their targets after every update (their values must travel back over 300-1,500 steps; docs/results.md, Mazes)."""
     from agent_worker.config import WorkerConfig
     from agent_worker.loop import Worker
 
-    w = Worker(WorkerConfig(env=env_id, rollouts=1, buffer_size=1_000, ddpg=DDPGHyperParams(hidden=8), progress=False,
-                            tensorboard=False))
+    w = Worker(
+        WorkerConfig(
+            env=env_id, rollouts=1, buffer_size=1_000, ddpg=DDPGHyperParams(hidden=8), progress=False, tensorboard=False
+        )
+    )
     assert w.target_every == target_every and w.group_settings()["target_every"] == target_every
-    assert Worker(WorkerConfig(env=env_id, rollouts=1, buffer_size=1_000, target_every=3, progress=False,
-                               tensorboard=False, ddpg=DDPGHyperParams(hidden=8))).target_every == 3
+    assert (
+        Worker(
+            WorkerConfig(
+                env=env_id,
+                rollouts=1,
+                buffer_size=1_000,
+                target_every=3,
+                progress=False,
+                tensorboard=False,
+                ddpg=DDPGHyperParams(hidden=8),
+            )
+        ).target_every
+        == 3
+    )
 
 
 def test_td_target_range_covers_every_horizon():
@@ -57,7 +81,7 @@ def test_td_target_range_covers_every_horizon():
         lo, hi = td_target_range(rewards, gamma)
         for horizon in (1, 5, 200):
             for r in rewards:
-                ret = r * (1 - gamma ** horizon) / (1 - gamma)  # a constant reward for `horizon` steps
+                ret = r * (1 - gamma**horizon) / (1 - gamma)  # a constant reward for `horizon` steps
                 assert lo <= ret <= hi
 
 
@@ -86,9 +110,13 @@ def test_critic_keeps_the_positive_reward_of_a_zero_one_task():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     n = 64
-    batch = {"obs": rng.standard_normal((n, 5)).astype(np.float32), "goals": rng.standard_normal((n, 3)).astype(np.float32),
-             "next_obs": rng.standard_normal((n, 5)).astype(np.float32),
-             "actions": rng.uniform(-1, 1, (n, 2)).astype(np.float32), "rewards": np.ones(n, np.float32)}
+    batch = {
+        "obs": rng.standard_normal((n, 5)).astype(np.float32),
+        "goals": rng.standard_normal((n, 3)).astype(np.float32),
+        "next_obs": rng.standard_normal((n, 5)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        "rewards": np.ones(n, np.float32),
+    }
     hp = DDPGHyperParams(hidden=32, layers=2, gamma=0.5)  # targets 1 + 0.5 Q' -> Q = 2 at the fixed point
     q_learnt = {}
     for name, rewards in (("maze", (0.0, 1.0)), ("fetch", (-1.0, 0.0))):
@@ -166,6 +194,7 @@ def test_an_ant_is_upside_down_once_its_own_z_axis_points_below_the_horizon():
         q = np.zeros(4)
         q[0], q[axis] = np.cos(np.radians(degrees) / 2), np.sin(np.radians(degrees) / 2)
         return q
+
     upright, on_its_back = np.array([1.0, 0, 0, 0]), about(1, 180)
     assert not upside_down(upright) and upside_down(on_its_back) and upside_down(-on_its_back)  # q and -q alike
     assert [bool(upside_down(about(2, d))) for d in (80, 100)] == [False, True]  # tipped past 90 degrees about y
@@ -181,7 +210,7 @@ def test_end_on_flip_ends_an_ant_maze_episode_as_a_terminal_state_when_the_ant_l
         env = make_env("AntMazeU-v5", seed=0, end_on_flip=end_on_flip)
         rng = np.random.default_rng(0)
         env.reset(seed=0)
-        for step in range(1, env.spec.max_episode_steps + 1):
+        for step in range(1, env.spec.max_episode_steps + 1):  # noqa: B007 (read after the loop)
             obs, _, terminated, truncated, info = env.step(rng.uniform(-1, 1, 8))
             if terminated or truncated:
                 break
@@ -206,8 +235,19 @@ def test_a_worker_with_end_on_flip_stores_its_flipped_episodes_as_terminal():
     from hp_common.goal_geometry import GoalGeometry
 
     for end_on_flip in (True, False):
-        w = Worker(WorkerConfig(env="AntMazeU-v5", end_on_flip=end_on_flip, cycles=1, updates=1, batch_size=16,
-                                test_episodes=1, ddpg=DDPGHyperParams(hidden=16), progress=False, tensorboard=False))
+        w = Worker(
+            WorkerConfig(
+                env="AntMazeU-v5",
+                end_on_flip=end_on_flip,
+                cycles=1,
+                updates=1,
+                batch_size=16,
+                test_episodes=1,
+                ddpg=DDPGHyperParams(hidden=16),
+                progress=False,
+                tensorboard=False,
+            )
+        )
         batch = run_episodes(w.envs, w.agent, w.rng, random_eps=1.0, subgoal_geometry=GoalGeometry(2, 0.45))
         assert [e.terminal for e in batch.episodes] == [end_on_flip] * 2
         assert all((len(e) < 700) == end_on_flip for e in batch.episodes)
@@ -234,8 +274,19 @@ def test_a_gentler_ant_gear_keeps_the_ant_upright_under_the_random_actions_that_
         env.close()
     assert ended_on_its_back == {None: True, 60.0: False}
 
-    w = Worker(WorkerConfig(env="AntMazeU-v5", ant_gear=30.0, cycles=1, updates=1, batch_size=16, test_episodes=1,
-                            ddpg=DDPGHyperParams(hidden=16), progress=False, tensorboard=False))
+    w = Worker(
+        WorkerConfig(
+            env="AntMazeU-v5",
+            ant_gear=30.0,
+            cycles=1,
+            updates=1,
+            batch_size=16,
+            test_episodes=1,
+            ddpg=DDPGHyperParams(hidden=16),
+            progress=False,
+            tensorboard=False,
+        )
+    )
     assert {float(g) for e in w.envs + w.test_envs for g in e.unwrapped.ant_env.model.actuator_gear[:, 0]} == {30.0}
     for env_id, gear in (("PointMazeU-v3", 60.0), ("AntMazeU-v5", 0.0), ("AntMazeU-v5", float("nan"))):
         with pytest.raises(EnvSpecError, match="ant mazes"):
@@ -273,10 +324,35 @@ def test_point_maze_u_learns_through_hp_run_with_plans_on_the_zero_one_path(tmp_
 
     proc = subprocess.run(
         # The settings its floor was measured with (time-sample), not the preset's route-sample.
-        [sys.executable, "-m", "launcher", "--env", "PointMazeU-v3", "--workers", "1", "--planner", "on",
-         "--epochs", "7", "--cycles", "10", "--warmup-episodes", "20", "--strategy", "time", "--port", "0",
-         "--run-dir", str(tmp_path), "--worker-args=--test-episodes 10 --no-tensorboard"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=840)
+        [
+            sys.executable,
+            "-m",
+            "launcher",
+            "--env",
+            "PointMazeU-v3",
+            "--workers",
+            "1",
+            "--planner",
+            "on",
+            "--epochs",
+            "7",
+            "--cycles",
+            "10",
+            "--warmup-episodes",
+            "20",
+            "--strategy",
+            "time",
+            "--port",
+            "0",
+            "--run-dir",
+            str(tmp_path),
+            "--worker-args=--test-episodes 10 --no-tensorboard",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        timeout=840,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:]
     planner_log = (tmp_path / "planner" / "planner.log").read_text()
     assert "new task PointMazeU-v3: goal size 2, k 4, distance threshold 0.45, from the known-env table" in planner_log

@@ -1,5 +1,6 @@
 """metrics.jsonl bookkeeping: rows being written are not read, and epochs a restart writes again are set
 aside (kept whole beside the file) instead of being appended to a second time."""
+
 import json
 
 from agent_worker.metrics import read_metrics, set_aside_rows_from
@@ -61,15 +62,27 @@ def test_hp_run_prints_only_the_epochs_its_own_workers_wrote(tmp_path, capsys):
 
     from launcher.hp_run import Fabric, Supervisor, parse_args
 
-    sup = Supervisor(parse_args(["--workers", "1", "--independent", "--run-dir", str(tmp_path)]), tmp_path,
-                     Fabric("tcp/127.0.0.1:1"))
+    sup = Supervisor(
+        parse_args(["--workers", "1", "--independent", "--run-dir", str(tmp_path)]), tmp_path, Fabric("tcp/127.0.0.1:1")
+    )
     worker_dir = tmp_path / "worker-0"
     worker_dir.mkdir()
     old = sup.started_at - 3600.0
 
     def row(epoch: int, when: float, success: float) -> str:
-        return json.dumps({"epoch": epoch, "test_success": success, "train_success": 0.0, "episodes": 100 * (epoch + 1),
-                           "env_steps_per_s": 90.0, "time": when}) + "\n"
+        return (
+            json.dumps(
+                {
+                    "epoch": epoch,
+                    "test_success": success,
+                    "train_success": 0.0,
+                    "episodes": 100 * (epoch + 1),
+                    "env_steps_per_s": 90.0,
+                    "time": when,
+                }
+            )
+            + "\n"
+        )
 
     (worker_dir / "metrics.jsonl").write_text(row(0, old, 0.11) + row(1, old, 0.22) + row(2, old, 0.33))
     sup.print_new_epochs()
@@ -87,14 +100,31 @@ def test_hp_run_says_epoch_n_of_m_and_the_time_left_and_redraws_the_curves_as_it
 
     from launcher.hp_run import CURVES_EVERY_EPOCHS, Fabric, Supervisor, resolve_run
 
-    sup = Supervisor(resolve_run(["--env", "FetchReach-v4", "--workers", "1", "--independent", "--epochs", "20",
-                                  "--run-dir", str(tmp_path)]), tmp_path, Fabric("tcp/127.0.0.1:1"))
+    sup = Supervisor(
+        resolve_run(
+            ["--env", "FetchReach-v4", "--workers", "1", "--independent", "--epochs", "20", "--run-dir", str(tmp_path)]
+        ),
+        tmp_path,
+        Fabric("tcp/127.0.0.1:1"),
+    )
     (tmp_path / "worker-0").mkdir()
     start = time.time()
 
     def row(epoch: int) -> str:  # epochs 60 s apart on the wall clock, 50 s of it in the epoch itself
-        return json.dumps({"epoch": epoch, "test_success": 0.1 * epoch, "train_success": 0.0, "episodes": 100 * (epoch + 1),
-                           "env_steps_per_s": 90.0, "epoch_time_s": 50.0, "time": start + 60.0 * epoch}) + "\n"
+        return (
+            json.dumps(
+                {
+                    "epoch": epoch,
+                    "test_success": 0.1 * epoch,
+                    "train_success": 0.0,
+                    "episodes": 100 * (epoch + 1),
+                    "env_steps_per_s": 90.0,
+                    "epoch_time_s": 50.0,
+                    "time": start + 60.0 * epoch,
+                }
+            )
+            + "\n"
+        )
 
     rows = [row(e) for e in range(CURVES_EVERY_EPOCHS + 1)]
     (tmp_path / "worker-0" / "metrics.jsonl").write_text(rows[0])
@@ -106,8 +136,9 @@ def test_hp_run_says_epoch_n_of_m_and_the_time_left_and_redraws_the_curves_as_it
     sup.print_new_epochs()
     out = capsys.readouterr().out.splitlines()
     # From two epochs on, the wall clock between them: 60 s per epoch.
-    assert [line.split(" | ")[0] for line in out] == [f"worker-0 epoch {e + 1}/20 ({60 * (19 - e) // 60} min left)"
-                                                      for e in range(1, CURVES_EVERY_EPOCHS)]
+    assert [line.split(" | ")[0] for line in out] == [
+        f"worker-0 epoch {e + 1}/20 ({60 * (19 - e) // 60} min left)" for e in range(1, CURVES_EVERY_EPOCHS)
+    ]
     # The curves are drawn after every CURVES_EVERY_EPOCHS epochs, while the run goes, not only at its end.
     png = tmp_path / "learning_curves.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

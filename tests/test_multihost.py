@@ -4,6 +4,7 @@ each of a training group of 2 that meets on b's address. Nothing here can lean o
 host's loopback is its own, and every worker reaches the planner only through its own host's router.
 
 Needs root (skipped with the reason otherwise). The secure, partition and router-loss runs are marked slow."""
+
 from __future__ import annotations
 
 import ipaddress
@@ -66,9 +67,11 @@ def assert_nothing_listens_beyond_its_host(system: HpSystem) -> None:
     """The planner listens on host a's address, each router on its host's loopback only, rank 0 on the
     rendezvous address (b's) and gloo on each host's interface address: nothing on 0.0.0.0 or ::."""
     hosts = system.hosts
-    listening = {"planner": _listening_addresses(system.planner.pid),
-                 **{f"router-{h}": _listening_addresses(p.pid) for h, p in system.routers.items()},
-                 **{f"member-{h}": _listening_addresses(p.pid) for h, p in system.members.items()}}
+    listening = {
+        "planner": _listening_addresses(system.planner.pid),
+        **{f"router-{h}": _listening_addresses(p.pid) for h, p in system.routers.items()},
+        **{f"member-{h}": _listening_addresses(p.pid) for h, p in system.members.items()},
+    }
     assert listening["planner"] == [f"{hosts['a'].address}:7447"], listening
     for h in ("b", "c"):
         assert listening[f"router-{h}"] == ["127.0.0.1:7447"], listening
@@ -78,20 +81,23 @@ def assert_nothing_listens_beyond_its_host(system: HpSystem) -> None:
 
 
 @pytest.mark.timeout(600)  # plain: 64 s alone on the 2-core VM under others' load, in the default suite
-@pytest.mark.parametrize("system", [pytest.param(False, id="plain"), pytest.param(True, id="secure", marks=pytest.mark.slow)],
-                         indirect=True)
+@pytest.mark.parametrize(
+    "system", [pytest.param(False, id="plain"), pytest.param(True, id="secure", marks=pytest.mark.slow)], indirect=True
+)
 def test_a_group_across_hosts_trains_and_plans_through_each_hosts_router(system):
     """Plain, and on the secure fabric: every link mutual TLS with a password, host a's router (the planner)
     and each host's router enforcing the access control."""
     system.start_all(epochs=1000)
     assert wait_for(lambda: len(rows(system, "b")) >= 1, timeout_s=300), system.log("member-b").read_text()[-3000:]
     assert_nothing_listens_beyond_its_host(system)
+
     # Plans, once the planner is past its warm-up: each host's worker gets them through its own router.
     def planned(h: str) -> bool:  # some episode of this host's worker, training or test, acted on a plan
         return any(r["plan_share"] > 0 or r["test_plan_share"] > 0 for r in rows(system, h))
 
-    assert wait_for(lambda: planned("b") and planned("c"), timeout_s=400), \
-        [rows(system, h)[-1]["planner_queries"] for h in ("b", "c")]
+    assert wait_for(lambda: planned("b") and planned("c"), timeout_s=400), [
+        rows(system, h)[-1]["planner_queries"] for h in ("b", "c")
+    ]
     assert all(rows(system, h)[-1]["planner_queries"]["ok"] > 0 for h in ("b", "c"))
     # SIGTERM to b's member: the group stops at one cycle and both checkpoint (b exits 0, c to be restarted).
     system.members["b"].send_signal(signal.SIGTERM)
@@ -103,12 +109,27 @@ def test_a_group_across_hosts_trains_and_plans_through_each_hosts_router(system)
     assert last["b"]["group_size"] == 2 and last["b"]["group_episodes"] == last["b"]["episodes"] + last["c"]["episodes"]
     # The planner saw every episode of both hosts.
     published = sum(load_meta(system.run_dir(h) / "checkpoint")["published"] for h in ("b", "c"))
-    assert wait_for(lambda: (s := task_stats(system, "c")) is not None and s["episodes_received"] == published,
-                    timeout_s=60), (task_stats(system, "c"), published)
+    assert wait_for(
+        lambda: (s := task_stats(system, "c")) is not None and s["episodes_received"] == published, timeout_s=60
+    ), (task_stats(system, "c"), published)
     assert task_stats(system, "b")["missing"] == 0
     if system.secure:  # a session without the fabric's certificate gets nowhere, not even on the host's loopback
-        bare = system.hosts.run("b", [sys.executable, "-m", "protocol.query_cli", "--status", "--task", TASK,
-                                      "--connect", "tcp/127.0.0.1:7447", "--timeout-s", "3"], timeout_s=120)
+        bare = system.hosts.run(
+            "b",
+            [
+                sys.executable,
+                "-m",
+                "protocol.query_cli",
+                "--status",
+                "--task",
+                TASK,
+                "--connect",
+                "tcp/127.0.0.1:7447",
+                "--timeout-s",
+                "3",
+            ],
+            timeout_s=120,
+        )
         assert bare.returncode != 0 and "cannot connect" in bare.stderr, bare
 
 
@@ -123,8 +144,9 @@ def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_a
     timeout_s = system.group_timeout_s
     system.start_all(epochs=1000)
     lone = system.start_lone_worker("c", epochs=1000)
-    assert wait_for(lambda: len(rows(system, "c")) >= 1 and len(rows(system, "c-lone")) >= 1, timeout_s=300), \
+    assert wait_for(lambda: len(rows(system, "c")) >= 1 and len(rows(system, "c-lone")) >= 1, timeout_s=300), (
         system.log("member-c").read_text()[-3000:]
+    )
     assert wait_for(lambda: "FetchReach-v4/c-lone" in (system.status("c") or {}).get("workers", []), timeout_s=60)
     before = task_stats(system, "b")
 
@@ -135,12 +157,14 @@ def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_a
     assert len(rows(system, "c-lone")) > lone_rows  # c's lone worker trained (and published) through the cut
     system.hosts.mend("c")
     epochs_at_mend = len(rows(system, "c"))
-    assert wait_for(lambda: len(rows(system, "c")) >= epochs_at_mend + 1, timeout_s=timeout_s + 120), \
-        system.log("member-c").read_text()[-3000:]
+    assert wait_for(lambda: len(rows(system, "c")) >= epochs_at_mend + 1, timeout_s=timeout_s + 120), system.log(
+        "member-c"
+    ).read_text()[-3000:]
     assert all(p.poll() is None for p in system.members.values())  # paused, not stopped
     # What c published while cut off came by replay once its router was back in the mesh.
-    assert wait_for(lambda: (s := task_stats(system, "c")) is not None and s["replayed"] > before["replayed"],
-                    timeout_s=120), (before, task_stats(system, "c"))
+    assert wait_for(
+        lambda: (s := task_stats(system, "c")) is not None and s["replayed"] > before["replayed"], timeout_s=120
+    ), (before, task_stats(system, "c"))
     after_short = task_stats(system, "b")
     assert after_short["missing"] == 0, after_short
     lone.send_signal(signal.SIGTERM)
@@ -151,8 +175,10 @@ def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_a
     try:
         codes = [system.members[h].wait(timeout=timeout_s + 120) for h in ("b", "c")]
     except subprocess.TimeoutExpired:
-        pytest.fail("a member did not stop within the group timeout + 120 s of the cut: " +
-                    str([system.log(f"member-{h}").read_text()[-2000:] for h in ("b", "c")]))
+        pytest.fail(
+            "a member did not stop within the group timeout + 120 s of the cut: "
+            + str([system.log(f"member-{h}").read_text()[-2000:] for h in ("b", "c")])
+        )
     assert time.monotonic() - cut_at >= timeout_s * 0.9  # noticed by the timeout: nothing was closed
     assert codes == [EXIT_GROUP_LOST, EXIT_GROUP_LOST]
     assert "the training group lost a member" in system.log("member-b").read_text()
@@ -196,8 +222,9 @@ def test_a_lost_router_leaves_its_worker_training_and_it_reattaches(system):
     assert [system.members[h].wait(timeout=200) for h in ("b", "c")] == [0, EXIT_GROUP_LOST]
     published = sum(load_meta(system.run_dir(h) / "checkpoint")["published"] for h in ("b", "c"))
     # What b published while its router was gone came by replay once it was back.
-    assert wait_for(lambda: (s := task_stats(system, "c")) is not None and s["episodes_received"] >= published,
-                    timeout_s=60), (task_stats(system, "c"), published)
+    assert wait_for(
+        lambda: (s := task_stats(system, "c")) is not None and s["episodes_received"] >= published, timeout_s=60
+    ), (task_stats(system, "c"), published)
     final = task_stats(system, "c")
     assert final["replayed"] > 0 and final["missing"] == 0, final
 
@@ -208,8 +235,11 @@ def test_the_hosts_are_separate_and_a_cut_isolates_one(tmp_path):
     sweep_stale()
     probe = [sys.executable, "-c", "import socket, sys; socket.create_connection((sys.argv[1], 9), 2)"]
     with Hosts(3) as hosts:
-        listener = hosts.popen("c", [sys.executable, "-c", ("import socket, time; s = socket.create_server(('0.0.0.0', 9)); "
-                                                          "time.sleep(120)")], tmp_path / "listener.log")
+        listener = hosts.popen(
+            "c",
+            [sys.executable, "-c", ("import socket, time; s = socket.create_server(('0.0.0.0', 9)); time.sleep(120)")],
+            tmp_path / "listener.log",
+        )
 
         assert wait_listening(hosts, "c", 9, timeout_s=60)
         assert hosts.run("a", [*probe, hosts["c"].address]).returncode == 0

@@ -1,4 +1,5 @@
 """Normaliser statistics, polyak averaging, TD-target clipping and action bounds."""
+
 import copy
 
 import numpy as np
@@ -76,8 +77,9 @@ def test_a_terminal_step_is_valued_at_its_reward_alone_and_no_dones_is_bit_ident
     agents = {}
     for name, dones in (("plain", None), ("zeros", 0.0), ("terminal", 1.0)):
         torch.manual_seed(0)
-        agent = DDPGAgent(5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=32, layers=2, gamma=0.9),
-                          reward_range=(0.0, 1.0))
+        agent = DDPGAgent(
+            5, 3, 2, max_u=1.0, hp=DDPGHyperParams(hidden=32, layers=2, gamma=0.9), reward_range=(0.0, 1.0)
+        )
         with torch.no_grad():
             agent.critic_target.net[-1].bias.fill_(5.0)  # Q' ~ 5: a bootstrapped target would be ~ 1 + 4.5
         b = batch if dones is None else {**batch, "dones": np.full(len(batch["rewards"]), dones, np.float32)}
@@ -142,7 +144,10 @@ def test_flushing_denormals_changes_no_update():
             moment = agent.critic_opt.state[next(iter(agent.critic_opt.state))]["exp_avg_sq"]
             assert (moment.view(-1)[:1] * 1.0).item() == (0.0 if flush else pytest.approx(1e-39, rel=1e-2))
             losses = [agent.update(b) for b in batches[3:]]
-            runs[flush] = (losses, [p.detach().clone() for p in (*agent.actor.parameters(), *agent.critic.parameters())])
+            runs[flush] = (
+                losses,
+                [p.detach().clone() for p in (*agent.actor.parameters(), *agent.critic.parameters())],
+            )
     finally:
         torch.set_flush_denormal(False)
     (losses_off, weights_off), (losses_on, weights_on) = runs[False], runs[True]
@@ -159,16 +164,27 @@ def test_target_networks_update_on_the_schedule_asked(target_every, per_cycle):
     from agent_worker.config import WorkerConfig
     from agent_worker.loop import Worker
 
-    w = Worker(WorkerConfig(env="FetchReach-v4", cycles=2, updates=6, target_every=target_every, batch_size=16,
-                            test_episodes=1, ddpg=DDPGHyperParams(hidden=16), buffer_size=2_000, progress=False,
-                            tensorboard=False))
+    w = Worker(
+        WorkerConfig(
+            env="FetchReach-v4",
+            cycles=2,
+            updates=6,
+            target_every=target_every,
+            batch_size=16,
+            test_episodes=1,
+            ddpg=DDPGHyperParams(hidden=16),
+            buffer_size=2_000,
+            progress=False,
+            tensorboard=False,
+        )
+    )
     calls = []
     real = w.agent.update_targets
     real_many = w.agent.update_many
     w.agent.update_many = lambda batches: [calls.append("u") or m for m in real_many(batches)]
     w.agent.update_targets = lambda: (calls.append("t"), real())[1]
     w.train_epoch()
-    cycle = calls[:len(calls) // 2]
+    cycle = calls[: len(calls) // 2]
     assert calls == cycle * 2 and cycle.count("u") == 6 and cycle.count("t") == per_cycle
     assert cycle.index("t") == (target_every or 6)  # the first one comes after the n-th update
     assert cycle[-1] == "t"  # and a cycle's last update is always followed by one
@@ -194,7 +210,9 @@ def test_pipelined_updates_are_the_sequential_updates_bit_for_bit_in_half_the_al
     pipelined = DDPGAgent(5, 3, 2, max_u=1.0, hp=hp, group=CountingGroup())
     pipelined.load_state(copy.deepcopy(sequential.training_state()))
     for agent in (sequential, pipelined):  # the same normalisers, so that the batches mean the same inputs
-        agent.update_normalizers(np.concatenate([b["obs"] for b in batches]), np.concatenate([b["goals"] for b in batches]))
+        agent.update_normalizers(
+            np.concatenate([b["obs"] for b in batches]), np.concatenate([b["goals"] for b in batches])
+        )
     one_by_one = [sequential.update(b) for b in batches]
     many = pipelined.update_many(iter(batches[:4])) + pipelined.update_many(batches[4:])
     assert many == one_by_one and len(many) == 7

@@ -1,4 +1,5 @@
 """Offline evaluation with a planner checkpoint (hp-eval, no Zenoh) and videos of episodes with their goals drawn."""
+
 from __future__ import annotations
 
 import json
@@ -31,7 +32,6 @@ def read_video(path):
     import threading
 
     import imageio.v3 as iio
-
     from conftest import wait_for
 
     threads = threading.active_count()
@@ -55,8 +55,9 @@ def test_a_fetchreach_episode_is_written_as_an_mp4_with_its_goals_drawn(gl, tmp_
         planned["subgoals"] = np.stack([start + (goal - start) / 3, start + 2 * (goal - start) / 3]) + [0, 0, 0.1]
         return planned["subgoals"]
 
-    episode = play_episode(env, lambda obs, goal: rng.uniform(-1, 1, 4).astype(np.float32), plan, info.geometry,
-                           render=True)
+    episode = play_episode(
+        env, lambda obs, goal: rng.uniform(-1, 1, 4).astype(np.float32), plan, info.geometry, render=True
+    )
     assert episode.steps == 4 and len(episode.frames) == 5
     np.testing.assert_array_equal(episode.subgoals, planned["subgoals"].astype(np.float32))
     path = write_video(episode.frames, tmp_path / "reach.mp4")
@@ -77,7 +78,8 @@ def test_a_fetchreach_episode_is_written_as_an_mp4_with_its_goals_drawn(gl, tmp_
 
 
 def test_hp_eval_reports_success_with_and_without_a_planner_checkpoints_subgoals_and_records_videos(
-        gl, tmp_path, port, client_session_factory, capsys):
+    gl, tmp_path, port, client_session_factory, capsys
+):
     from agent_worker.__main__ import EvalConfig, evaluate
     from agent_worker.__main__ import main as worker_main
     from hindsight_planner.__main__ import main as hp_eval
@@ -85,8 +87,23 @@ def test_hp_eval_reports_success_with_and_without_a_planner_checkpoints_subgoals
     ckpt = train_worker(tmp_path / "worker-0")
     train_planner(port, tmp_path / "planner", client_session_factory)
     capsys.readouterr()
-    hp_eval(["--checkpoint", str(ckpt), "--planner-checkpoint", str(tmp_path), "--episodes", "6", "--video",
-             str(tmp_path / "videos"), "--video-episodes", "1", "--video-size", "96", "64"])
+    hp_eval(
+        [
+            "--checkpoint",
+            str(ckpt),
+            "--planner-checkpoint",
+            str(tmp_path),
+            "--episodes",
+            "6",
+            "--video",
+            str(tmp_path / "videos"),
+            "--video-episodes",
+            "1",
+            "--video-size",
+            "96",
+            "64",
+        ]
+    )
     result = json.loads(capsys.readouterr().out)
     assert result["env"] == TASK and result["episodes"] == 6 and result["plan_share"] == 1.0
     assert result["planner_checkpoint"] == str(tmp_path / "planner" / TASK / "planner.pt")
@@ -110,9 +127,17 @@ def test_hp_eval_help_documents_its_flags():
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-m", "hindsight_planner", "--help"], capture_output=True, text=True,
-                         check=True).stdout
-    for flag in ("--checkpoint", "--planner-checkpoint", "--episodes", "--video", "--video-episodes", "--video-size",
-                 "--reverse-decoding"):
+    out = subprocess.run(
+        [sys.executable, "-m", "hindsight_planner", "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    for flag in (
+        "--checkpoint",
+        "--planner-checkpoint",
+        "--episodes",
+        "--video",
+        "--video-episodes",
+        "--video-size",
+        "--reverse-decoding",
+    ):
         assert flag in out, flag
     assert "without any service" in out

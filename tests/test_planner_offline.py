@@ -25,14 +25,28 @@ def corridor_episode(rng, T=50):
     corner = CORNER + rng.uniform(-0.03, 0.03, 2)
     l1, l2 = np.linalg.norm(corner - start), np.linalg.norm(goal - corner)
     s = np.linspace(0, l1 + l2, T + 1)
-    pts = np.where(s[:, None] <= l1, start + (corner - start) * (s[:, None] / l1),
-                   corner + (goal - corner) * ((s[:, None] - l1) / l2))
+    pts = np.where(
+        s[:, None] <= l1,
+        start + (corner - start) * (s[:, None] / l1),
+        corner + (goal - corner) * ((s[:, None] - l1) / l2),
+    )
     return (pts + rng.normal(0, 0.005, pts.shape)).astype(np.float32)
 
 
 def small_settings(**kw):
-    base = dict(goal_dim=2, k=3, buffer_episodes=2000, batch_size=64, lr=3e-3, warmup_episodes=50, updates_per_episode=2,
-                publish_every=10, seed=0, distance_threshold=0.05, min_train_steps=1)
+    base = dict(
+        goal_dim=2,
+        k=3,
+        buffer_episodes=2000,
+        batch_size=64,
+        lr=3e-3,
+        warmup_episodes=50,
+        updates_per_episode=2,
+        publish_every=10,
+        seed=0,
+        distance_threshold=0.05,
+        min_train_steps=1,
+    )
     base.update(kw)
     return PlannerSettings(**base)
 
@@ -130,8 +144,9 @@ def test_ring_buffer_wraps():
 
 
 def test_quaternion_part_is_renormalised():
-    p = TaskPlanner(PlannerSettings(goal_dim=7, k=2, warmup_episodes=1, min_train_steps=1, buffer_episodes=10,
-                                   batch_size=8))
+    p = TaskPlanner(
+        PlannerSettings(goal_dim=7, k=2, warmup_episodes=1, min_train_steps=1, buffer_episodes=10, batch_size=8)
+    )
     rng = np.random.default_rng(0)
     ag = np.zeros((11, 7), np.float32)
     ag[:, 0] = np.linspace(0, 0.5, 11)
@@ -150,7 +165,7 @@ def test_rho_weighting_weights_each_episodes_likelihood_by_its_rho():
     rng = np.random.default_rng(0)
     for i in range(40):
         p.ingest(corridor_episode(rng, T=20 if i % 2 else 200))
-    assert p.rhos[:p.filled].max() > 5 * p.rhos[:p.filled].min()
+    assert p.rhos[: p.filled].max() > 5 * p.rhos[: p.filled].min()
     state = p.rng.bit_generator.state
     rows_n, rho = p._batch()
     p.rng.bit_generator.state = state  # train_step draws this same batch
@@ -193,6 +208,7 @@ def test_checkpoint_round_trip_gives_same_plans(tmp_path):
 
 def test_checkpoint_loader_refuses_pickled_objects(tmp_path):
     import fractions
+
     path = tmp_path / "evil.pt"
     torch.save({"x": fractions.Fraction(1, 3)}, path)  # an arbitrary (non-allowlisted) Python object
     with pytest.raises(Exception, match="Weights only load failed"):  # torch's weights_only refusal, nothing else
@@ -221,6 +237,8 @@ def test_training_accounts_for_owed_done_dropped_and_the_age_of_the_weights():
     p.publish()
     acc = p.training_account()
     assert acc["weights_behind_steps"] == 0 and 0.0 <= acc["weights_age_s"] < 60
-    restored = TaskPlanner(small_settings(updates_per_episode=10, max_backlog=30, publish_every=1000, warmup_episodes=1))
+    restored = TaskPlanner(
+        small_settings(updates_per_episode=10, max_backlog=30, publish_every=1000, warmup_episodes=1)
+    )
     restored.load_state_dict(p.state_dict())
     assert restored.training_account()["updates_dropped"] == 20  # kept in the checkpoint

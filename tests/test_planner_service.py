@@ -15,8 +15,8 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-
 from conftest import wait_for
+
 from planner_service.config import PlannerServiceConfig
 from planner_service.planner import PlannerHyperParams
 from planner_service.service import PlannerService, run
@@ -36,9 +36,14 @@ def service_config(port, **kw) -> PlannerServiceConfig:
     planner_fields = {f.name for f in dataclasses.fields(PlannerHyperParams)}
     planner = dict(warmup_episodes=10, updates_per_episode=2, batch_size=32, min_train_steps=1)
     planner.update({k: v for k, v in kw.items() if k in planner_fields})
-    base = dict(zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]), repair_interval_s=0.3,
-                status_log_interval_s=1.0, checkpoint_every=10_000, planner=PlannerHyperParams(**planner),
-                trainer="thread")
+    base = dict(
+        zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]),
+        repair_interval_s=0.3,
+        status_log_interval_s=1.0,
+        checkpoint_every=10_000,
+        planner=PlannerHyperParams(**planner),
+        trainer="thread",
+    )
     base.update({k: v for k, v in kw.items() if k not in planner_fields})
     return PlannerServiceConfig(**base)
 
@@ -55,8 +60,14 @@ def task_stats(svc, task=TASK):
 
 
 def wait_idle(svc, task=TASK):
-    assert wait_for(lambda: svc.ingest.queue.empty() and task_stats(svc, task).get("pending_updates", 1) == 0
-                    and task_stats(svc, task).get("model_version") == task_stats(svc, task).get("train_steps"), 30)
+    assert wait_for(
+        lambda: (
+            svc.ingest.queue.empty()
+            and task_stats(svc, task).get("pending_updates", 1) == 0
+            and task_stats(svc, task).get("model_version") == task_stats(svc, task).get("train_steps")
+        ),
+        30,
+    )
 
 
 def raw_query(session, key, payload, timeout=2.0):
@@ -213,7 +224,10 @@ def test_wildcards_and_hostile_names_get_one_error_and_make_no_task(port, client
         assert wait_for(lambda: task_stats(svc)["seq_jumps"] == 1)
         assert task_stats(svc)["missing"] <= 10_000 and codec.decode_status(raw_query(s, "hp/status", None)[0][1])
         worker.close()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"] and sorted(p.name for p in ckpt_dir.iterdir()) == [TASK, "tb"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"] and sorted(p.name for p in ckpt_dir.iterdir()) == [
+        TASK,
+        "tb",
+    ]
     assert [p.name for p in (ckpt_dir / "tb").iterdir()] == [TASK]  # the TensorBoard series: the real task's only
 
 
@@ -305,7 +319,9 @@ def test_run_in_thread_and_hp_query(port, client_session_factory, capsys):
         assert out.count("subgoal ") == 4
         assert main_config(QueryConfig(task=TASK, status=True, connect=[f"tcp/127.0.0.1:{port}"])) == 0
         assert '"episodes_received": 1' in capsys.readouterr().out
-        assert main_config(QueryConfig(task="Other-v0", start=[0.0], goal=[1.0], connect=[f"tcp/127.0.0.1:{port}"])) == 1
+        assert (
+            main_config(QueryConfig(task="Other-v0", start=[0.0], goal=[1.0], connect=[f"tcp/127.0.0.1:{port}"])) == 1
+        )
         w.close()
     finally:
         stop.set()
@@ -314,11 +330,32 @@ def test_run_in_thread_and_hp_query(port, client_session_factory, capsys):
 
 
 def test_hp_planner_sigterm_writes_checkpoint_and_exits_0(port, client_session_factory, tmp_path):
-    cmd = [sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}", "--warmup-episodes", "1",
-           "--min-train-steps", "1", "--checkpoint-dir", str(tmp_path), "--updates-per-episode", "2", "--batch-size", "16",
-           "--trainer-priority", "normal"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    cmd = [
+        sys.executable,
+        "-m",
+        "planner_service",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--warmup-episodes",
+        "1",
+        "--min-train-steps",
+        "1",
+        "--checkpoint-dir",
+        str(tmp_path),
+        "--updates-per-episode",
+        "2",
+        "--batch-size",
+        "16",
+        "--trainer-priority",
+        "normal",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
     try:
         s = client_session_factory(port)  # retries until the planner listens
         w = PlannerClient(s, TASK, worker_id="w0", timeout_s=1.0)
@@ -372,8 +409,9 @@ def test_an_invalid_episode_in_a_stream_is_not_refetched_forever(port, client_se
         assert wait_for(lambda: task_stats(svc).get("episodes_received") == 4)
         assert task_stats(svc)["rejected"] == {"non_finite": 1}
         # the hole at seq 1 is given up after a few replays and reported as missing
-        assert wait_for(lambda: task_stats(svc)["missing"] == 1 and
-                        svc.tasks[TASK].tracker.streams[("w0", w.stream)].hi == 5, 20)
+        assert wait_for(
+            lambda: task_stats(svc)["missing"] == 1 and svc.tasks[TASK].tracker.streams[("w0", w.stream)].hi == 5, 20
+        )
         assert task_stats(svc)["rejected"] == {"non_finite": 1}  # replays are not counted again there,
         assert task_stats(svc)["replay_invalid"].get("non_finite", 0) >= 1  # but in replay_invalid, each time
         w.close()
@@ -397,13 +435,18 @@ def test_a_flood_of_junk_keeps_memory_and_log_bounded(port, client_session_facto
         junk = [b"\xc1" * 100, msgpack.packb({"v": 1, "type": "episode"}), msgpack.packb({"v": 7})]
         with caplog.at_level(logging.INFO, logger="hp.planner"):
             for i in range(20_000):
-                s.put(keys.episodes_key("hp", f"junk{i % 5000}" if i % 2 else TASK), junk[i % 3],
-                      congestion_control=zenoh.CongestionControl.BLOCK)
+                s.put(
+                    keys.episodes_key("hp", f"junk{i % 5000}" if i % 2 else TASK),
+                    junk[i % 3],
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
             assert wait_for(lambda: sum(svc.book.invalid.values()) + task_stats(svc)["rejected_total"] == 20_000, 60)
             svc.book.log_summary(force=True)
         rss_growth = _rss_mib() - rss_before
         log_bytes = sum(len(r.getMessage()) for r in caplog.records)
-        print(f"flood of 20,000 junk puts: RSS +{rss_growth:.1f} MiB, {len(caplog.records)} log lines, {log_bytes} bytes")
+        print(
+            f"flood of 20,000 junk puts: RSS +{rss_growth:.1f} MiB, {len(caplog.records)} log lines, {log_bytes} bytes"
+        )
         assert set(svc.tasks) == {TASK}  # 5,000 junk task names made no task
         assert log_bytes < 10_000 and rss_growth < 50, (log_bytes, rss_growth)  # 4 MB of log before
         assert good.plan(np.zeros(3), np.ones(3)) is None and good.counters["not_ready"] == 1  # still answering
@@ -416,7 +459,9 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
     episode, and the Hand's plans are unit quaternions with w >= 0. With no k set, each task gets the paper's
     by its goals (2 for the Hand's, 4 for Fetch's); the maze has k = 3 of its own (`--task-settings`)."""
     maze, hand = "PointMazeU-v3", "HandManipulateBlockRotateZ-v1"
-    cfg = service_config(port, checkpoint_dir=str(tmp_path), task_settings=[f"{hand}:warmup_episodes=12", f"{maze}:k=3"])
+    cfg = service_config(
+        port, checkpoint_dir=str(tmp_path), task_settings=[f"{hand}:warmup_episodes=12", f"{maze}:k=3"]
+    )
 
     def turned(angle, rng):  # the block stays put and turns about z by `angle` over the episode
         t = np.linspace(0, angle, 21)[:, None]
@@ -440,14 +485,19 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
         maze_w.publish_episode(moved(1.2, 2), np.ones(2), False, distance_threshold=0.05)
         hand_w = PlannerClient(s, hand, worker_id="hand", timeout_s=1.0)
         rng = np.random.default_rng(0)
-        hand_w.publish_episode(turned(0.15, None), turned(0.15, None)[-1], False, distance_threshold=0.01,
-                               rotation_threshold=0.1)  # 0.15 rad < 2 x 0.1: does not qualify
+        hand_w.publish_episode(
+            turned(0.15, None), turned(0.15, None)[-1], False, distance_threshold=0.01, rotation_threshold=0.1
+        )  # 0.15 rad < 2 x 0.1: does not qualify
         for _ in range(12):  # 0.5 rad > 2 x 0.1, position still: qualifies, as a turn
             ep = turned(0.5, rng)
             hand_w.publish_episode(ep, ep[-1], False, distance_threshold=0.01, rotation_threshold=0.1)
-        assert wait_for(lambda: task_stats(svc).get("episodes_received") == 3
-                        and task_stats(svc, maze).get("episodes_received") == 8
-                        and task_stats(svc, hand).get("episodes_received") == 13)
+        assert wait_for(
+            lambda: (
+                task_stats(svc).get("episodes_received") == 3
+                and task_stats(svc, maze).get("episodes_received") == 8
+                and task_stats(svc, hand).get("episodes_received") == 13
+            )
+        )
         fetch, mz, hd = task_stats(svc), task_stats(svc, maze), task_stats(svc, hand)
         assert fetch["distance_threshold"] == 0.05 and fetch["qualified"] == 3 and fetch["rotation_threshold"] is None
         assert mz["distance_threshold"] == 0.45 and mz["qualified"] == 5  # 3 long ones + the 2 with odd radii
@@ -455,9 +505,17 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
         assert (hd["distance_threshold"], hd["rotation_threshold"], hd["qualified"]) == (0.01, 0.1, 12)
         assert (hd["k"], hd["ready_after"]["qualified"], fetch["k"], mz["k"]) == (2, 12, 4, 3)
         plans = []
-        assert wait_for(lambda: plans.append(hand_w.plan(np.concatenate([[1.0, 0.87, 0.17], [1.0, 0, 0, 0]]),
-                                                         np.concatenate([[1.0, 0.87, 0.17], [0.0, 0, 0, 1.0]])))
-                        or plans[-1] is not None)
+        assert wait_for(
+            lambda: (
+                plans.append(
+                    hand_w.plan(
+                        np.concatenate([[1.0, 0.87, 0.17], [1.0, 0, 0, 0]]),
+                        np.concatenate([[1.0, 0.87, 0.17], [0.0, 0, 0, 1.0]]),
+                    )
+                )
+                or plans[-1] is not None
+            )
+        )
         q = plans[-1].subgoals[:, 3:]
         assert q.shape == (2, 4) and np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5) and np.all(q[:, 0] >= 0)
         fetch_w.close()
@@ -466,7 +524,10 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
     with PlannerService(cfg) as svc2:
         assert task_stats(svc2, maze)["distance_threshold"] == 0.45
         assert task_stats(svc2)["distance_threshold"] == 0.05
-        assert (task_stats(svc2, hand)["distance_threshold"], task_stats(svc2, hand)["rotation_threshold"]) == (0.01, 0.1)
+        assert (task_stats(svc2, hand)["distance_threshold"], task_stats(svc2, hand)["rotation_threshold"]) == (
+            0.01,
+            0.1,
+        )
 
 
 def test_a_replay_never_sends_an_episode_ahead_of_its_live_put(port, client_session_factory):
@@ -511,4 +572,3 @@ def test_a_replay_never_sends_an_episode_ahead_of_its_live_put(port, client_sess
         assert c.counters["replayed"] == 1
     finally:
         router.close()
-

@@ -1,4 +1,5 @@
 """The planner's per-task book: training groups read from the episodes' info, without Zenoh."""
+
 import logging
 
 import pytest
@@ -32,9 +33,17 @@ def test_a_rank_taken_over_or_dropped_by_a_smaller_group_leaves_the_list():
 
 def test_malformed_group_info_is_counted_and_ignored():
     ts = TaskState("t")
-    bad = [group("", 0, 2), group("x" * 129, 0, 2), group("g\x00", 0, 2), group("g", 2, 2), group("g", -1, 2),
-           group("g", True, 2), group("g", 0, 10**9), {"group": 7, "group_rank": 0, "group_size": 2},
-           {"group": "g"}]
+    bad = [
+        group("", 0, 2),
+        group("x" * 129, 0, 2),
+        group("g\x00", 0, 2),
+        group("g", 2, 2),
+        group("g", -1, 2),
+        group("g", True, 2),
+        group("g", 0, 10**9),
+        {"group": 7, "group_rank": 0, "group_size": 2},
+        {"group": "g"},
+    ]
     for info in bad:
         ts.note_group("w", info)
     assert ts.stats()["groups"] == {} and ts.stats()["bad_group_info"] == len(bad)
@@ -90,8 +99,14 @@ def test_ingest_refuses_a_task_beyond_the_cap_with_a_code():
     from protocol import messages as m
 
     book = TaskBook(max_tasks=1)
-    ingest = Ingest(book, lambda task, d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle), 1 << 20, 100,
-                    on_qualified=lambda: None, on_gap=lambda task, wid: None)
+    ingest = Ingest(
+        book,
+        lambda task, d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle),
+        1 << 20,
+        100,
+        on_qualified=lambda: None,
+        on_gap=lambda task, wid: None,
+    )
     ag = np.linspace(0, 1, 9, dtype=np.float32).reshape(3, 3)
     for task in ("FetchPush-v4", "FetchSlide-v4"):
         ingest.submit_payload(task, codec.encode(m.EpisodeMsg(task, "w0", 0, ag, ag[-1], True, 2)))
@@ -129,8 +144,17 @@ def test_a_thousand_absurd_episodes_leave_the_plans_where_they_were():
     from protocol import messages as m
 
     book = TaskBook()
-    settings = PlannerSettings(goal_dim=3, k=2, warmup_episodes=30, min_train_steps=50, batch_size=16, buffer_episodes=100)
-    ingest = Ingest(book, lambda task, d, radius, angle: settings, 1 << 20, 10_000, on_qualified=lambda: None, on_gap=lambda t, w: None)
+    settings = PlannerSettings(
+        goal_dim=3, k=2, warmup_episodes=30, min_train_steps=50, batch_size=16, buffer_episodes=100
+    )
+    ingest = Ingest(
+        book,
+        lambda task, d, radius, angle: settings,
+        1 << 20,
+        10_000,
+        on_qualified=lambda: None,
+        on_gap=lambda t, w: None,
+    )
     rng = np.random.default_rng(0)
 
     def episode(seq, scale=1.0):
@@ -148,7 +172,11 @@ def test_a_thousand_absurd_episodes_leave_the_plans_where_they_were():
     for seq in range(40, 1040):
         ingest.apply(episode(seq, scale=1e30 if seq % 2 else 1e3))
     after = p.plan(np.zeros(3), np.ones(3))
-    assert np.array_equal(before[0], after[0]) and p.filled == stats_before["buffer_fill"] and p.budget == stats_before["pending_updates"]
+    assert (
+        np.array_equal(before[0], after[0])
+        and p.filled == stats_before["buffer_fill"]
+        and p.budget == stats_before["pending_updates"]
+    )
     assert book.find("T").stats()["rejected"] == {"implausible": 1000}
     assert np.all(np.abs(p.norm.mean) < 1)  # the normaliser never saw them
 
@@ -163,8 +191,15 @@ def test_the_ingest_queue_is_bounded_in_bytes():
 
     book = TaskBook()
     ag = np.zeros((1001, 3), np.float32)  # 12,012 bytes of achieved goals
-    ingest = Ingest(book, lambda task, d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle), 1 << 20, 1000,
-                    on_qualified=lambda: None, on_gap=lambda task, wid: None, max_queue_bytes=30_000)
+    ingest = Ingest(
+        book,
+        lambda task, d, radius, angle: PlannerSettings.for_task(PlannerHyperParams(), d, radius, angle),
+        1 << 20,
+        1000,
+        on_qualified=lambda: None,
+        on_gap=lambda task, wid: None,
+        max_queue_bytes=30_000,
+    )
     for seq in range(3):
         ingest.submit_payload("T", codec.encode(m.EpisodeMsg("T", "w0", seq, ag, ag[-1], True, 1000)))
     assert ingest.queue.qsize() == 2 and ingest.queued_bytes == 2 * ag.nbytes
@@ -187,18 +222,35 @@ def test_each_task_gets_the_papers_k_by_its_goals_unless_one_is_set():
 def test_task_settings_are_parsed_strictly():
     from planner_service.planner import PlannerHyperParams, PlannerSettings, Strategy, parse_task_settings
 
-    got = parse_task_settings(["HandManipulateBlockRotateZ-v1:k=2,warmup-episodes=100,strategy=route",
-                               "PointMazeU-v3:distance_threshold=0.45"])
-    assert got == {"HandManipulateBlockRotateZ-v1": {"k": 2, "warmup_episodes": 100, "strategy": Strategy.route},
-                   "PointMazeU-v3": {"distance_threshold": 0.45}}
+    got = parse_task_settings(
+        [
+            "HandManipulateBlockRotateZ-v1:k=2,warmup-episodes=100,strategy=route",
+            "PointMazeU-v3:distance_threshold=0.45",
+        ]
+    )
+    assert got == {
+        "HandManipulateBlockRotateZ-v1": {"k": 2, "warmup_episodes": 100, "strategy": Strategy.route},
+        "PointMazeU-v3": {"distance_threshold": 0.45},
+    }
     s = PlannerSettings.for_task(PlannerHyperParams(), 7, 0.02, 0.2, got["HandManipulateBlockRotateZ-v1"])
-    assert (s.k, s.warmup_episodes, s.strategy, s.distance_threshold, s.rotation_threshold) == (2, 100, Strategy.route,
-                                                                                                0.02, 0.2)
+    assert (s.k, s.warmup_episodes, s.strategy, s.distance_threshold, s.rotation_threshold) == (
+        2,
+        100,
+        Strategy.route,
+        0.02,
+        0.2,
+    )
     over = PlannerSettings.for_task(PlannerHyperParams(), 2, 0.3, None, got["PointMazeU-v3"])
     assert over.distance_threshold == 0.45  # the operator's setting wins over what the worker declared
-    for bad, why in (("T", "expected TASK:field=value"), ("T:lr=0.1", "is not field=value"), ("T:k=two", "k='two'"),
-                     ("T:k=0", "k must be >= 1"), ("T:strategy=zigzag", "strategy='zigzag'"),
-                     ("T:goal_dim=0", "goal_dim must be in 1..64"), ("T:goal_dim=65", "goal_dim must be in 1..64")):
+    for bad, why in (
+        ("T", "expected TASK:field=value"),
+        ("T:lr=0.1", "is not field=value"),
+        ("T:k=two", "k='two'"),
+        ("T:k=0", "k must be >= 1"),
+        ("T:strategy=zigzag", "strategy='zigzag'"),
+        ("T:goal_dim=0", "goal_dim must be in 1..64"),
+        ("T:goal_dim=65", "goal_dim must be in 1..64"),
+    ):
         with pytest.raises(ValueError, match=why):
             parse_task_settings([bad])
     with pytest.raises(ValueError, match="given twice"):
@@ -210,8 +262,16 @@ def _ingest(catalog, max_unknown_tasks=4):
     from planner_service.ingest import Ingest
 
     book = TaskBook(max_unknown_tasks=max_unknown_tasks, declared=catalog.declared)
-    return book, Ingest(book, catalog.settings, 1 << 20, 1000, on_qualified=lambda: None, on_gap=lambda t, w: None,
-                        goal_dim_for=catalog.goal_dim, goals_source=catalog.source)
+    return book, Ingest(
+        book,
+        catalog.settings,
+        1 << 20,
+        1000,
+        on_qualified=lambda: None,
+        on_gap=lambda t, w: None,
+        goal_dim_for=catalog.goal_dim,
+        goals_source=catalog.source,
+    )
 
 
 def _episode(task, seq, d, **info):
@@ -274,8 +334,11 @@ def test_the_known_env_table_holds_what_the_envs_say():
         env = make_env(task, seed=0)
         info = env_info(env)
         env.close()
-        assert (info.goal_dim, info.distance_threshold, info.rotation_threshold) == \
-            (goals.goal_dim, goals.distance_threshold, goals.rotation_threshold), task
+        assert (info.goal_dim, info.distance_threshold, info.rotation_threshold) == (
+            goals.goal_dim,
+            goals.distance_threshold,
+            goals.rotation_threshold,
+        ), task
 
 
 def _saved_task(root, task, goal_dim, distance_threshold):
@@ -313,8 +376,10 @@ def test_a_checkpointed_squat_is_set_aside_and_wrong_thresholds_corrected_on_res
         book = _restore(tmp_path)
     assert "FetchPush-v4" not in book.tasks
     assert [p.name.split("-")[0] for p in (tmp_path / "FetchPush-v4").iterdir()] == ["planner.pt.unusable"]
-    assert any("has goal size 5, but FetchPush-v4's goals have 3" in r.getMessage() and "starts fresh" in r.getMessage()
-               for r in caplog.records), [r.getMessage() for r in caplog.records]
+    assert any(
+        "has goal size 5, but FetchPush-v4's goals have 3" in r.getMessage() and "starts fresh" in r.getMessage()
+        for r in caplog.records
+    ), [r.getMessage() for r in caplog.records]
     slide = book.find("FetchSlide-v4")
     assert (slide.planner.s.distance_threshold, slide.received) == (0.05, 7)
     assert (book.find("Mine-v0").planner.s.goal_dim, book.find("Mine-v0").planner.s.distance_threshold) == (5, 0.3)

@@ -1,5 +1,6 @@
 """--precision and --device: what auto picks, what is refused, that bf16 learns what fp32 learns on the same batch,
 and that checkpoints and group state load whatever device wrote them."""
+
 from __future__ import annotations
 
 import contextlib
@@ -26,7 +27,9 @@ from hp_common.accel import (
 from planner_service import checkpoint as planner_checkpoint
 from planner_service.planner import PlannerSettings, TaskPlanner
 
-BF16 = Compute("cpu", "bf16", "test")  # autocast runs on any CPU (emulated where it lacks bf16): the numbers are the same
+BF16 = Compute(
+    "cpu", "bf16", "test"
+)  # autocast runs on any CPU (emulated where it lacks bf16): the numbers are the same
 FP32 = Compute("cpu", "fp32", "test")
 
 
@@ -54,9 +57,14 @@ def test_auto_is_bf16_on_a_cpu_with_avx512_bf16_or_amx(monkeypatch, avx512_bf16,
     assert resolve_compute("cpu", "fp32").precision == "fp32"  # asked for: never overridden
 
 
-@pytest.mark.parametrize("flags, native", [("fpu sse avx512f avx512_bf16 avx512_vnni", True),
-                                           ("fpu sse avx512f amx_tile amx_bf16", True),
-                                           ("fpu sse avx2 avx512f avx512_vnni", False)])
+@pytest.mark.parametrize(
+    "flags, native",
+    [
+        ("fpu sse avx512f avx512_bf16 avx512_vnni", True),
+        ("fpu sse avx512f amx_tile amx_bf16", True),
+        ("fpu sse avx2 avx512f avx512_vnni", False),
+    ],
+)
 def test_without_torch_checks_proc_cpuinfo_flags_decide(monkeypatch, tmp_path, flags, native):
     for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
         monkeypatch.delattr(torch.cpu, name, raising=False)
@@ -103,15 +111,21 @@ def fetch_like_agent(compute: Compute) -> DDPGAgent:
     torch.manual_seed(0)
     agent = DDPGAgent(25, 3, 4, 1.0, DDPGHyperParams(gamma=0.98), compute=compute)
     rng = np.random.default_rng(1)
-    agent.update_normalizers(rng.normal(size=(1000, 25)).astype(np.float32), rng.normal(size=(1000, 3)).astype(np.float32))
+    agent.update_normalizers(
+        rng.normal(size=(1000, 25)).astype(np.float32), rng.normal(size=(1000, 3)).astype(np.float32)
+    )
     return agent
 
 
 def fetch_like_batch(n: int = 256) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(2)
-    return {"obs": rng.normal(size=(n, 25)).astype(np.float32), "next_obs": rng.normal(size=(n, 25)).astype(np.float32),
-            "goals": rng.normal(size=(n, 3)).astype(np.float32), "actions": rng.uniform(-1, 1, (n, 4)).astype(np.float32),
-            "rewards": -(rng.random(n) < 0.8).astype(np.float32)}
+    return {
+        "obs": rng.normal(size=(n, 25)).astype(np.float32),
+        "next_obs": rng.normal(size=(n, 25)).astype(np.float32),
+        "goals": rng.normal(size=(n, 3)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (n, 4)).astype(np.float32),
+        "rewards": -(rng.random(n) < 0.8).astype(np.float32),
+    }
 
 
 def test_bf16_and_fp32_updates_agree_on_the_same_batch():
@@ -187,8 +201,17 @@ def test_tagging_makes_a_file_that_needs_map_location():
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks loading a GPU checkpoint where there is no GPU")
 def test_a_worker_checkpoint_written_on_a_gpu_resumes_on_the_cpu_in_another_precision(tmp_path: Path):
-    config = WorkerConfig(env="FetchReach-v4", epochs=1, cycles=2, updates=2, batch_size=16, test_episodes=2,
-                          tensorboard=False, progress=False, buffer_size=5000)
+    config = WorkerConfig(
+        env="FetchReach-v4",
+        epochs=1,
+        cycles=2,
+        updates=2,
+        batch_size=16,
+        test_episodes=2,
+        tensorboard=False,
+        progress=False,
+        buffer_size=5000,
+    )
     trained = Worker(config, compute=FP32)
     trained.train_epoch()
     with tagged_as_cuda():
@@ -221,8 +244,10 @@ def test_hp_run_passes_precision_and_device_to_every_worker_and_the_planner(tmp_
     from launcher.hp_run import parse_args, planner_command, worker_command
 
     c = parse_args(["--env", "FetchPush-v4", "--precision", "fp32", "--device", "cpu"])
-    for argv in (worker_command(c, 1, "tcp/127.0.0.1:1", tmp_path, rendezvous_port=2),
-                 planner_command(c, "tcp/127.0.0.1:1", tmp_path)):
+    for argv in (
+        worker_command(c, 1, "tcp/127.0.0.1:1", tmp_path, rendezvous_port=2),
+        planner_command(c, "tcp/127.0.0.1:1", tmp_path),
+    ):
         assert argv[argv.index("--precision") + 1] == "fp32" and argv[argv.index("--device") + 1] == "cpu"
     c = parse_args(["--env", "FetchPush-v4"])
     assert (c.worker.config.precision.value, c.planner.config.precision.value) == ("auto", "auto")

@@ -1,5 +1,6 @@
 """Worker presence over Zenoh liveliness (a killed worker disappears, others carry on) and
 a clean stop of the whole system on SIGTERM (every process checkpoints)."""
+
 import signal
 import subprocess
 import sys
@@ -29,8 +30,9 @@ DOOMED_WORKER = textwrap.dedent("""
 @pytest.mark.timeout(120)
 def test_killed_worker_disappears_and_harms_nobody(port, client_session_factory):
     with PlannerService(service_config(port)) as svc:
-        doomed = subprocess.Popen([sys.executable, "-c", DOOMED_WORKER, f"tcp/127.0.0.1:{port}", TASK],
-                                  stdout=subprocess.PIPE, text=True)
+        doomed = subprocess.Popen(
+            [sys.executable, "-c", DOOMED_WORKER, f"tcp/127.0.0.1:{port}", TASK], stdout=subprocess.PIPE, text=True
+        )
         try:
             assert doomed.stdout.readline().strip() == "up"
             survivor = PlannerClient(client_session_factory(port), TASK, worker_id="survivor", timeout_s=1.0)
@@ -56,11 +58,31 @@ def test_killed_worker_disappears_and_harms_nobody(port, client_session_factory)
 @pytest.mark.timeout(300)
 def test_sigterm_stops_the_whole_system_with_checkpoints(tmp_path):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "50",
-         "--cycles", "3", "--warmup-episodes", "4", "--port", str(free_port()), "--run-dir", str(tmp_path),
-         "--worker-args=--updates 2 --batch-size 32 --hidden 32 --test-episodes 2",
-         "--planner-args=--qualify-factor 0.5 --min-train-steps 20"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "launcher",
+            "--env",
+            "FetchReach-v4",
+            "--workers",
+            "2",
+            "--epochs",
+            "50",
+            "--cycles",
+            "3",
+            "--warmup-episodes",
+            "4",
+            "--port",
+            str(free_port()),
+            "--run-dir",
+            str(tmp_path),
+            "--worker-args=--updates 2 --batch-size 32 --hidden 32 --test-episodes 2",
+            "--planner-args=--qualify-factor 0.5 --min-train-steps 20",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     metrics = [tmp_path / f"worker-{i}" / "metrics.jsonl" for i in range(2)]
     try:
         assert wait_for(lambda: all(len(read_metrics(m)) >= 1 for m in metrics), timeout_s=200)

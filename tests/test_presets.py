@@ -2,6 +2,7 @@
 flags. What the measurements of docs/results.md taught is what `hp-run --env ID` runs, every program shows where
 each setting came from, bad files stop everything with exit code 2, the Makefile, compose and the three programs
 agree, and a run dir records what it ran and refuses to resume with other training-shaping settings."""
+
 from __future__ import annotations
 
 import json
@@ -45,8 +46,13 @@ def exit_code_and_stderr(fn, argv, capsys) -> tuple[int, str]:
 
 # ---- the presets hold what was measured ------------------------------------------------------------
 def test_hp_run_ant_maze_u_prints_the_settings_that_learnt_in_section_7_from_its_preset():
-    proc = subprocess.run([sys.executable, "-m", "launcher", "--env", "AntMazeU-v5", "--print-config"],
-                          capture_output=True, text=True, timeout=300, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "launcher", "--env", "AntMazeU-v5", "--print-config"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
     shown: dict[tuple[str, str], tuple[str, str]] = {}
     section = ""
@@ -76,8 +82,9 @@ def test_point_maze_g_gets_gamma_0_98_and_route_sample_and_u_keeps_the_gamma_it_
 
 
 def test_each_family_gets_its_measured_planner_settings():
-    fetch, hand, pick = (resolve_run(["--env", e]) for e in ("FetchPush-v4", "HandManipulateBlockRotateZ-v1",
-                                                              "FetchPickAndPlace-v4"))
+    fetch, hand, pick = (
+        resolve_run(["--env", e]) for e in ("FetchPush-v4", "HandManipulateBlockRotateZ-v1", "FetchPickAndPlace-v4")
+    )
     assert (fetch.planner.config.planner.warmup_episodes, fetch.planner.config.planner.strategy.value) == (50, "route")
     assert (hand.planner.config.planner.k, hand.planner.config.planner.strategy.value) == (2, "time")
     assert pick.planner.sources["strategy"] == 'preset presets/fetch.toml [env."FetchPickAndPlace-v4"]'
@@ -112,12 +119,18 @@ def test_the_presets_are_valid_for_every_program_and_each_env_id_has_one_family(
     from launcher.hp_run import LauncherConfig
     from planner_service.config import PlannerServiceConfig
 
-    presets = settings.load_presets(env_is_registered, {"launcher": LauncherConfig, "worker": WorkerConfig,
-                                                        "planner": PlannerServiceConfig})
+    presets = settings.load_presets(
+        env_is_registered, {"launcher": LauncherConfig, "worker": WorkerConfig, "planner": PlannerServiceConfig}
+    )
     families = {p.family for p in presets.values()}
     assert families == {"Fetch", "Restricted push", "Hand", "PointMaze", "AntMaze"}
-    for env_id in ("FetchReach-v4", "RestrictedFetchPush-v4", "HandManipulateEggFull-v1", "PointMazeU-v3",
-                   "AntMazeG-v5"):
+    for env_id in (
+        "FetchReach-v4",
+        "RestrictedFetchPush-v4",
+        "HandManipulateEggFull-v1",
+        "PointMazeU-v3",
+        "AntMazeG-v5",
+    ):
         assert env_id in presets
 
 
@@ -148,7 +161,9 @@ def test_a_value_of_the_wrong_type_exits_2_naming_the_key_and_the_file(tmp_path,
 
 def test_a_flag_beats_the_file_and_the_file_beats_the_preset(tmp_path):
     mine = tmp_path / "my.toml"
-    mine.write_text("[worker]\ngamma = 0.9\ntest_episodes = 3\n[planner]\nwarmup_episodes = 7\n[launcher]\nworkers = 3\n")
+    mine.write_text(
+        "[worker]\ngamma = 0.9\ntest_episodes = 3\n[planner]\nwarmup_episodes = 7\n[launcher]\nworkers = 3\n"
+    )
     c = resolve_run(["--env", "AntMazeU-v5", "--config", str(mine), "--warmup-episodes", "9"])
     assert sourced(c.worker)["gamma"] == (0.9, f"config {mine}")  # over the preset's 0.98
     assert sourced(c.worker)["ant_gear"] == (60.0, "preset presets/ant_maze.toml")
@@ -172,8 +187,9 @@ def test_hp_run_refuses_what_it_sets_itself(tmp_path, capsys):
 def test_a_preset_for_an_env_id_that_is_not_registered_exits_2_naming_it_and_the_file(tmp_path, monkeypatch, capsys):
     for path in PRESETS:
         shutil.copy(path, tmp_path / path.name)
-    (tmp_path / "fly.toml").write_text('[preset]\nfamily = "Fly"\nenv_ids = ["FetchFly-v4"]\n'
-                                       "[planner]\n# Section 5\nwarmup_episodes = 50\n")
+    (tmp_path / "fly.toml").write_text(
+        '[preset]\nfamily = "Fly"\nenv_ids = ["FetchFly-v4"]\n[planner]\n# Section 5\nwarmup_episodes = 50\n'
+    )
     monkeypatch.setenv(settings.PRESETS_ENV, str(tmp_path))
     code, err = exit_code_and_stderr(cli, ["--env", "FetchReach-v4", "--print-config"], capsys)
     assert code == 2 and "'FetchFly-v4'" in err and "fly.toml" in err and "not a registered env id" in err
@@ -195,7 +211,7 @@ def make_run_argv(*variables: str) -> list[str]:
     out = subprocess.run(["make", "-n", "run", *variables], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     line = next(line for line in out.splitlines() if "hp-run" in line)
     argv = shlex.split(line)
-    return argv[next(i for i, a in enumerate(argv) if a.endswith("hp-run")) + 1:]
+    return argv[next(i for i, a in enumerate(argv) if a.endswith("hp-run")) + 1 :]
 
 
 def values(c) -> dict[str, dict]:
@@ -214,8 +230,10 @@ def test_make_run_runs_hp_runs_own_defaults_and_each_envs_preset():
 
 def compose_argv(service: str) -> list[str]:
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
-    argv = [re.sub(r"\$\{(\w+):-([^}]*)\}", lambda m: m.group(2), str(a)) for a in compose["services"][service]["command"]]
-    return argv[argv.index("-m") + 2:] if service == "agent" else argv[1:]
+    argv = [
+        re.sub(r"\$\{(\w+):-([^}]*)\}", lambda m: m.group(2), str(a)) for a in compose["services"][service]["command"]
+    ]
+    return argv[argv.index("-m") + 2 :] if service == "agent" else argv[1:]
 
 
 def compose_env() -> str:
@@ -255,15 +273,23 @@ TINY_WORKER = "--updates 2 --batch-size 16 --buffer-size 2000 --test-episodes 1 
 
 
 def hp_run(*argv: str, timeout: int = 400) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "launcher", "--port", "0", *argv], stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True, timeout=timeout, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "launcher", "--port", "0", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
 
 
 def check_record(directory: Path, program: str) -> dict:
     record = json.loads((directory / settings.RECORD_FILE).read_text())
     assert record["program"] == program
     assert set(record["versions"]) >= {"python", "torch", "mujoco", "gymnasium-robotics", "eclipse-zenoh", "numpy"}
-    assert all(record["versions"][k] for k in ("python", "torch", "mujoco", "gymnasium-robotics", "eclipse-zenoh", "numpy"))
+    assert all(
+        record["versions"][k] for k in ("python", "torch", "mujoco", "gymnasium-robotics", "eclipse-zenoh", "numpy")
+    )
     assert record["cpu"] and set(record["git"]) == {"commit", "dirty"}
     if (ROOT / ".git").exists():
         assert re.fullmatch(r"[0-9a-f]{40}", record["git"]["commit"]) and isinstance(record["git"]["dirty"], bool)
@@ -273,8 +299,23 @@ def check_record(directory: Path, program: str) -> dict:
 @pytest.mark.timeout(900)
 def test_a_run_dir_records_what_it_ran_and_refuses_to_resume_with_another_hidden(tmp_path, capsys):
     run_dir = tmp_path / "run"
-    first = hp_run("--env", "FetchReach-v4", "--workers", "1", "--planner", "off", "--epochs", "1", "--cycles", "1",
-                   "--run-dir", str(run_dir), f"--worker-args={TINY_WORKER}", "--worker.hidden", "16")
+    first = hp_run(
+        "--env",
+        "FetchReach-v4",
+        "--workers",
+        "1",
+        "--planner",
+        "off",
+        "--epochs",
+        "1",
+        "--cycles",
+        "1",
+        "--run-dir",
+        str(run_dir),
+        f"--worker-args={TINY_WORKER}",
+        "--worker.hidden",
+        "16",
+    )
     assert first.returncode == 0, first.stdout[-3000:]
     record = check_record(run_dir, "hp-run")
     assert set(record["config"]) == {"launcher", "worker", "planner"}
@@ -282,18 +323,55 @@ def test_a_run_dir_records_what_it_ran_and_refuses_to_resume_with_another_hidden
     assert record["config"]["planner"]["warmup_episodes"] == 50
     assert record["sources"]["planner"]["warmup_episodes"] == "preset presets/fetch.toml"
     worker = check_record(run_dir / "worker-0", "hp-worker")
-    assert worker["config"]["worker"]["hidden"] == 16 and worker["config"]["worker"]["run_dir"] == str(run_dir / "worker-0")
+    assert worker["config"]["worker"]["hidden"] == 16 and worker["config"]["worker"]["run_dir"] == str(
+        run_dir / "worker-0"
+    )
 
     # Refused before any process starts (so run in this process): the field, its old and new value, the way out.
-    code, err = exit_code_and_stderr(cli, ["--env", "FetchReach-v4", "--workers", "1", "--planner", "off", "--epochs",
-                                           "2", "--cycles", "1", "--port", "0", "--run-dir", str(run_dir),
-                                           f"--worker-args={TINY_WORKER}", "--worker.hidden", "32"], capsys)
+    code, err = exit_code_and_stderr(
+        cli,
+        [
+            "--env",
+            "FetchReach-v4",
+            "--workers",
+            "1",
+            "--planner",
+            "off",
+            "--epochs",
+            "2",
+            "--cycles",
+            "1",
+            "--port",
+            "0",
+            "--run-dir",
+            str(run_dir),
+            f"--worker-args={TINY_WORKER}",
+            "--worker.hidden",
+            "32",
+        ],
+        capsys,
+    )
     assert code == 2 and "worker.hidden: 16 -> 32" in err and "--override" in err
     assert "worker.epochs" not in err  # more epochs is what a resume is for
     assert len(read_metrics(run_dir / "worker-0" / "metrics.jsonl")) == 1  # nothing ran
 
-    more = hp_run("--env", "FetchReach-v4", "--workers", "1", "--planner", "off", "--epochs", "2", "--cycles", "1",
-                  "--run-dir", str(run_dir), f"--worker-args={TINY_WORKER}", "--worker.hidden", "16")
+    more = hp_run(
+        "--env",
+        "FetchReach-v4",
+        "--workers",
+        "1",
+        "--planner",
+        "off",
+        "--epochs",
+        "2",
+        "--cycles",
+        "1",
+        "--run-dir",
+        str(run_dir),
+        f"--worker-args={TINY_WORKER}",
+        "--worker.hidden",
+        "16",
+    )
     assert more.returncode == 0, more.stdout[-3000:]  # the same settings and more epochs resume
     assert [r["epoch"] for r in read_metrics(run_dir / "worker-0" / "metrics.jsonl")] == [0, 1]
 
@@ -301,8 +379,20 @@ def test_a_run_dir_records_what_it_ran_and_refuses_to_resume_with_another_hidden
 def test_hp_worker_refuses_a_checkpoint_trained_with_another_hidden_unless_override(tmp_path):
     from agent_worker.__main__ import run
 
-    base = ["--env", "FetchReach-v4", "--epochs", "1", "--cycles", "1", "--run-dir", str(tmp_path), "--no-progress",
-            *TINY_WORKER.split(), "--hidden", "16"]
+    base = [
+        "--env",
+        "FetchReach-v4",
+        "--epochs",
+        "1",
+        "--cycles",
+        "1",
+        "--run-dir",
+        str(tmp_path),
+        "--no-progress",
+        *TINY_WORKER.split(),
+        "--hidden",
+        "16",
+    ]
     first = resolve_worker(base)
     run(first.config, first)
     check_record(tmp_path, "hp-worker")
@@ -321,8 +411,9 @@ def test_hp_planner_records_its_checkpoint_dir_and_refuses_another_hidden_size(t
     record_checkpoint_dir(tmp_path, resolve_planner(["--checkpoint-dir", str(tmp_path), "--log-level", "DEBUG"]))
     with pytest.raises(settings.ConfigError, match=r"planner.hidden_size: 64 -> 32"):
         record_checkpoint_dir(tmp_path, resolve_planner(["--checkpoint-dir", str(tmp_path), "--hidden-size", "32"]))
-    record_checkpoint_dir(tmp_path, resolve_planner(["--checkpoint-dir", str(tmp_path), "--hidden-size", "32",
-                                                     "--override"]))
+    record_checkpoint_dir(
+        tmp_path, resolve_planner(["--checkpoint-dir", str(tmp_path), "--hidden-size", "32", "--override"])
+    )
     assert json.loads((tmp_path / settings.RECORD_FILE).read_text())["config"]["planner"]["hidden_size"] == 32
 
 
@@ -336,15 +427,29 @@ FAMILY_RUNS = {
 
 
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("env", [pytest.param(env, marks=[] if env == "AntMazeU-v5" else [pytest.mark.slow])
-                                 for env in FAMILY_RUNS])
+@pytest.mark.parametrize(
+    "env", [pytest.param(env, marks=[] if env == "AntMazeU-v5" else [pytest.mark.slow]) for env in FAMILY_RUNS]
+)
 def test_one_short_run_per_family_starts_from_its_preset(env, tmp_path):
     """hp-run --env ID with only the run's length made tiny (1 epoch of 1 cycle, 1 test episode, 2 updates): the
     planner, the workers and the preset's values reach every process, and the run ends cleanly. 86-115 s each on
     a loaded 2-core VM: AntMaze U (gamma, gear, targets, route-sample, a group of 2) stays in the default suite,
     the other three are marked slow (make test-all)."""
-    proc = hp_run("--env", env, "--epochs", "1", "--cycles", "1", "--run-dir", str(tmp_path),
-                  "--worker.test-episodes", "1", "--worker.updates", "2", "--worker.no-tensorboard")
+    proc = hp_run(
+        "--env",
+        env,
+        "--epochs",
+        "1",
+        "--cycles",
+        "1",
+        "--run-dir",
+        str(tmp_path),
+        "--worker.test-episodes",
+        "1",
+        "--worker.updates",
+        "2",
+        "--worker.no-tensorboard",
+    )
     assert proc.returncode == 0, proc.stdout[-3000:]
     preset = tomllib.loads((ROOT / FAMILY_RUNS[env]).read_text())
     record = check_record(tmp_path, "hp-run")
@@ -369,7 +474,10 @@ def test_hp_presets_off_leaves_the_built_in_defaults_for_the_benchmarks(monkeypa
     monkeypatch.setenv(settings.PRESETS_SWITCH, "off")
     c = resolve_run(["--env", "AntMazeU-v5"])
     assert (c.worker.config.ddpg.gamma, c.worker.config.ant_gear, c.planner.config.planner.warmup_episodes) == (
-        None, None, 500)
+        None,
+        None,
+        500,
+    )
     assert resolve_planner([]).config.task_presets == {}
 
 
@@ -377,16 +485,24 @@ def test_each_flags_help_is_one_or_two_lines_with_no_measurement_in_it():
     """--help says what a flag does; what was measured lives in docs/results.md (and the presets point there)."""
     import ast
 
-    classes = {"agent_worker/config.py": "WorkerConfig", "agent_worker/ddpg.py": "DDPGHyperParams",
-               "planner_service/config.py": "PlannerServiceConfig", "planner_service/planner.py": "PlannerHyperParams",
-               "launcher/hp_run.py": "LauncherConfig"}
+    classes = {
+        "agent_worker/config.py": "WorkerConfig",
+        "agent_worker/ddpg.py": "DDPGHyperParams",
+        "planner_service/config.py": "PlannerServiceConfig",
+        "planner_service/planner.py": "PlannerHyperParams",
+        "launcher/hp_run.py": "LauncherConfig",
+    }
     checked = 0
     for path, name in classes.items():
-        cls = next(n for n in ast.parse((ROOT / path).read_text()).body if isinstance(n, ast.ClassDef) and n.name == name)
+        cls = next(
+            n for n in ast.parse((ROOT / path).read_text()).body if isinstance(n, ast.ClassDef) and n.name == name
+        )
         for field, doc in zip(cls.body, cls.body[1:]):
             if isinstance(field, ast.AnnAssign) and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
                 text = doc.value.value
                 assert text.count("\n") <= 1, f"{path} {name}.{field.target.id}: {text.count(chr(10)) + 1} lines"
-                assert not re.search(r"\d+ of \d+|\d %|seeds?:|\d+-\d+ (mean|test)", text), f"{name}.{field.target.id}: {text}"
+                assert not re.search(r"\d+ of \d+|\d %|seeds?:|\d+-\d+ (mean|test)", text), (
+                    f"{name}.{field.target.id}: {text}"
+                )
                 checked += 1
     assert checked > 80

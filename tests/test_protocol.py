@@ -14,8 +14,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def episode(T=5, d=3, **kw):
     ag = np.linspace(0, 1, (T + 1) * d, dtype=np.float32).reshape(T + 1, d)
-    args = dict(task="FetchPush-v4", worker_id="w0", seq=7, achieved_goals=ag, desired_goal=ag[-1],
-                success=True, length=T)
+    args = dict(
+        task="FetchPush-v4", worker_id="w0", seq=7, achieved_goals=ag, desired_goal=ag[-1], success=True, length=T
+    )
     args.update(kw)
     return m.EpisodeMsg(**args)
 
@@ -37,7 +38,14 @@ _DEL = object()
 def test_episode_round_trip():
     e = episode(info={"epoch": 3, "note": "x"}, stream="ab12")
     out = codec.decode_episode(codec.encode(e))
-    assert (out.task, out.worker_id, out.seq, out.success, out.length, out.stream) == ("FetchPush-v4", "w0", 7, True, 5, "ab12")
+    assert (out.task, out.worker_id, out.seq, out.success, out.length, out.stream) == (
+        "FetchPush-v4",
+        "w0",
+        7,
+        True,
+        5,
+        "ab12",
+    )
     np.testing.assert_array_equal(out.achieved_goals, e.achieved_goals)
     np.testing.assert_array_equal(out.desired_goal, e.desired_goal)
     assert out.info == {"epoch": 3, "note": "x"}
@@ -49,8 +57,9 @@ def test_request_reply_error_status_round_trips():
     out = codec.decode_subgoal_request(codec.encode(r))
     assert out.k == 4 and out.start.dtype == np.float32 and out.goal.tolist() == [1, 1, 1]
     assert codec.decode_subgoal_request(codec.encode(m.SubgoalRequest("T", np.zeros(2), np.zeros(2)))).k is None
-    rep = m.SubgoalReply(ready=True, subgoals=np.arange(12, dtype=np.float32).reshape(4, 3), model_version=9,
-                         train_steps=12, k=4)
+    rep = m.SubgoalReply(
+        ready=True, subgoals=np.arange(12, dtype=np.float32).reshape(4, 3), model_version=9, train_steps=12, k=4
+    )
     out = codec.decode_reply(codec.encode(rep))
     assert isinstance(out, m.SubgoalReply) and out.ready and out.model_version == 9 and out.train_steps == 12
     np.testing.assert_array_equal(out.subgoals, rep.subgoals)
@@ -152,8 +161,14 @@ def test_non_finite():
 
 
 def test_empty_episode():
-    assert code_of(codec.decode_episode, codec.encode(episode(achieved_goals=np.zeros((1, 3)), length=0))) == "empty_episode"
-    assert code_of(codec.decode_episode, codec.encode(episode(achieved_goals=np.zeros((0, 3)), length=-1))) == "empty_episode"
+    assert (
+        code_of(codec.decode_episode, codec.encode(episode(achieved_goals=np.zeros((1, 3)), length=0)))
+        == "empty_episode"
+    )
+    assert (
+        code_of(codec.decode_episode, codec.encode(episode(achieved_goals=np.zeros((0, 3)), length=-1)))
+        == "empty_episode"
+    )
 
 
 def test_oversized_payload_checked_before_decoding():
@@ -203,7 +218,13 @@ def test_names_come_from_one_safe_alphabet():
     assert keys.parse_task("hp", "hp/../episodes") is None and keys.parse_task("hp", "hp/**") is None
     assert keys.parse_task("hp", "hp/*/episodes") is None and keys.parse_presence("hp", "hp/T/workers/a\x00") is None
     assert keys.is_concrete("hp/FetchPush-v4/subgoals") and not keys.is_concrete("hp/**")
-    for text, name in (("vm-l0", "vm-l0"), ("my host/42", "my_host_42"), ("..", "_.."), ("", "_"), ("é" * 200, "_" * 128)):
+    for text, name in (
+        ("vm-l0", "vm-l0"),
+        ("my host/42", "my_host_42"),
+        ("..", "_.."),
+        ("", "_"),
+        ("é" * 200, "_" * 128),
+    ):
         assert keys.as_name(text) == name and keys.is_name(name)
     assert not keys.is_concrete("hp/Fetch$*/subgoals")
 

@@ -7,8 +7,9 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import wait_for
+from test_planner_service import TASK, raw_query, service_config, task_stats, traj
+
 from planner_service.planner import PlannerSettings, TaskPlanner
 from planner_service.queries import Queries
 from planner_service.service import PlannerService
@@ -16,7 +17,6 @@ from planner_service.tasks import TaskBook
 from protocol import codec, keys
 from protocol import messages as m
 from protocol.client import PlannerClient
-from test_planner_service import TASK, raw_query, service_config, task_stats, traj
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -68,8 +68,13 @@ def test_a_batch_answers_every_query_once_and_refuses_the_ones_that_waited_too_l
     junk = StandInQuery(b"\xc1")
     wrong_size = StandInQuery(_request([0.0, 0.0], [1.0, 1.0]))
     now = time.monotonic()
-    batch = [(q, now) for q in fresh] + [(stale, now - 0.1), (tight, now - 0.006), (loose, now - 0.1),
-                                         (junk, now), (wrong_size, now)]
+    batch = [(q, now) for q in fresh] + [
+        (stale, now - 0.1),
+        (tight, now - 0.006),
+        (loose, now - 0.1),
+        (junk, now),
+        (wrong_size, now),
+    ]
     queries.answer_batch(batch)
     for q, _ in batch:
         assert len(q.replies) == 1 and q.dropped == 1  # exactly one reply, then the final message

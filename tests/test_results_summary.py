@@ -1,4 +1,5 @@
 """bench/results_summary.py: the headline table of docs/results.md is the one the committed runs give."""
+
 import json
 import sys
 from pathlib import Path
@@ -11,8 +12,17 @@ from results_summary import BEGIN, END, Args, Row, main, markdown, row_figures  
 def write_group_run(run_dir: Path, successes: list[float]) -> None:
     path = run_dir / "worker-0" / "metrics.jsonl"
     path.parent.mkdir(parents=True)
-    rows = [{"epoch": i, "group_episodes": (i + 1) * 200, "group_test_success": s, "wall_time_s": 60.0 * (i + 1),
-             "sync_share": 0.2, "group_env_steps_per_s": 200.0} for i, s in enumerate(successes)]
+    rows = [
+        {
+            "epoch": i,
+            "group_episodes": (i + 1) * 200,
+            "group_test_success": s,
+            "wall_time_s": 60.0 * (i + 1),
+            "sync_share": 0.2,
+            "group_env_steps_per_s": 200.0,
+        }
+        for i, s in enumerate(successes)
+    ]
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
@@ -28,7 +38,9 @@ def test_every_row_pairs_every_seed_it_names():
 def test_a_table_that_differs_from_the_data_fails_the_check(tmp_path):
     doc = tmp_path / "results.md"
     real = (results_summary.ROOT / "docs" / "results.md").read_text()
-    doc.write_text(real.replace("| FetchPush-v4 | HP time-sample | 0, 1, 2, 3, 4 |", "| FetchPush-v4 | HP time-sample | 0, 1, 2 |"))
+    doc.write_text(
+        real.replace("| FetchPush-v4 | HP time-sample | 0, 1, 2, 3, 4 |", "| FetchPush-v4 | HP time-sample | 0, 1, 2 |")
+    )
     assert doc.read_text() != real
     assert main(Args(doc=doc, check=True)) == 1
     assert main(Args(doc=doc)) == 0
@@ -36,7 +48,7 @@ def test_a_table_that_differs_from_the_data_fails_the_check(tmp_path):
 
 
 def test_a_row_pairs_each_seed_with_her_and_takes_a_seed_from_the_last_folder_holding_it(tmp_path):
-    write_group_run(tmp_path / "hp" / "g2-s0", [0.0, 0.0, 0.0, 0.0, 0.0])   # replaced by the re-run below
+    write_group_run(tmp_path / "hp" / "g2-s0", [0.0, 0.0, 0.0, 0.0, 0.0])  # replaced by the re-run below
     write_group_run(tmp_path / "hp-rerun" / "g2-s0", [0.1, 0.5, 0.9, 1.0, 1.0])
     write_group_run(tmp_path / "hp" / "g2-s1", [0.1, 0.3, 0.5, 0.9, 0.9])
     write_group_run(tmp_path / "her" / "g2-s0", [0.0, 0.1, 0.3, 0.9, 0.9])
@@ -71,7 +83,9 @@ def test_the_readme_results_rows_are_the_ones_the_committed_runs_give():
         task, method, seeds, budget, _, to_09, mean, diff = cells[:8]
         generated[(task, method)] = [str(len(seeds.split(","))), budget, to_09, mean, diff]
     readme = (results_summary.ROOT / "README.md").read_text()
-    rows = [line for line in readme[readme.index("## Results"):].splitlines() if line.startswith("| ") and "-v" in line]
+    rows = [
+        line for line in readme[readme.index("## Results") :].splitlines() if line.startswith("| ") and "-v" in line
+    ]
     assert rows, "README.md has no results table"
     for line in rows:
         task, method, *figures = [c.strip() for c in line.strip("|").split("|")]

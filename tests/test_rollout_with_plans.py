@@ -1,12 +1,13 @@
 """Rollouts with a planner in the loop (no Zenoh: a fake SubgoalSource stands in)."""
+
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from agent_worker.config import StoredGoal, WorkerConfig
-from agent_worker.envs import env_state
 from agent_worker.ddpg import DDPGHyperParams
+from agent_worker.envs import env_state
 from agent_worker.loop import Worker
 from agent_worker.rollout import run_episodes
 from hp_common.goal_geometry import GoalGeometry
@@ -42,8 +43,17 @@ class RecordingSink:
         return len(self.episodes) - 1
 
 
-TINY = dict(env="FetchReach-v4", cycles=1, updates=2, batch_size=16, test_episodes=2, ddpg=DDPGHyperParams(hidden=16),
-            buffer_size=5_000, progress=False, tensorboard=False)
+TINY = dict(
+    env="FetchReach-v4",
+    cycles=1,
+    updates=2,
+    batch_size=16,
+    test_episodes=2,
+    ddpg=DDPGHyperParams(hidden=16),
+    buffer_size=5_000,
+    progress=False,
+    tensorboard=False,
+)
 
 
 def test_subgoals_are_pursued_in_order_and_the_final_goal_stored():
@@ -61,8 +71,9 @@ def test_subgoals_are_pursued_in_order_and_the_final_goal_stored():
 def test_stored_goal_subgoal_stores_the_goal_being_pursued():
     planner = StartIsFirstSubgoal()
     w = Worker(WorkerConfig(**TINY), planner=planner)
-    batch = run_episodes(w.envs, w.agent, w.rng, planner=planner, subgoal_geometry=GoalGeometry(3, 0.05),
-                         stored_goal=StoredGoal.SUBGOAL)
+    batch = run_episodes(
+        w.envs, w.agent, w.rng, planner=planner, subgoal_geometry=GoalGeometry(3, 0.05), stored_goal=StoredGoal.SUBGOAL
+    )
     for episode in batch.episodes:
         start = episode.achieved_goals[0]
         # step 0 switches from the start to the far subgoal before acting, and stays there
@@ -72,8 +83,9 @@ def test_stored_goal_subgoal_stores_the_goal_being_pursued():
 def test_no_plan_means_acting_on_the_final_goal():
     planner = StartIsFirstSubgoal(ready=False)
     w = Worker(WorkerConfig(**TINY), planner=planner)
-    batch = run_episodes(w.envs, w.agent, w.rng, planner=planner, subgoal_geometry=GoalGeometry(3, 0.05),
-                         stored_goal=StoredGoal.SUBGOAL)
+    batch = run_episodes(
+        w.envs, w.agent, w.rng, planner=planner, subgoal_geometry=GoalGeometry(3, 0.05), stored_goal=StoredGoal.SUBGOAL
+    )
     assert not batch.had_plan.any() and (batch.subgoals_reached == 0).all() and batch.plan_versions == []
     for episode, g in zip(batch.episodes, batch.final_goals):
         np.testing.assert_array_equal(episode.desired_goals, np.tile(g, (50, 1)))

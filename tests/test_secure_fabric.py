@@ -1,5 +1,6 @@
 """The secure fabric, with real Zenoh sessions on loopback: mutual TLS, user/password authentication
 and the router's access control, configured from our settings (Zenoh's own mechanisms)."""
+
 from __future__ import annotations
 
 import time
@@ -8,8 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import zenoh
-
 from conftest import free_port, wait_for
+
 from launcher.certs import make_run_pki
 from planner_service.config import PlannerServiceConfig
 from planner_service.planner import PlannerHyperParams
@@ -29,8 +30,13 @@ WORKERS = ("w0", "w1")
 def identity_settings(pki, port: int, name: str, password_of: str | None = None) -> ZenohSettings:
     """A client session with `name`'s certificate and the user name and password of `password_of` (default: its own)."""
     ident, pwd = pki.identities[name], pki.identities[password_of or name]
-    return ZenohSettings(mode="client", connect=[f"tls/localhost:{port}"], security=FabricSecurity(
-        tls_ca=pki.ca, tls_cert=ident.cert, tls_key=ident.key, user=pwd.name, password_file=pwd.password_file))
+    return ZenohSettings(
+        mode="client",
+        connect=[f"tls/localhost:{port}"],
+        security=FabricSecurity(
+            tls_ca=pki.ca, tls_cert=ident.cert, tls_key=ident.key, user=pwd.name, password_file=pwd.password_file
+        ),
+    )
 
 
 @pytest.fixture
@@ -39,11 +45,24 @@ def fabric(tmp_path):
     pki = make_run_pki(tmp_path / "pki", clients=(*WORKERS, "hp-query"))
     port = free_port()
     planner_id = pki.identities["planner"]
-    router = ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], security=FabricSecurity(
-        tls_ca=pki.ca, tls_cert=planner_id.cert, tls_key=planner_id.key, users_file=pki.users_file,
-        access_control=True, worker_identities=list(WORKERS), controller_identities=["hp-query"]))
-    cfg = PlannerServiceConfig(zenoh=router, repair_interval_s=0.3, planner=PlannerHyperParams(
-        warmup_episodes=3, updates_per_episode=2, batch_size=8, min_train_steps=1))
+    router = ZenohSettings(
+        mode="router",
+        listen=[f"tls/localhost:{port}"],
+        security=FabricSecurity(
+            tls_ca=pki.ca,
+            tls_cert=planner_id.cert,
+            tls_key=planner_id.key,
+            users_file=pki.users_file,
+            access_control=True,
+            worker_identities=list(WORKERS),
+            controller_identities=["hp-query"],
+        ),
+    )
+    cfg = PlannerServiceConfig(
+        zenoh=router,
+        repair_interval_s=0.3,
+        planner=PlannerHyperParams(warmup_episodes=3, updates_per_episode=2, batch_size=8, min_train_steps=1),
+    )
     with PlannerService(cfg) as svc:
         yield svc, identity_settings(pki, port, "w0"), pki, tmp_path, port
 
@@ -70,8 +89,11 @@ def test_a_worker_with_its_certificate_and_password_trains_and_gets_plans(fabric
 def test_a_session_without_the_right_credentials_cannot_connect(fabric, what):
     _, worker, _, tmp_path, _ = fabric
     if what == "no certificate":
-        bad = replace(worker, security=replace(worker.security, tls_cert=None, tls_key=None, tls_ca=None),
-                      connect=[e.replace("tls/", "tcp/") for e in worker.connect])
+        bad = replace(
+            worker,
+            security=replace(worker.security, tls_cert=None, tls_key=None, tls_ca=None),
+            connect=[e.replace("tls/", "tcp/") for e in worker.connect],
+        )
     elif what == "a certificate of another CA":
         other = make_run_pki(tmp_path / "other", clients=("w0",)).identities["w0"]
         bad = replace(worker, security=replace(worker.security, tls_cert=other.cert, tls_key=other.key))
@@ -104,8 +126,11 @@ def test_a_worker_can_neither_serve_rival_plans_nor_put_outside_its_keys(fabric)
         tap.undeclare()
         req = codec.encode(m.SubgoalRequest(TASK, np.zeros(3), np.ones(3)))
         for _ in range(3):
-            replies = [r.ok.payload.to_bytes() for r in honest.get(keys.subgoals_key("hp", TASK), payload=req, timeout=1.0)
-                       if r.ok is not None]
+            replies = [
+                r.ok.payload.to_bytes()
+                for r in honest.get(keys.subgoals_key("hp", TASK), payload=req, timeout=1.0)
+                if r.ok is not None
+            ]
             assert len(replies) == 1 and isinstance(codec.decode_reply(replies[0]), m.SubgoalReply)
         rival.undeclare()
         client.close()
@@ -120,16 +145,38 @@ def test_hp_run_secure_trains_with_plans_over_mutual_tls(tmp_path):
 
     run = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "launcher", "--env", "FetchReach-v4", "--workers", "2", "--epochs", "3", "--cycles", "3",
-         "--warmup-episodes", "4", "--port", "0", "--run-dir", str(run), "--secure",
-         "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard",
-         "--planner-args=--qualify-factor 0.5 --min-train-steps 5"],
-        capture_output=True, text=True, timeout=280)
+        [
+            sys.executable,
+            "-m",
+            "launcher",
+            "--env",
+            "FetchReach-v4",
+            "--workers",
+            "2",
+            "--epochs",
+            "3",
+            "--cycles",
+            "3",
+            "--warmup-episodes",
+            "4",
+            "--port",
+            "0",
+            "--run-dir",
+            str(run),
+            "--secure",
+            "--worker-args=--updates 3 --batch-size 32 --hidden 32 --test-episodes 2 --no-tensorboard",
+            "--planner-args=--qualify-factor 0.5 --min-train-steps 5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=280,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "planner listening on tls/localhost:" in proc.stdout
     assert sorted(p.name for p in (run / "pki").iterdir()) == sorted(
-        ["ca.pem", "users.txt"] + [f"{n}.{x}" for n in ("planner", "worker-0", "worker-1", "hp-run-watch")
-                                   for x in ("pem", "key", "password")])
+        ["ca.pem", "users.txt"]
+        + [f"{n}.{x}" for n in ("planner", "worker-0", "worker-1", "hp-run-watch") for x in ("pem", "key", "password")]
+    )
     assert all(oct((run / "pki" / f"{n}.key").stat().st_mode & 0o777) == "0o600" for n in ("planner", "worker-0"))
     # the workers' episodes reached the planner and its plans came back, over TLS, through the access control
     assert any(r["plan_share"] > 0 for i in range(2) for r in read_metrics(run / f"worker-{i}" / "metrics.jsonl"))
@@ -142,15 +189,28 @@ def test_hp_run_secure_trains_with_plans_over_mutual_tls(tmp_path):
 def separate_router(tmp_path):
     """The compose layout: a router of its own (here a router-mode session, as zenohd would be), the planner
     and the workers its clients, each with its own identity."""
-    pki = make_run_pki(tmp_path / "pki", servers={"router": ("localhost",), "planner": ("localhost",)},
-                       clients=("planner", *WORKERS))
+    pki = make_run_pki(
+        tmp_path / "pki", servers={"router": ("localhost",), "planner": ("localhost",)}, clients=("planner", *WORKERS)
+    )
     port = free_port()
-    router = ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], security=FabricSecurity(
-        tls_ca=pki.ca, tls_cert=pki.identities["router"].cert, tls_key=pki.identities["router"].key,
-        users_file=pki.users_file, access_control=True, worker_identities=list(WORKERS), planner_identity="planner"))
-    cfg = PlannerServiceConfig(zenoh=identity_settings(pki, port, "planner"), repair_interval_s=0.3,
-                               planner=PlannerHyperParams(warmup_episodes=3, updates_per_episode=2, batch_size=8,
-                                                          min_train_steps=1))
+    router = ZenohSettings(
+        mode="router",
+        listen=[f"tls/localhost:{port}"],
+        security=FabricSecurity(
+            tls_ca=pki.ca,
+            tls_cert=pki.identities["router"].cert,
+            tls_key=pki.identities["router"].key,
+            users_file=pki.users_file,
+            access_control=True,
+            worker_identities=list(WORKERS),
+            planner_identity="planner",
+        ),
+    )
+    cfg = PlannerServiceConfig(
+        zenoh=identity_settings(pki, port, "planner"),
+        repair_interval_s=0.3,
+        planner=PlannerHyperParams(warmup_episodes=3, updates_per_episode=2, batch_size=8, min_train_steps=1),
+    )
     with zenoh.open(make_zenoh_config(router)), PlannerService(cfg) as svc:
         yield svc, pki, port
 
@@ -158,8 +218,10 @@ def separate_router(tmp_path):
 def test_the_planner_as_a_client_of_a_separate_secure_router(separate_router):
     """The access control lets each identity do its part only."""
     svc, pki, port = separate_router
-    with zenoh.open(make_zenoh_config(identity_settings(pki, port, "w0"))) as s, \
-            zenoh.open(make_zenoh_config(identity_settings(pki, port, "w1"))) as rogue:
+    with (
+        zenoh.open(make_zenoh_config(identity_settings(pki, port, "w0"))) as s,
+        zenoh.open(make_zenoh_config(identity_settings(pki, port, "w1"))) as rogue,
+    ):
         stolen, served = [], []
         rogue.declare_subscriber(keys.episodes_key("hp", TASK), lambda sample: stolen.append(sample))  # eavesdropping
         rival = rogue.declare_queryable(keys.subgoals_key("hp", TASK), lambda q: q.reply(q.key_expr, b"rival plan"))
@@ -172,8 +234,11 @@ def test_the_planner_as_a_client_of_a_separate_secure_router(separate_router):
             worker.publish_episode(traj(rng), np.ones(3), True)
         assert wait_for(lambda: TASK in svc.tasks and svc.tasks[TASK].stats()["ready"], 30)
         req = codec.encode(m.SubgoalRequest(TASK, np.zeros(3), np.ones(3)))
-        replies = [r.ok.payload.to_bytes() for r in s.get(keys.subgoals_key("hp", TASK), payload=req, timeout=1.0)
-                   if r.ok is not None]
+        replies = [
+            r.ok.payload.to_bytes()
+            for r in s.get(keys.subgoals_key("hp", TASK), payload=req, timeout=1.0)
+            if r.ok is not None
+        ]
         assert len(replies) == 1 and isinstance(codec.decode_reply(replies[0]), m.SubgoalReply)
         assert wait_for(lambda: worker.status() is not None and worker.status()["workers"] == [f"{TASK}/w0"], 10)
         # Episodes put once the worker's publisher has settled go on the live path, not by replay repair
@@ -218,8 +283,10 @@ def test_a_worker_cannot_read_or_answer_for_another_workers_replay(fabric):
     """w0 can neither read w1's replay cache nor serve w1's replay key (forged episodes for the planner's
     repair), nor announce itself as w1; w1 answers the planner's replay queries itself."""
     svc, worker, pki, _, port = fabric
-    with zenoh.open(make_zenoh_config(worker)) as a, \
-            zenoh.open(make_zenoh_config(identity_settings(pki, port, "w1"))) as b:
+    with (
+        zenoh.open(make_zenoh_config(worker)) as a,
+        zenoh.open(make_zenoh_config(identity_settings(pki, port, "w1"))) as b,
+    ):
         forged, honest = [], []
         client_b = PlannerClient(b, TASK, worker_id="w1", timeout_s=1.0)
         rng = np.random.default_rng(4)
@@ -266,8 +333,11 @@ def test_only_servers_hold_server_certificates_and_a_workers_key_cannot_pose_as_
     # A router listening with w0's key and certificate: w1, trusting the same CA, refuses to connect to it.
     port = free_port()
     w0 = pki.identities["w0"]
-    fake = ZenohSettings(mode="router", listen=[f"tls/localhost:{port}"], security=FabricSecurity(
-        tls_ca=pki.ca, tls_cert=w0.cert, tls_key=w0.key, insecure=True))
+    fake = ZenohSettings(
+        mode="router",
+        listen=[f"tls/localhost:{port}"],
+        security=FabricSecurity(tls_ca=pki.ca, tls_cert=w0.cert, tls_key=w0.key, insecure=True),
+    )
     with zenoh.open(make_zenoh_config(fake)), pytest.raises(zenoh.ZError):
         zenoh.open(make_zenoh_config(identity_settings(pki, port, "w1")))
 
@@ -280,8 +350,11 @@ def test_fail_open_settings_are_refused_unless_insecure(tmp_path):
 
     pki = make_run_pki(tmp_path / "pki", clients=("w0",))
     p = pki.identities["planner"]
-    tls_router = ZenohSettings(mode="router", listen=["tls/localhost:7447"], security=FabricSecurity(
-        tls_ca=pki.ca, tls_cert=p.cert, tls_key=p.key, users_file=pki.users_file))
+    tls_router = ZenohSettings(
+        mode="router",
+        listen=["tls/localhost:7447"],
+        security=FabricSecurity(tls_ca=pki.ca, tls_cert=p.cert, tls_key=p.key, users_file=pki.users_file),
+    )
     with pytest.raises(ValueError, match="access-control"):
         make_zenoh_config(tls_router)
     for exposed in ("tcp/0.0.0.0:7447", "tcp/192.168.1.10:7447", "udp/[::]:7447", "tcp/myhost:7447"):
@@ -293,8 +366,13 @@ def test_fail_open_settings_are_refused_unless_insecure(tmp_path):
     make_zenoh_config(replace(tls_router, security=replace(tls_router.security, insecure=True)))
     check_fail_open(ZenohSettings(mode="router", listen=["tcp/0.0.0.0:7447"], security=FabricSecurity(insecure=True)))
     # hp-planner says so in one line and exits 2, before it loads anything
-    proc = subprocess.run([sys.executable, "-m", "planner_service", "--listen", "tcp/0.0.0.0:7447"],
-                          capture_output=True, text=True, timeout=120, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "planner_service", "--listen", "tcp/0.0.0.0:7447"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert proc.returncode == 2 and "--insecure" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
@@ -312,14 +390,21 @@ def test_key_files_are_created_private_not_chmod_ed_afterwards(tmp_path, monkeyp
         write_fabric_pki(PkiConfig(out=tmp_path / "fabric"), log=lambda msg: None)
     finally:
         os.umask(old)
-    secrets_made = [pki.users_file, *(p for i in pki.identities.values() for p in (i.key, i.password_file)),
-                    *(tmp_path / "fabric").glob("*/*.key"), *(tmp_path / "fabric").glob("*/*.password"),
-                    *(tmp_path / "fabric").glob("*/users.txt"), *(tmp_path / "fabric").glob("*/router.json5")]
+    secrets_made = [
+        pki.users_file,
+        *(p for i in pki.identities.values() for p in (i.key, i.password_file)),
+        *(tmp_path / "fabric").glob("*/*.key"),
+        *(tmp_path / "fabric").glob("*/*.password"),
+        *(tmp_path / "fabric").glob("*/users.txt"),
+        *(tmp_path / "fabric").glob("*/router.json5"),
+    ]
     assert len(secrets_made) == 1 + 2 * 2 + 5 + 4 + 1 + 1
-    assert {oct(p.stat().st_mode & 0o777) for p in secrets_made} == {"0o600"}, \
-        {p.name: oct(p.stat().st_mode & 0o777) for p in secrets_made}
+    assert {oct(p.stat().st_mode & 0o777) for p in secrets_made} == {"0o600"}, {
+        p.name: oct(p.stat().st_mode & 0o777) for p in secrets_made
+    }
     monkeypatch.undo()  # the real chmod again
     from launcher.certs import write_private
+
     loose = tmp_path / "loose.key"  # a secret file already there, readable by all: rewritten, it is private
     loose.write_bytes(b"old")
     os.chmod(loose, 0o644)
@@ -336,9 +421,21 @@ def test_a_64_mib_put_is_dropped_by_zenoh_before_the_planner_copies_it(processes
     import sys
 
     port = free_port()
-    planner = subprocess.Popen([sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}",
-                                "--trainer", "thread", "--heap-trim-interval-s", "0"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    planner = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "planner_service",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--trainer",
+            "thread",
+            "--heap-trim-interval-s",
+            "0",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     processes.append(planner)
 
     def peak_rss_kib() -> int:

@@ -1,4 +1,5 @@
 """Per-stream sequence accounting (pure): dedup, holes, and jumps that cannot inflate `missing`."""
+
 from planner_service.seqtrack import MAX_SEQ_JUMP, SeqTracker, StreamSeqs
 
 

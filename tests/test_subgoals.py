@@ -1,4 +1,5 @@
 """Algorithm 1, step 7: switch to the next subgoal once the current one is reached."""
+
 import numpy as np
 
 from agent_worker.subgoals import advance_subgoal, goal_sequence

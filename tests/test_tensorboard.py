@@ -1,5 +1,6 @@
 """TensorBoard while a run goes: the workers' per-epoch scalars and the planner's own series, read back with
 TensorBoard's own reader; --tensorboard without the package is an error, not silence."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -33,12 +34,27 @@ def test_the_workers_epochs_are_in_tensorboard_as_each_ends(tmp_path):
     (tmp_path / "live").mkdir()
     writer = MetricsWriter(tmp_path / "live", tensorboard=True)
     writer.write({"epoch": 0, "episodes": 100, "test_success": 0.25, "note": "not a number", "planned": True})
-    assert scalars(tmp_path / "live" / "tb") == {"epoch": [(100, 0.0)], "episodes": [(100, 100.0)],
-                                                 "test_success": [(100, 0.25)]}
+    assert scalars(tmp_path / "live" / "tb") == {
+        "epoch": [(100, 0.0)],
+        "episodes": [(100, 100.0)],
+        "test_success": [(100, 0.25)],
+    }
     writer.close()
     run_dir = tmp_path / "run"
-    run(WorkerConfig(env=TASK, epochs=2, cycles=1, updates=2, batch_size=16, test_episodes=1, progress=False,
-                     ddpg=DDPGHyperParams(hidden=8), buffer_size=2000, run_dir=run_dir))
+    run(
+        WorkerConfig(
+            env=TASK,
+            epochs=2,
+            cycles=1,
+            updates=2,
+            batch_size=16,
+            test_episodes=1,
+            progress=False,
+            ddpg=DDPGHyperParams(hidden=8),
+            buffer_size=2000,
+            run_dir=run_dir,
+        )
+    )
     rows = read_metrics(run_dir / "metrics.jsonl")
     got = scalars(run_dir / "tb")
     for key in ("test_success", "train_success", "critic_loss", "actor_loss", "q_mean", "env_steps_per_s"):
@@ -54,8 +70,21 @@ def test_tensorboard_asked_for_without_the_package_is_a_clear_error(tmp_path, mo
         MetricsWriter(tmp_path, tensorboard=True)
     MetricsWriter(tmp_path, tensorboard=False).close()  # not asked for: fine
     with pytest.raises(SystemExit) as exit_info:
-        main(["--env", TASK, "--epochs", "1", "--cycles", "1", "--hidden", "8", "--no-progress", "--run-dir",
-              str(tmp_path / "run")])
+        main(
+            [
+                "--env",
+                TASK,
+                "--epochs",
+                "1",
+                "--cycles",
+                "1",
+                "--hidden",
+                "8",
+                "--no-progress",
+                "--run-dir",
+                str(tmp_path / "run"),
+            ]
+        )
     assert exit_info.value.code == 2
     assert "hp-worker: --tensorboard: the tensorboard package does not import" in capsys.readouterr().err
     for handler in logging.root.handlers[:]:  # the worker's, on this test's captured stderr
@@ -67,8 +96,9 @@ def test_the_planners_series_are_in_tensorboard_while_it_runs(port, client_sessi
     from planner_service.service import run
     from protocol.client import PlannerClient
 
-    config = dataclasses.replace(planner_config(port, tmp_path / "planner"), tensorboard=True,
-                                 tensorboard_interval_s=0.2)
+    config = dataclasses.replace(
+        planner_config(port, tmp_path / "planner"), tensorboard=True, tensorboard_interval_s=0.2
+    )
     stop = threading.Event()
     service = threading.Thread(target=run, args=(config, stop))
     service.start()
@@ -78,9 +108,13 @@ def test_the_planners_series_are_in_tensorboard_while_it_runs(port, client_sessi
         for _ in range(12):
             path, goal = reach_episode(rng)
             client.publish_episode(path, goal, True, distance_threshold=0.05)
-        client.publish_episode(np.zeros((51, 3), np.float32), np.zeros(3, np.float32), False,
-                               distance_threshold=0.05)  # never moves: received, not qualified
-        task_status = lambda: (client.status() or {}).get("tasks", {}).get(TASK, {})
+        client.publish_episode(
+            np.zeros((51, 3), np.float32), np.zeros(3, np.float32), False, distance_threshold=0.05
+        )  # never moves: received, not qualified
+
+        def task_status() -> dict:
+            return (client.status() or {}).get("tasks", {}).get(TASK, {})
+
         assert wait_for(lambda: task_status().get("ready") and task_status().get("pending_updates") == 0, 60)
         status = task_status()  # training is done: nothing changes from here on but the query counts
         for _ in range(3):
@@ -91,6 +125,7 @@ def test_the_planners_series_are_in_tensorboard_while_it_runs(port, client_sessi
         def series_caught_up() -> bool:
             got = scalars(log_dir) if log_dir.is_dir() else {}
             return got.get("queries/ok", [(0, 0)])[-1][1] == 3 and got.get("queries/error_bad_k", [(0, 0)])[-1][1] == 1
+
         assert wait_for(series_caught_up, 30)  # read while the service runs
         got = scalars(log_dir)
         assert got["planner/episodes_received"][-1] == (13, 13.0)
@@ -98,11 +133,15 @@ def test_the_planners_series_are_in_tensorboard_while_it_runs(port, client_sessi
         assert got["planner/buffer_fill"][-1][1] == status["qualified"]
         assert got["planner/train_steps"][-1][1] == status["train_steps"] > 0
         assert np.isfinite(got["planner/loss"][-1][1])
-        assert got["planner/updates_per_episode_made"][-1][1] == pytest.approx(status["train_steps"] / status["qualified"])
+        assert got["planner/updates_per_episode_made"][-1][1] == pytest.approx(
+            status["train_steps"] / status["qualified"]
+        )
         assert got["planner/updates_dropped"][-1][1] == 0
         assert got["planner/lag_steps"][-1][1] >= 0 and got["planner/ready"][-1][1] == 1.0
         assert "planner/train_steps_per_s" in got and "planner/lag_s" in got
-        assert [step for step, _ in got["planner/episodes_received"]] == sorted(s for s, _ in got["planner/episodes_received"])
+        assert [step for step, _ in got["planner/episodes_received"]] == sorted(
+            s for s, _ in got["planner/episodes_received"]
+        )
         client.close()
     finally:
         stop.set()

@@ -12,14 +12,14 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from conftest import wait_for
+from test_planner_service import TASK, service_config, task_stats, traj
+
 from planner_service import checkpoint as ckpt
 from planner_service.planner import PlannerSettings, TaskPlanner
 from planner_service.seqtrack import SeqTracker
 from planner_service.service import PlannerService
 from protocol.client import PlannerClient
-from test_planner_service import TASK, service_config, task_stats, traj
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -31,11 +31,17 @@ def process_config(port, **kw):
 
 def wait_trained(svc, task=TASK, timeout_s=60):
     """Idle: every owed update done and the served weights those of the last step."""
+
     def idle():
         st = task_stats(svc, task)
         tr = st.get("training") or {}
-        return (svc.ingest.queue.empty() and st.get("pending_updates", 1) == 0
-                and tr.get("updates_done") == tr.get("updates_owed") and st["model_version"] == st["train_steps"])
+        return (
+            svc.ingest.queue.empty()
+            and st.get("pending_updates", 1) == 0
+            and tr.get("updates_done") == tr.get("updates_owed")
+            and st["model_version"] == st["train_steps"]
+        )
+
     assert wait_for(idle, timeout_s)
 
 
@@ -70,8 +76,9 @@ def test_one_trainer_process_trains_every_task_by_its_own_settings(port, client_
     maze = "PointMazeU-v3"
     # These maze episodes move 0.3-0.7: they qualify at Fetch's radius, not at the maze's own 0.45 (the known-env
     # table's), so the test gives the maze that radius.
-    with PlannerService(process_config(port, task_settings=[f"{maze}:k=2,updates_per_episode=3,"
-                                                            f"distance_threshold=0.05"])) as svc:
+    with PlannerService(
+        process_config(port, task_settings=[f"{maze}:k=2,updates_per_episode=3,distance_threshold=0.05"])
+    ) as svc:
         session = client_session_factory(port)
         fetch_w = PlannerClient(session, TASK, worker_id="fetch", timeout_s=1.0)
         maze_w = PlannerClient(session, maze, worker_id="maze", timeout_s=1.0)
@@ -92,13 +99,24 @@ def test_one_trainer_process_trains_every_task_by_its_own_settings(port, client_
 
 def _untrained_checkpoint(root, episodes: int = 30) -> None:
     """A task checkpoint with `episodes` qualified rows and their updates owed, none made yet."""
-    p = TaskPlanner(PlannerSettings(goal_dim=3, k=4, warmup_episodes=10, updates_per_episode=2, batch_size=32,
-                                    min_train_steps=1))
+    p = TaskPlanner(
+        PlannerSettings(goal_dim=3, k=4, warmup_episodes=10, updates_per_episode=2, batch_size=32, min_train_steps=1)
+    )
     rng = np.random.default_rng(3)
     for _ in range(episodes):
         assert p.ingest(traj(rng))
-    ckpt.save(root, TASK, {"planner": p.state_dict(), "tracker": SeqTracker().state(), "received": episodes,
-                           "duplicates": 0, "rejected": {}, "task": TASK})
+    ckpt.save(
+        root,
+        TASK,
+        {
+            "planner": p.state_dict(),
+            "tracker": SeqTracker().state(),
+            "received": episodes,
+            "duplicates": 0,
+            "rejected": {},
+            "task": TASK,
+        },
+    )
 
 
 def test_the_trainer_process_makes_the_same_updates_as_a_training_thread(port, client_session_factory, tmp_path):
@@ -108,13 +126,16 @@ def test_the_trainer_process_makes_the_same_updates_as_a_training_thread(port, c
     for where in ("thread", "process"):
         root = tmp_path / where
         _untrained_checkpoint(root)
-        with PlannerService(service_config(port, checkpoint_dir=str(root), trainer=where,
-                                           trainer_priority="normal")) as svc:
+        with PlannerService(
+            service_config(port, checkpoint_dir=str(root), trainer=where, trainer_priority="normal")
+        ) as svc:
             wait_trained(svc)
             assert task_stats(svc)["train_steps"] == 60
             ctl = PlannerClient(client_session_factory(port), TASK, timeout_s=1.0)
             plans = []
-            assert wait_for(lambda: plans.append(ctl.plan(np.zeros(3), np.ones(3))) or plans[-1] is not None)
+            assert wait_for(
+                lambda ctl=ctl, plans=plans: plans.append(ctl.plan(np.zeros(3), np.ones(3))) or plans[-1] is not None
+            )
             results[where] = plans[-1].subgoals
         saved = ckpt.load(root / TASK / ckpt.FILE_NAME)["planner"]
         results[where + "/ckpt"] = saved
@@ -160,10 +181,29 @@ def _alive(pid: int) -> bool:
 
 
 def test_a_sigkilled_planner_leaves_no_trainer_behind(port, client_session_factory, processes):
-    cmd = [sys.executable, "-m", "planner_service", "--listen", f"tcp/127.0.0.1:{port}", "--warmup-episodes", "1",
-           "--min-train-steps", "1", "--updates-per-episode", "2", "--batch-size", "16", "--trainer-priority", "normal"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    cmd = [
+        sys.executable,
+        "-m",
+        "planner_service",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--warmup-episodes",
+        "1",
+        "--min-train-steps",
+        "1",
+        "--updates-per-episode",
+        "2",
+        "--batch-size",
+        "16",
+        "--trainer-priority",
+        "normal",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
     processes.append(proc)
     w = PlannerClient(client_session_factory(port), TASK, worker_id="w0", timeout_s=1.0)
     w.publish_episode(traj(np.random.default_rng(0)), np.ones(3), True)

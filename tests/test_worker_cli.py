@@ -1,5 +1,6 @@
 """hp-worker end to end on FetchReach with tiny epochs: metrics files, checkpoints, resume,
 eval, repeatable seeds, --help."""
+
 import json
 import subprocess
 import sys
@@ -10,24 +11,63 @@ import pytest
 import torch
 
 from agent_worker.__main__ import EvalConfig, eval_worker_config, evaluate, run
-from agent_worker.loop import Worker
 from agent_worker.config import WorkerConfig
 from agent_worker.ddpg import DDPGHyperParams
+from agent_worker.loop import Worker
 from agent_worker.metrics import read_metrics
 
-TINY = dict(env="FetchReach-v4", cycles=2, updates=5, batch_size=32, test_episodes=2, progress=False,
-            tensorboard=False, ddpg=DDPGHyperParams(hidden=32), buffer_size=10_000)
+TINY = dict(
+    env="FetchReach-v4",
+    cycles=2,
+    updates=5,
+    batch_size=32,
+    test_episodes=2,
+    progress=False,
+    tensorboard=False,
+    ddpg=DDPGHyperParams(hidden=32),
+    buffer_size=10_000,
+)
 
-EXPECTED_KEYS = {"epoch", "test_success", "train_success", "critic_loss", "actor_loss", "q_mean", "episodes",
-                 "env_steps", "wall_time_s", "env_steps_per_s", "epoch_time_s"}
+EXPECTED_KEYS = {
+    "epoch",
+    "test_success",
+    "train_success",
+    "critic_loss",
+    "actor_loss",
+    "q_mean",
+    "episodes",
+    "env_steps",
+    "wall_time_s",
+    "env_steps_per_s",
+    "epoch_time_s",
+}
 
 
 def test_help_documents_every_flag():
-    out = subprocess.run([sys.executable, "-m", "agent_worker", "--help"], capture_output=True, text=True, check=True).stdout
-    for flag in ("--env", "--seed", "--epochs", "--cycles", "--rollouts", "--updates", "--batch-size", "--replay-k",
-                 "--noise-eps", "--random-eps", "--planner", "--run-dir", "--test-episodes", "--gamma", "--polyak"):
+    out = subprocess.run(
+        [sys.executable, "-m", "agent_worker", "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    for flag in (
+        "--env",
+        "--seed",
+        "--epochs",
+        "--cycles",
+        "--rollouts",
+        "--updates",
+        "--batch-size",
+        "--replay-k",
+        "--noise-eps",
+        "--random-eps",
+        "--planner",
+        "--run-dir",
+        "--test-episodes",
+        "--gamma",
+        "--polyak",
+    ):
         assert flag in out
-    out = subprocess.run([sys.executable, "-m", "agent_worker", "eval", "--help"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "agent_worker", "eval", "--help"], capture_output=True, text=True, check=True
+    ).stdout
     assert "--checkpoint" in out and "--episodes" in out
 
 
@@ -90,8 +130,11 @@ def test_same_seed_same_run(tmp_path):
 
 
 def test_unknown_env_fails_with_clear_message(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "agent_worker", "--env", "FetchFly-v4", "--run-dir", str(tmp_path)],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent_worker", "--env", "FetchFly-v4", "--run-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode != 0
     assert "unknown env id 'FetchFly-v4'" in proc.stderr
 
@@ -105,12 +148,39 @@ def test_hp_run_without_planner_is_the_lone_worker(tmp_path):
     from launcher.hp_run import parse_args as parse_run_args
 
     tiny = "--cycles 2 --updates 5 --batch-size 32 --test-episodes 2 --hidden 32 --buffer-size 10000 --no-tensorboard"
-    hp_run = parse_run_args(["--env", "FetchReach-v4", "--workers", "1", "--epochs", "1", "--cycles", "2", "--seed", "3",
-                             "--planner", PlannerMode.OFF.value, f"--worker-args={tiny}"])
+    hp_run = parse_run_args(
+        [
+            "--env",
+            "FetchReach-v4",
+            "--workers",
+            "1",
+            "--epochs",
+            "1",
+            "--cycles",
+            "2",
+            "--seed",
+            "3",
+            "--planner",
+            PlannerMode.OFF.value,
+            f"--worker-args={tiny}",
+        ]
+    )
     argv = worker_command(hp_run, 0, f"tcp/127.0.0.1:{free_port()}", tmp_path / "hp-run")
     assert argv[1:3] == ["-m", "agent_worker"]
-    lone = parse_args(["--env", "FetchReach-v4", "--seed", "3", "--epochs", "1", "--run-dir", str(tmp_path / "lone"),
-                       "--no-progress", *tiny.split()])
+    lone = parse_args(
+        [
+            "--env",
+            "FetchReach-v4",
+            "--seed",
+            "3",
+            "--epochs",
+            "1",
+            "--run-dir",
+            str(tmp_path / "lone"),
+            "--no-progress",
+            *tiny.split(),
+        ]
+    )
     a, b = run(parse_args(argv[3:])), run(lone)
     keys = ("critic_loss", "actor_loss", "q_mean", "train_success", "test_success", "episodes")
     assert [a[0][k] for k in keys] == [b[0][k] for k in keys]
@@ -191,12 +261,21 @@ def test_a_run_stopped_mid_epoch_resumes_inside_that_epoch(tmp_path):
 def test_hp_run_joins_a_pass_through_flag_given_twice(tmp_path):
     """bench_group.py adds its own --worker-args (test episodes) before the user's: the parser alone would keep
     only the last one and drop the rest without a word."""
+    from agent_worker.__main__ import parse_args as parse_worker_args
     from launcher.hp_run import join_repeated_flags, parse_args, worker_command
 
-    from agent_worker.__main__ import parse_args as parse_worker_args
-
-    c = parse_args(["--env", "FetchPush-v4", "--worker-args=--test-episodes 25 --no-tensorboard", "--workers", "2",
-                    "--worker-args", "--prioritize energy", "--planner-args=--keep-snapshots"])
+    c = parse_args(
+        [
+            "--env",
+            "FetchPush-v4",
+            "--worker-args=--test-episodes 25 --no-tensorboard",
+            "--workers",
+            "2",
+            "--worker-args",
+            "--prioritize energy",
+            "--planner-args=--keep-snapshots",
+        ]
+    )
     assert c.run.workers == 2 and c.run.planner_args == "--keep-snapshots" and c.planner.config.keep_snapshots
     argv = worker_command(c, 0, "tcp/127.0.0.1:1", tmp_path, rendezvous_port=2)
     worker = parse_worker_args(argv[3:])  # the flags of both strings reach the worker

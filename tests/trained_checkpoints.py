@@ -1,5 +1,6 @@
 """Small real checkpoints for the tests of hindsight_planner: a FetchReach worker trained for one tiny epoch, and
 a FetchReach planner trained by a real (in-process) planner service, as `make run` leaves them."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,8 +17,21 @@ def train_worker(run_dir: Path, epochs: int = 1) -> Path:
     from agent_worker.config import WorkerConfig
     from agent_worker.ddpg import DDPGHyperParams
 
-    run(WorkerConfig(env=TASK, epochs=epochs, cycles=2, updates=5, batch_size=32, test_episodes=2, progress=False,
-                     tensorboard=False, ddpg=DDPGHyperParams(hidden=32), buffer_size=10_000, run_dir=run_dir))
+    run(
+        WorkerConfig(
+            env=TASK,
+            epochs=epochs,
+            cycles=2,
+            updates=5,
+            batch_size=32,
+            test_episodes=2,
+            progress=False,
+            tensorboard=False,
+            ddpg=DDPGHyperParams(hidden=32),
+            buffer_size=10_000,
+            run_dir=run_dir,
+        )
+    )
     return run_dir / "checkpoint"
 
 
@@ -28,9 +42,15 @@ def planner_config(port: int, checkpoint_dir: Path, **planner_fields):
 
     planner = dict(warmup_episodes=5, updates_per_episode=4, batch_size=32, min_train_steps=1, reverse_decoding=True)
     planner.update(planner_fields)
-    return PlannerServiceConfig(zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]),
-                                planner=PlannerHyperParams(**planner), checkpoint_dir=str(checkpoint_dir),
-                                trainer="thread", repair_interval_s=0.3, checkpoint_every=10_000, tensorboard=False)
+    return PlannerServiceConfig(
+        zenoh=ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"]),
+        planner=PlannerHyperParams(**planner),
+        checkpoint_dir=str(checkpoint_dir),
+        trainer="thread",
+        repair_interval_s=0.3,
+        checkpoint_every=10_000,
+        tensorboard=False,
+    )
 
 
 def reach_episode(rng: np.random.Generator, steps: int = 50) -> tuple[np.ndarray, np.ndarray]:
@@ -55,8 +75,17 @@ def train_planner(port: int, checkpoint_dir: Path, session_factory, episodes: in
         for _ in range(episodes):
             path, goal = reach_episode(rng)
             client.publish_episode(path, goal, True, distance_threshold=0.05)
-        stats = lambda: svc.tasks[TASK].stats() if TASK in svc.tasks else {}
-        assert wait_for(lambda: stats().get("episodes_received") == episodes and stats().get("pending_updates") == 0
-                        and stats().get("model_version") == stats().get("train_steps"), 60), stats()
+
+        def stats() -> dict:
+            return svc.tasks[TASK].stats() if TASK in svc.tasks else {}
+
+        assert wait_for(
+            lambda: (
+                stats().get("episodes_received") == episodes
+                and stats().get("pending_updates") == 0
+                and stats().get("model_version") == stats().get("train_steps")
+            ),
+            60,
+        ), stats()
         client.close()
         return stats()
