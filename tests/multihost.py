@@ -298,8 +298,8 @@ class HpSystem:
 
     def identity(self, name: str, router: bool = False) -> list[str]:
         """The secure-fabric flags of a process with identity `name` (a router also checks who connects)."""
-        if not self.secure:
-            return []
+        if not self.secure:  # a plain listener on host a's network address is fail-open: it must say so
+            return ["--insecure"] if router and name == "planner" else []
         ident = self.pki.identities[name]
         flags = ["--tls-ca", str(self.pki.ca), "--tls-cert", str(ident.cert), "--tls-key", str(ident.key)]
         if router and name == "planner":
