@@ -51,6 +51,9 @@ class FabricSecurity:
     """Router only: controllers (hp-query, hp-run's status watcher): they may ask for subgoals and status only."""
     planner_identity: str | None = None
     """Router only: the planner's identity, when it is a client of a separate router (none: it is the router)."""
+    upstream_planner_identity: str | None = None
+    """Router only, a worker host's router (docs/multi-host.md): the identity of the planner's router it dials,
+    matched by its certificate alone (the side that listens presents no user name)."""
     insecure: bool = False
     """Allow fail-open settings: a TLS router without access control, plain TCP on a non-loopback address."""
 
@@ -179,6 +182,7 @@ def _security_entries(settings: ZenohSettings, prefix: str) -> dict[str, object]
             groups=s.group_identities,
             controllers=s.controller_identities,
             planner=s.planner_identity,
+            upstream_planner=s.upstream_planner_identity,
         )
     return entries
 
@@ -235,6 +239,7 @@ def hp_access_control(
     groups: list[str] = (),
     controllers: list[str] = (),
     planner: str | None = None,
+    upstream_planner: str | None = None,
 ) -> dict:
     """The router's access control: everything a remote session does is denied unless its identity (the
     certificate's common name AND the user name, one subject each: both must match) is one of
@@ -288,8 +293,11 @@ def hp_access_control(
 
     rules, subjects, policies = [*ask_plans, *episodes], [], []
 
-    def role(name: str, rule_ids: list[str]) -> None:
-        subjects.append({"id": f"id-{name}", "cert_common_names": [name], "usernames": [name]})
+    def role(name: str, rule_ids: list[str], by_certificate_only: bool = False) -> None:
+        subject = {"id": f"id-{name}", "cert_common_names": [name]}
+        if not by_certificate_only:
+            subject["usernames"] = [name]
+        subjects.append(subject)
         policies.append({"id": f"policy-{name}", "rules": rule_ids, "subjects": [f"id-{name}"]})
 
     worker_common = [r["id"] for r in ask_plans + episodes]
@@ -304,7 +312,7 @@ def hp_access_control(
             role(name, worker_common + [r["id"] for r in mine])
     for name in controllers:
         role(name, [r["id"] for r in ask_plans])
-    if planner:
+    if planner or upstream_planner:
         replay, presence = f"{p}/*/replay/*", f"{p}/*/workers/*"
         mine = [
             rule("planner-episodes", ["declare_subscriber"], "ingress", [f"{p}/*/episodes"]),
@@ -320,5 +328,8 @@ def hp_access_control(
             rule("planner-replay-replies", ["reply"], "egress", [replay]),
         ]
         rules += mine
-        role(planner, [r["id"] for r in mine])
+        if planner:
+            role(planner, [r["id"] for r in mine])
+        if upstream_planner:  # the router this one dials: it proved its certificate, and has no user name here
+            role(upstream_planner, [r["id"] for r in mine], by_certificate_only=True)
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

@@ -313,7 +313,7 @@ class HpSystem:
                 *WORKERS,
                 "--controller-identities",
                 CONTROLLER,
-                "--planner-identity",
+                "--upstream-planner-identity",
                 "planner",
             ]
         if not router or name != "planner":  # a router that dials another authenticates like any session
