@@ -81,9 +81,8 @@ class LauncherConfig:
     stop_timeout_s: float = 60.0
     """How long to wait for processes to checkpoint and exit before killing them."""
     secure: bool = False
-    """Secure fabric: make a throw-away CA, certificates and passwords for this run (<run_dir>/pki) and run
-    Zenoh with mutual TLS, user/password authentication and access control: one identity per process (each
-    worker, the planner, the status watcher), each allowed only its role (docs/security.md)."""
+    """Secure fabric: a throw-away CA and one identity per process for this run (<run_dir>/pki), mutual TLS,
+    passwords and access control, each process allowed only its role (docs/security.md)."""
     config: Path | None = None
     """TOML file with [launcher], [worker] and [planner] tables over the env's preset (flags override it)."""
     print_config: bool = False
