@@ -124,7 +124,12 @@ def test_the_planners_series_are_in_tensorboard_while_it_runs(port, client_sessi
 
         def series_caught_up() -> bool:
             got = scalars(log_dir) if log_dir.is_dir() else {}
-            return got.get("queries/ok", [(0, 0)])[-1][1] == 3 and got.get("queries/error_bad_k", [(0, 0)])[-1][1] == 1
+            # the rate needs two points of the task: the second comes one interval (0.2 s) after the first
+            return (
+                got.get("queries/ok", [(0, 0)])[-1][1] == 3
+                and got.get("queries/error_bad_k", [(0, 0)])[-1][1] == 1
+                and "planner/train_steps_per_s" in got
+            )
 
         assert wait_for(series_caught_up, 30)  # read while the service runs
         got = scalars(log_dir)
@@ -137,7 +142,9 @@ def test_the_planners_series_are_in_tensorboard_while_it_runs(port, client_sessi
             status["train_steps"] / status["qualified"]
         )
         assert got["planner/updates_dropped"][-1][1] == 0
-        assert got["planner/lag_steps"][-1][1] >= 0 and got["planner/ready"][-1][1] == 1.0
+        # training is done: the series' lag is the status's (the weights the planner plans with vs the trainer's)
+        assert got["planner/lag_steps"][-1][1] == status["training"]["weights_behind_steps"]
+        assert got["planner/ready"][-1][1] == 1.0
         assert "planner/train_steps_per_s" in got and "planner/lag_s" in got
         assert [step for step, _ in got["planner/episodes_received"]] == sorted(
             s for s, _ in got["planner/episodes_received"]
