@@ -1,9 +1,11 @@
 """PlannerClient: ask the planner for subgoals with a deadline, publish finished episodes.
 
 Delivery of episodes (see PROTOCOL.md, "Delivery guarantee"): each client keeps its last
-``episode_cache_size`` encoded episodes in memory and answers replay queries on
-``{prefix}/{task}/replay/{worker_id}``; the planner asks live workers (found by their liveliness token) to
-resend what it has not seen, and deduplicates by (worker_id, stream, seq).
+``episode_cache_size`` encoded episodes and answers replay queries on ``{prefix}/{task}/replay/{worker_id}``;
+the planner asks live workers (found by their liveliness token) to resend what it has not seen, and
+deduplicates by (worker_id, stream, seq). Kept in memory, they die with the process, whose successor starts a
+new stream; kept in an outbox directory (`outbox_dir`, protocol/outbox.py), they outlive it: a client opened
+on the same directory continues the stream and replays them.
 """
 
 from __future__ import annotations
@@ -15,12 +17,14 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from protocol import codec, keys
 from protocol import messages as m
+from protocol.outbox import Outbox
 
 log = logging.getLogger("hp.client")
 
@@ -44,13 +48,29 @@ class PlannerClient:
         episode_cache_size: int = 10_000,
         max_payload_bytes: int = codec.DEFAULT_MAX_PAYLOAD_BYTES,
         plausible: Callable[[np.ndarray], bool] | None = None,
+        outbox_dir: str | Path | None = None,
     ):
+        """`outbox_dir`: keep the published episodes in files there (protocol/outbox.py), so that a client opened
+        on it later (this worker restarted) continues the stream and replays them; it needs `worker_id`. Raises
+        outbox.OutboxInUse while another process holds that directory. None: in memory, for this instance."""
         self.session = session
         self.task = keys.check_chunk(task, "task")
         self.prefix = keys.check_prefix(prefix)
         self.timeout_s = float(timeout_s)
         self.max_payload_bytes = max_payload_bytes
-        self.stream = secrets.token_hex(4)  # one per client instance: a restarted worker starts a new stream
+        self._outbox: Outbox | None = None
+        if outbox_dir is not None:
+            if worker_id is None:
+                raise ValueError("an outbox needs a worker id: its stream goes on under that name after a restart")
+            self._outbox = Outbox(
+                outbox_dir,
+                episode_cache_size,
+                owner=f"{self.prefix}/{self.task}/{keys.check_chunk(worker_id, 'worker id')}",
+                max_frame_bytes=max_payload_bytes,
+            )
+            self.stream = self._outbox.stream  # a restarted worker's client goes on with its stream
+        else:
+            self.stream = secrets.token_hex(4)  # one per client instance: a restarted worker starts a new stream
         # error.bad_reply: replies that are no answer to their request (not a reply message, subgoals of another
         # shape, NaN, outside `plausible`), from whatever answered on the subgoal key; the query goes on without.
         self.counters: dict[str, int] = {
@@ -71,6 +91,20 @@ class PlannerClient:
         self._seq = 0
         self._lock = threading.Lock()
         self._cache: deque[tuple[int, bytes]] = deque(maxlen=max(1, int(episode_cache_size)))
+        if self._outbox is not None:
+            self._seq = self._outbox.next_seq
+            self.counters["outbox_errors"] = 0
+            kept = self._outbox.seqs()
+            if kept:
+                log.info(
+                    "outbox %s: %d episodes of stream %s kept (seqs %d..%d), replayed on request; new ones from seq %d",
+                    self._outbox.directory,
+                    len(kept),
+                    self.stream,
+                    kept[0],
+                    kept[-1],
+                    self._seq,
+                )
         self._subgoals_key = keys.subgoals_key(self.prefix, self.task)
         self._publisher = None
         self._token = None
@@ -97,16 +131,22 @@ class PlannerClient:
                 self.counters["replay_wildcard_ignored"] += 1
                 return
             req = codec.decode_replay_request(query.payload.to_bytes() if query.payload is not None else b"")
-            with self._lock:
-                items = list(self._cache)
             from_seq = req.from_seq if req.stream == self.stream else 0
+            limit = min(req.max_count, m.MAX_REPLAY_EPISODES)
+            # What to send is picked under the publishing lock: an episode is appended and put under it, so
+            # nothing is replayed ahead of its live put. Reading it back (outbox: from disk) needs no lock.
+            with self._lock:
+                if self._outbox is not None:
+                    picked = self._outbox.select(from_seq, limit)
+                else:
+                    items = [(seq, data) for seq, data in self._cache if seq >= from_seq][:limit]
+            if self._outbox is not None:
+                items = self._outbox.read(picked)
+                self._count_outbox_errors()
             n = 0
-            for seq, data in items:
-                if seq >= from_seq:
-                    query.reply(query.key_expr, data)
-                    n += 1
-                    if n >= min(req.max_count, m.MAX_REPLAY_EPISODES):
-                        break
+            for _seq, data in items:
+                query.reply(query.key_expr, data)
+                n += 1
             self.counters["replayed"] += n
         except m.ProtocolError as e:
             query.reply_err(codec.error_bytes(e.code, e.message))
@@ -251,7 +291,11 @@ class PlannerClient:
             data = codec.encode(msg)
             if len(data) > self.max_payload_bytes:
                 raise ValueError(f"episode of {len(data)} bytes exceeds max_payload_bytes={self.max_payload_bytes}")
-            self._cache.append((seq, data))
+            if self._outbox is not None:
+                self._outbox.append(seq, data)  # written and flushed before the put: a crash after it loses nothing
+                self._count_outbox_errors()
+            else:
+                self._cache.append((seq, data))
             if self._publisher is None:
                 self._publisher = self.session.declare_publisher(
                     keys.episodes_key(self.prefix, self.task),
@@ -263,6 +307,10 @@ class PlannerClient:
             self._publisher.put(data)
         self.counters["published"] += 1
         return seq
+
+    def _count_outbox_errors(self) -> None:
+        c = self._outbox.counters
+        self.counters["outbox_errors"] = c["write_errors"] + c["read_errors"]
 
     # ------------------------------------------------------------ status
     def status(self, timeout_s: float = 1.0) -> dict | None:
@@ -283,6 +331,8 @@ class PlannerClient:
                 except Exception:
                     pass
         self._replay_q = self._token = self._publisher = None
+        if self._outbox is not None:
+            self._outbox.close()  # after the queryable: no replay reads it any more
 
     def __enter__(self):
         return self
