@@ -44,6 +44,10 @@ from hp_common.accel import UnsupportedCompute, distributed_backend
 
 log = logging.getLogger("hp.worker")
 
+# run_dir/outbox: the episodes this worker published (protocol/outbox.py), so that a restarted worker continues
+# its stream and the planner can fetch what it has not seen (PROTOCOL.md, "Delivery guarantee").
+OUTBOX_DIR = "outbox"
+
 
 # Enum flags take their values (--planner on), not their Python names (--planner ON).
 CLI_STYLE = (tyro.conf.EnumChoicesFromValues,)
@@ -154,7 +158,8 @@ def run(config: WorkerConfig, resolved: settings.Resolved | None = None) -> list
             if config.planner is PlannerMode.ON:
                 from agent_worker.planner_link import open_planner_link  # Zenoh only when asked for
 
-                link = stack.enter_context(open_planner_link(config, worker_id))
+                # Beside the checkpoint, not in it: a corrupt checkpoint is moved aside whole, the episodes stay.
+                link = stack.enter_context(open_planner_link(config, worker_id, outbox_dir=run_dir / OUTBOX_DIR))
             group = open_group(
                 config.group_rendezvous,
                 config.group_rank,

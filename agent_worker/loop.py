@@ -177,10 +177,15 @@ class Worker:
     def store(self, batch: RolloutBatch) -> None:
         for episode in batch.episodes:
             self.buffer.add(episode)
+        # Published before the group's normaliser all-reduce: a member cut off from its group blocks there until the
+        # group timeout and exits (3); its episodes are by then in its outbox, for the planner to fetch by replay.
+        self.publish(batch)
         # Normaliser statistics come from HER-relabelled samples of the new episodes, as in
         # the reference, so the goal normaliser sees the goals the networks will be fed.
         stats = self.buffer.sample_from(batch.episodes, sum(len(e) for e in batch.episodes))
         self.agent.update_normalizers(stats["obs"], stats["goals"])
+
+    def publish(self, batch: RolloutBatch) -> None:
         if self.sink is not None:
             for episode, goal, success, reached, planned in zip(
                 batch.episodes, batch.final_goals, batch.successes, batch.subgoals_reached, batch.had_plan

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -54,13 +55,21 @@ class PlannerLink:
 
 
 @contextlib.contextmanager
-def open_planner_link(config: WorkerConfig, worker_id: str) -> Iterator[PlannerLink]:
+def open_planner_link(config: WorkerConfig, worker_id: str, outbox_dir: Path | None = None) -> Iterator[PlannerLink]:
+    """`outbox_dir`: where the published episodes are kept (protocol/outbox.py), so that this worker restarted on
+    the same run directory (by hp-run, torchrun, a container's restart) goes on with its stream and the planner
+    gets by replay what it published before (e.g. while cut off from the planner). None: in memory."""
     # Peer mode with retries: the worker may start before the planner (its router) and must
     # ride out planner restarts; until connected, queries simply get no reply.
     settings = ZenohSettings(mode="peer", connect=list(config.connect), retry_connect=True, security=config.security)
     with zenoh.open(make_zenoh_config(settings)) as session:
         client = PlannerClient(
-            session, config.env, prefix=config.prefix, worker_id=worker_id, timeout_s=config.plan_timeout_s
+            session,
+            config.env,
+            prefix=config.prefix,
+            worker_id=worker_id,
+            timeout_s=config.plan_timeout_s,
+            outbox_dir=outbox_dir,
         )
         try:
             yield PlannerLink(client, config.subgoals, config.plan_timeout_s)

@@ -9,7 +9,8 @@ It shows one line per epoch of the group, and leaves everything in one run direc
     <run_dir>/resolved_config.json  every setting of the three sections with its source, the git commit,
                                   library versions and CPU model (each worker-<i>/ and planner/ has its own)
     <run_dir>/planner/            planner log and per-task checkpoints
-    <run_dir>/worker-<i>/         metrics.jsonl/.csv, worker.log, stdout.log, checkpoint (and
+    <run_dir>/worker-<i>/         metrics.jsonl/.csv, worker.log, stdout.log, checkpoint, outbox (the
+                                  published episodes, replayed after a restart; and
                                   metrics.superseded-<n>.jsonl: rows a restart wrote again)
     <run_dir>/learning_curves.png
     <run_dir>/summary.json        the last metrics of every worker, exit codes, restarts

@@ -94,6 +94,63 @@ def _header(stream: str) -> bytes:
     return MAGIC + bytes([len(raw)]) + raw
 
 
+def _scan(
+    data: bytes, start: int, last_seq: int, max_frame_bytes: int
+) -> tuple[list[tuple[int, int, int, int]], int, str | None, int]:
+    """The whole frames of a segment's bytes from `start` on, as (seq, payload offset, length, crc), up to the
+    first damage; then the end of the last good frame, what is wrong after it (None: nothing; "torn": a frame
+    the end of the data cuts short or a damaged last frame, as a crash mid-write leaves it) and where."""
+    pos = good_end = start
+    found: list[tuple[int, int, int, int]] = []
+    problem = None
+    while pos < len(data):
+        if len(data) - pos < FRAME.size:
+            problem = "torn"
+            break
+        length, crc, seq = FRAME.unpack_from(data, pos)
+        end = pos + FRAME.size + length
+        if end > len(data):
+            problem = "torn"
+            break
+        if length > max_frame_bytes:
+            problem = f"a frame of {length} bytes"
+        elif _crc(seq, data[pos + FRAME.size : end]) != crc:
+            problem = "a frame whose CRC does not match"
+        elif seq <= last_seq:
+            problem = f"seq {seq} after seq {last_seq}"
+        if problem is not None:
+            if end == len(data):  # the last frame, damaged: a tail the crash left half written
+                problem = "torn"
+            break
+        found.append((seq, pos + FRAME.size, length, crc))
+        last_seq = seq
+        pos = good_end = end
+    return found, good_end, problem, pos
+
+
+def peek(directory: str | Path) -> tuple[str | None, list[int]]:
+    """(stream, the seqs of the whole frames on disk) of an outbox, read only: no lock taken (its writer may be
+    appending), nothing truncated or moved. For tools and tests; (None, []) where there is no outbox."""
+    directory = Path(directory)
+    try:
+        stream = json.loads((directory / STATE_FILE).read_text())["stream"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None, []
+    seqs: list[int] = []
+    names = [p for p in directory.glob(f"*{SEGMENT_SUFFIX}") if p.name[: -len(SEGMENT_SUFFIX)].isdigit()]
+    for p in sorted(names, key=lambda p: int(p.name[: -len(SEGMENT_SUFFIX)])):
+        try:
+            data = p.read_bytes()
+        except FileNotFoundError:  # deleted (evicted) meanwhile
+            continue
+        head = Outbox._parse_header(data)
+        if head is None or head[0] != stream:
+            continue
+        found, _, _, _ = _scan(data, head[1], seqs[-1] if seqs else -1, 1 << 30)
+        seqs += [f[0] for f in found]
+    return stream, seqs
+
+
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
@@ -180,7 +237,13 @@ class Outbox:
             int(state["reserved"])
             return state
         except Exception as e:
-            log.error("outbox %s: %s unusable (%s); moved to %s", self.directory, path.name, e, self._set_aside(path, "corrupt").name)
+            log.error(
+                "outbox %s: %s unusable (%s); moved to %s",
+                self.directory,
+                path.name,
+                e,
+                self._set_aside(path, "corrupt").name,
+            )
             return None
 
     def _write_state(self, reserved: int) -> None:
@@ -248,7 +311,12 @@ class Outbox:
                     head = self._parse_header(f.read(len(MAGIC) + 256))
                 if head is not None:
                     stream = head[0]
-                    log.warning("outbox %s had no usable %s: going on with stream %s of its segments", self.directory, STATE_FILE, stream)
+                    log.warning(
+                        "outbox %s had no usable %s: going on with stream %s of its segments",
+                        self.directory,
+                        STATE_FILE,
+                        stream,
+                    )
                     break
         self.stream = stream or secrets.token_hex(4)
         last_seq = -1
@@ -285,37 +353,27 @@ class Outbox:
         data = path.read_bytes()
         head = self._parse_header(data)
         if head is None or head[0] != self.stream:
-            if head is None and is_last and len(data) < len(_header(self.stream)) and _header(self.stream).startswith(data):
+            if (
+                head is None
+                and is_last
+                and len(data) < len(_header(self.stream))
+                and _header(self.stream).startswith(data)
+            ):
                 path.unlink()  # a segment torn while its header was written: it held nothing
                 return last_seq
             why = "not an outbox segment" if head is None else f"a segment of another stream ({head[0]})"
-            log.error("outbox %s: %s is %s; moved to %s", self.directory, path.name, why, self._set_aside(path, "foreign").name)
+            log.error(
+                "outbox %s: %s is %s; moved to %s",
+                self.directory,
+                path.name,
+                why,
+                self._set_aside(path, "foreign").name,
+            )
             return last_seq
-        pos = good_end = head[1]
-        entries: list[Entry] = []
-        problem = None
-        while pos < len(data):
-            if len(data) - pos < FRAME.size:
-                problem = "torn"
-                break
-            length, crc, seq = FRAME.unpack_from(data, pos)
-            end = pos + FRAME.size + length
-            if end > len(data):
-                problem = "torn"
-                break
-            if length > self.max_frame_bytes:
-                problem = f"a frame of {length} bytes"
-            elif _crc(seq, data[pos + FRAME.size : end]) != crc:
-                problem = "a frame whose CRC does not match"
-            elif seq <= last_seq:
-                problem = f"seq {seq} after seq {last_seq}"
-            if problem is not None:
-                if end == len(data):  # the last frame, damaged: a tail the crash left half written
-                    problem = "torn"
-                break
-            entries.append(Entry(seq, path, pos + FRAME.size, length, crc))
-            last_seq = seq
-            pos = good_end = end
+        found, good_end, problem, pos = _scan(data, head[1], last_seq, self.max_frame_bytes)
+        entries = [Entry(seq, path, offset, length, crc) for seq, offset, length, crc in found]
+        if entries:
+            last_seq = entries[-1].seq
         if problem == "torn":
             self.counters["torn_tails"] += 1
             log.warning(
@@ -482,7 +540,13 @@ class Outbox:
                     out.append((e.seq, data))
                     continue
                 self.counters["read_errors"] += 1
-                log.error("outbox %s: episode seq %d in %s cannot be read back (%s); not replayed", self.directory, e.seq, e.segment.name, why)
+                log.error(
+                    "outbox %s: episode seq %d in %s cannot be read back (%s); not replayed",
+                    self.directory,
+                    e.seq,
+                    e.segment.name,
+                    why,
+                )
         finally:
             for fd in fds.values():
                 if fd is not None:

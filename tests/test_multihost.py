@@ -15,13 +15,17 @@ import time
 
 import pytest
 
+from agent_worker.__main__ import OUTBOX_DIR
 from agent_worker.checkpoint import load_meta, load_training
+from agent_worker.config import WorkerConfig
 from agent_worker.group import EXIT_GROUP_LOST
 from agent_worker.metrics import read_metrics
+from protocol.outbox import peek
 from tests.conftest import wait_for
 from tests.multihost import (
     IFNAME,
     TASK,
+    TINY_WORKER,
     Hosts,
     HpSystem,
     sweep_stale,
@@ -46,6 +50,14 @@ def system(tmp_path, request):
 
 def rows(system: HpSystem, host: str) -> list[dict]:
     return read_metrics(system.run_dir(host) / "metrics.jsonl")
+
+
+def published(system: HpSystem, host: str) -> int:
+    """Episodes the worker of `host` has published so far, over all its processes: the seqs in its outbox (one
+    stream from 0, none evicted at these sizes), read beside the live worker."""
+    stream, seqs = peek(system.run_dir(host) / OUTBOX_DIR)
+    assert seqs == list(range(len(seqs))), (stream, seqs)
+    return len(seqs)
 
 
 def answered(counters: dict) -> int:
@@ -170,6 +182,25 @@ def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_a
     lone.send_signal(signal.SIGTERM)
     assert lone.wait(timeout=120) == 0
 
+    # Cut while c's member is in a training cycle's rollouts: it publishes the cycle's episodes as they end, with no
+    # route to the planner, and then blocks on its group until the group timeout. The moment is halfway between
+    # an epoch's first cycle's episodes and its second's (the gap measured just before); an epoch's end (tests,
+    # checkpoint) is left out.
+    per_cycle = WorkerConfig().rollouts
+    per_epoch = per_cycle * int(TINY_WORKER[TINY_WORKER.index("--cycles") + 1])
+
+    def after_first_cycle() -> float:
+        n = published(system, "c")
+        assert wait_for(lambda: (m := published(system, "c")) > n and m % per_epoch == per_cycle, 300, 0.005)
+        return time.monotonic()
+
+    t0 = after_first_cycle()
+    assert wait_for(lambda: published(system, "c") % per_epoch == 0, 300, 0.005)
+    gap = time.monotonic() - t0
+    after_first_cycle()
+    time.sleep(gap / 2)
+    before_long = task_stats(system, "b")
+    c_at_cut = published(system, "c")
     system.hosts.cut("c")
     cut_at = time.monotonic()
     try:
@@ -183,6 +214,8 @@ def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_a
     assert codes == [EXIT_GROUP_LOST, EXIT_GROUP_LOST]
     assert "the training group lost a member" in system.log("member-b").read_text()
     assert task_stats(system, "b") is not None  # the planner still serves
+    cut_off = published(system, "c") - c_at_cut
+    assert cut_off > 0  # c's member published the episodes of the cycle it was in, cut off: in its outbox only
     system.hosts.mend("c")
 
     # The supervisor (hp-run, torchrun, a Job's restart) starts both again: they resume from the checkpoints.
@@ -194,9 +227,23 @@ def test_partitions_short_and_long_the_group_pauses_or_stops_and_every_episode_a
     for h in ("b", "c"):
         assert "resumed from" in (system.run_dir(h) / "worker.log").read_text()
     assert weights(system, "b") == weights(system, "c")
+    # Every episode of every worker reached the planner once: c's member's cut-off ones by replay, from the outbox
+    # its restarted process found (the same stream, continued).
+    every = sum(published(system, h) for h in ("b", "c", "c-lone"))
+    assert wait_for(lambda: task_stats(system, "b")["episodes_received"] == every, timeout_s=120), (
+        task_stats(system, "b"),
+        every,
+    )
     final = task_stats(system, "b")
     assert final["missing"] == 0 and final["episodes_received"] > after_short["episodes_received"], final
-    print(f"before the cuts: {before}\nafter the short cut: {after_short}\nat the end: {final}")
+    c_replayed = rows(system, "c")[-1]["planner_queries"]["replayed"]  # sent by c's restarted member
+    assert c_replayed >= cut_off and final["replayed"] - before_long["replayed"] >= cut_off, (c_replayed, final)
+    print(
+        f"before the cuts: {before}\nafter the short cut: {after_short}\nat the end: {final}\n"
+        f"long cut: c's member published {cut_off} episodes while cut off; its restarted process replayed "
+        f"{c_replayed}; the planner replayed {final['replayed'] - before_long['replayed']} since; every worker "
+        f"published {every} episodes, the planner received {final['episodes_received']}, missing {final['missing']}"
+    )
 
 
 @pytest.mark.slow

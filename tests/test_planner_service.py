@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 
@@ -530,14 +531,16 @@ def test_each_task_qualifies_at_the_radius_its_workers_declare(port, client_sess
         )
 
 
-def test_a_replay_never_sends_an_episode_ahead_of_its_live_put(port, client_session_factory):
+@pytest.mark.parametrize("kept", ["in memory", "in an outbox"])
+def test_a_replay_never_sends_an_episode_ahead_of_its_live_put(port, client_session_factory, tmp_path, kept):
     """A replay query that lands while a worker is publishing waits for the put: the planner must not get
     the episode first by repair and count its live copy as a duplicate (a sound fabric then shows replays)."""
     from protocol.zenoh_config import make_zenoh_config
 
     router = zenoh.open(make_zenoh_config(ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"])))
     try:
-        c = PlannerClient(client_session_factory(port), TASK, worker_id="w0")
+        outbox = tmp_path / "outbox" if kept == "in an outbox" else None
+        c = PlannerClient(client_session_factory(port), TASK, worker_id="w0", outbox_dir=outbox)
         events: list[str] = []
         in_put, release = threading.Event(), threading.Event()
 
@@ -570,5 +573,76 @@ def test_a_replay_never_sends_an_episode_ahead_of_its_live_put(port, client_sess
         replaying.join(10)
         assert events == ["put 0", "replay 0"]
         assert c.counters["replayed"] == 1
+        c.close()
     finally:
         router.close()
+
+
+OUTBOX_WORKER = textwrap.dedent("""
+    import sys, zenoh, numpy as np
+    from protocol.client import PlannerClient
+    from protocol.zenoh_config import ZenohSettings, make_zenoh_config
+    s = zenoh.open(make_zenoh_config(ZenohSettings(mode="peer", connect=[sys.argv[1]], retry_connect=True)))
+    c = PlannerClient(s, sys.argv[2], worker_id="w0", outbox_dir=sys.argv[3])
+    rng = np.random.default_rng(7)
+    print(c.stream, flush=True)
+    for line in sys.stdin:  # publish that many episodes, say how many in all
+        for _ in range(int(line)):
+            start = rng.uniform(-1, 1, 3)
+            c.publish_episode(np.linspace(start, start + 0.3, 11).astype(np.float32), np.ones(3), False)
+        print(c.counters["published"], flush=True)
+""")
+
+
+def test_a_restarted_worker_with_an_outbox_continues_its_stream_and_what_it_published_unheard_is_replayed(
+    port, tmp_path, processes
+):
+    """A worker publishes while no planner hears it and is SIGKILLed; a new client on its outbox continues the
+    same stream, and the planner, back from its checkpoint, gets every episode: the unheard ones by replay."""
+    from protocol.zenoh_config import make_zenoh_config
+
+    cfg = service_config(port, checkpoint_dir=str(tmp_path / "planner"), warmup_episodes=10_000)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    svc = PlannerService(cfg)
+    svc.start()
+    worker = subprocess.Popen(
+        [sys.executable, "-c", OUTBOX_WORKER, endpoint, TASK, str(tmp_path / "outbox")],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    processes.append(worker)
+    stream = worker.stdout.readline().strip()
+    worker.stdin.write("5\n")
+    worker.stdin.flush()
+    assert worker.stdout.readline().strip() == "5"
+    assert wait_for(lambda: task_stats(svc).get("episodes_received") == 5, 30), task_stats(svc)
+    svc.shutdown()  # the planner goes away (its checkpoint knows seqs 0..4 of the stream)
+    worker.stdin.write("40\n")  # published with nobody to hear them: Zenoh drops them
+    worker.stdin.flush()
+    assert worker.stdout.readline().strip() == "45"
+    worker.send_signal(signal.SIGKILL)
+    worker.wait()
+
+    session = zenoh.open(make_zenoh_config(ZenohSettings(mode="peer", connect=[endpoint], retry_connect=True)))
+    try:
+        again = PlannerClient(session, TASK, worker_id="w0", outbox_dir=tmp_path / "outbox")
+        assert again.stream == stream  # the same stream goes on, after the last seq the killed worker put
+        svc = PlannerService(cfg)
+        svc.start()
+        try:
+            assert wait_for(lambda: task_stats(svc).get("episodes_received") == 45, 60), task_stats(svc)
+            rng = np.random.default_rng(3)
+            assert [again.publish_episode(traj(rng, T=10), np.ones(3), False) for _ in range(5)] == list(range(45, 50))
+            assert wait_for(lambda: task_stats(svc).get("episodes_received") == 50, 30), task_stats(svc)
+            st = task_stats(svc)
+            assert st["missing"] == 0 and st["rejected_total"] == 0, st
+            assert st["replayed"] >= 40, st  # the 40 nobody heard came by replay, from the new client's outbox
+            assert again.counters["replayed"] >= 40
+            assert set(svc.tasks[TASK].tracker.streams) == {("w0", stream)}  # one stream, not one per process
+            assert svc.tasks[TASK].tracker.streams[("w0", stream)].hi == 50  # every seq 0..49 seen once
+        finally:
+            again.close()
+            svc.shutdown()
+    finally:
+        session.close()
