@@ -247,12 +247,13 @@ class Outbox:
             return None
 
     def _write_state(self, reserved: int) -> None:
-        """outbox.json, replaced atomically and fsynced (file and directory) before this returns."""
+        """outbox.json, replaced atomically and fsynced (file and directory) before this returns. `unsure`: an
+        episode was put that the disk refused, so the next open must not trust the frames for the next seq."""
         path = self.directory / STATE_FILE
         tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-        body = json.dumps(
-            {"format": FORMAT, "stream": self.stream, "owner": self.owner, "reserved": reserved, "boot_id": _boot_id()}
-        ).encode()
+        state = {"format": FORMAT, "stream": self.stream, "owner": self.owner, "reserved": reserved}
+        state |= {"boot_id": _boot_id(), "unsure": self.counters["write_errors"] > 0}
+        body = json.dumps(state).encode()
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         try:
             _write_all(fd, body)
@@ -326,12 +327,13 @@ class Outbox:
         if state is None:
             # Nothing says which seqs were reserved: skip a reservation's worth, rather than risk reusing one.
             self.next_seq = on_disk_next + (SEQ_RESERVATION if files else 0)
-        elif state.get("boot_id") and state.get("boot_id") == _boot_id():
+        elif state.get("boot_id") == _boot_id() != "" and not state.get("unsure") and not self.counters["set_aside"]:
             # The same boot: the kernel kept every frame this stream ever appended, so the stream goes on after the last.
             self.next_seq = on_disk_next
         else:
             # The machine restarted since: the frames appended after the last fsync may be gone, with seqs that may
-            # have reached the planner. Go on after the reservation (the planner counts the skipped ones missing).
+            # have reached the planner (likewise after a segment was set aside, or an episode the disk refused).
+            # Go on after the reservation (the planner counts the skipped ones missing).
             self.next_seq = max(on_disk_next, int(state["reserved"]))
         if self.next_seq > on_disk_next:
             self.counters["skipped_seqs"] += self.next_seq - on_disk_next
@@ -449,6 +451,9 @@ class Outbox:
                 if n <= 5 or n % 1000 == 0:
                     log.error("outbox %s: episode seq %d not written (%s); kept in memory only", self.directory, seq, e)
                 entry = Entry(seq, None, 0, len(data), crc, data)
+                if n == 1:  # best effort: the disk may refuse this too
+                    with contextlib.suppress(OSError):
+                        self._write_state(max(self._reserved, seq + 1))
             self.next_seq = seq + 1
             self._entries.append(entry)
             self._bound()

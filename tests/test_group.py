@@ -26,6 +26,8 @@ from agent_worker.group import EXIT_GROUP_LOST, LoneGroup, TorchGroup
 from agent_worker.loop import Worker
 from agent_worker.metrics import read_metrics
 from hp_common.normalizer import RunningNormalizer
+from planner_service import checkpoint as planner_checkpoint
+from protocol.outbox import peek
 from tests.conftest import free_port, wait_for
 
 TINY = [
@@ -309,6 +311,16 @@ def test_hp_run_restarts_a_dead_planner_and_a_dead_members_group(tmp_path):
     # The planner's status knows the group (named after the run directory) and both its members.
     status_lines = [x for x in (run / "planner" / "planner.log").read_text().splitlines() if "status: workers" in x]
     assert "FetchReach-v4: " in status_lines[-1] and status_lines[-1].endswith(" group run 2/2"), status_lines[-1]
+    # Each restarted member went on with its stream, from its outbox (run/worker-<i>/outbox): one stream per
+    # worker in the planner's last checkpoint, the outbox's, with every seq of it seen and none lost.
+    state = planner_checkpoint.load(
+        planner_checkpoint.task_dir(run / "planner", "FetchReach-v4") / planner_checkpoint.FILE_NAME
+    )
+    streams: dict[str, list[str]] = {}
+    for worker, stream, hi, above, max_seen, lost, *_ in state["tracker"]["streams"]:
+        streams.setdefault(worker, []).append(stream)
+        assert (above, lost, max_seen) == ([], 0, hi - 1), (worker, stream, hi, above, max_seen, lost)
+    assert streams == {f"worker-{i}": [peek(run / f"worker-{i}" / "outbox")[0]] for i in range(2)}, streams
 
 
 def test_hp_run_names_a_taken_port_and_the_flag_to_change_it(tmp_path):

@@ -234,4 +234,5 @@ def test_a_disk_that_refuses_an_episode_keeps_it_in_memory_and_counts_it(tmp_pat
     box.close()
     again = Outbox(tmp_path / "o", 100)  # on disk: all but the refused one; no half frame left behind
     assert [s for s, _ in replayed(again)] == [0, 1, 2, 4] and again.counters["torn_tails"] == 0
+    assert again.next_seq == 5  # seq 3 was put: it is not used again, though not on disk
     again.close()
