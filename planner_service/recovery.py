@@ -5,6 +5,9 @@
 - Replay repair: workers announce themselves with a liveliness token and keep their recent
   episodes; the repair thread asks a worker to resend what the service has not seen, when a
   gap shows up in its sequence numbers and, for quiet workers, every `repair_interval_s`.
+  A worker restarted on its outbox (protocol/outbox.py) goes on with its stream, so what its
+  predecessor published unheard is asked for like any other gap: from the stream's first unseen
+  seq, when its token appears and when its next live episode leaves a hole.
   A gap that several replays do not fill is given up and counted as missing.
 """
 
