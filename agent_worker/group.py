@@ -112,9 +112,12 @@ class TorchGroup(LoneGroup):
         self._lost = False
         started = time.monotonic()
         try:
-            if rendezvous == "env://":  # torchrun's variables; its agent hosts the store
-                dist.init_process_group(backend, init_method="env://", timeout=timedelta(seconds=timeout_s))
-                self._store = dist.distributed_c10d._get_default_store()
+            if rendezvous == "env://":  # torchrun's variables
+                rank, size = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+                self._store = open_torchrun_store(rank, size, timeout_s)
+                dist.init_process_group(
+                    backend, store=self._store, rank=rank, world_size=size, timeout=timedelta(seconds=timeout_s)
+                )
             else:
                 host, port = parse_tcp_rendezvous(rendezvous)
                 pin_gloo_to_loopback(host)
@@ -282,7 +285,7 @@ def pin_gloo_to_loopback(host: str) -> None:
         os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
 
 
-def open_store(host: str, port: int, rank: int, size: int, timeout_s: float):
+def open_store(host: str, port: int, rank: int, size: int, timeout_s: float, what: str = "the training group"):
     """The group's key-value store at host:port: rank 0 hosts it, listening on that address only, the others
     connect to it."""
     from torch.distributed import TCPStore
@@ -297,7 +300,24 @@ def open_store(host: str, port: int, rank: int, size: int, timeout_s: float):
         is_master=True,
         timeout=timeout,
         wait_for_workers=False,
-        master_listen_fd=listen_on(host, port, "the training group"),
+        master_listen_fd=listen_on(host, port, what),
+    )
+
+
+def open_torchrun_store(rank: int, size: int, timeout_s: float):
+    """The store of a group started by torchrun, at MASTER_ADDR:MASTER_PORT. With the agent's store shared
+    (TORCHELASTIC_USE_AGENT_STORE=True) torchrun's rank 0 agent hosts it and every member is a client;
+    otherwise (TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1, as the docs run it) rank 0's worker hosts it, and
+    listens on MASTER_ADDR only: torch's env:// store would bind every interface. MASTER_ADDR is what rank 0's
+    torchrun was given as --local-addr (else its host name)."""
+    from torch.distributed import TCPStore
+
+    host, port = os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"])
+    pin_gloo_to_loopback(host)
+    if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True":
+        return TCPStore(host, port, size, is_master=False, timeout=timedelta(seconds=timeout_s))
+    return open_store(
+        host, port, rank, size, timeout_s, "the training group (MASTER_ADDR: rank 0's torchrun --local-addr)"
     )
 
 

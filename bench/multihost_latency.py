@@ -9,8 +9,14 @@ docs/multi-host.md without the workers' training runs:
 - group sync: a group of 2 with the planner off, both members on host b (rendezvous on 127.0.0.1, gloo on
   lo) against one member on b and one on c (rendezvous on b's address, gloo on each host's hp0); each
   member's `sync_share` (time in collectives, waiting included, over its training time).
+- with `--delays-ms`: for each one-way delay d, hosts b and c get a router each that dials a delay proxy on
+  host a (bench/delay_proxy.py: d each way, so a query's round trip gains 2d), which relays to the planner.
+  Through them: host b's subgoal queries, and a group of 2 across b and c with the planner on (its members'
+  plan queries cross the delayed links; gloo's own traffic goes host to host, undelayed): each member's
+  `sync_share`, `plan_share` and its queries' outcomes.
 
     python bench/multihost_latency.py --rounds 2 --out results/multihost-latency.json
+    python bench/multihost_latency.py --delays-ms 0 5 20 --out results/multihost-latency-delays.json
 
 Prints a markdown table for docs/results.md."""
 
@@ -22,8 +28,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import tyro
+
+if TYPE_CHECKING:
+    from tests.multihost import Hosts
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -44,6 +54,10 @@ class Args:
     """Hidden units of the group runs' networks (the default, so that each all-reduce is its real size)."""
     skip_group: bool = False
     """Only the query latencies."""
+    delays_ms: tuple[float, ...] = ()
+    """One-way delays (ms) on the router-to-router links, each measured through a delay proxy."""
+    skip_direct: bool = False
+    """Only the delayed measurements (not the one-host, veth and undelayed layout rows)."""
     out: Path | None = None
     """Where to write the rows as JSON (default: nowhere)."""
 
@@ -90,8 +104,9 @@ def probe(a: ProbeArgs) -> None:
     print(json.dumps({"ms": ms, "asked": a.queries}))
 
 
-def group_run(hosts, work: Path, across: bool, args: Args, seq: int) -> list[float]:
-    """One group of 2, one epoch; each member's sync_share."""
+def group_run(hosts: Hosts, work: Path, across: bool, args: Args, seq: int, connect: str | None = None) -> list[dict]:
+    """One group of 2, one epoch; each member's last metrics row. `connect`: the planner on, each member a
+    session of the router at that endpoint on its own host."""
     from agent_worker.metrics import read_metrics
     from tests.multihost import IFNAME
 
@@ -106,8 +121,7 @@ def group_run(hosts, work: Path, across: bool, args: Args, seq: int) -> list[flo
             "agent_worker",
             "--env",
             "FetchPush-v4",
-            "--planner",
-            "off",
+            *(["--planner", "on", "--connect", connect] if connect else ["--planner", "off"]),
             "--epochs",
             "1",
             "--cycles",
@@ -135,12 +149,49 @@ def group_run(hosts, work: Path, across: bool, args: Args, seq: int) -> list[flo
         ]
         env = {"GLOO_SOCKET_IFNAME": IFNAME} if across else {}
         procs.append((run, hosts.popen(host, argv, work / f"group{seq}-r{rank}.log", **env)))
-    shares = []
+    last = []
     for run, p in procs:
         if p.wait(timeout=900) != 0:
             raise RuntimeError(f"group member failed: {(run.parent / (run.name + '.log')).read_text()[-2000:]}")
-        shares.append(read_metrics(run / "metrics.jsonl")[-1]["sync_share"])
-    return shares
+        last.append(read_metrics(run / "metrics.jsonl")[-1])
+    return last
+
+
+def delayed_links(hosts: Hosts, work: Path, delay_ms: float, i: int, a_addr: str) -> str:
+    """A delay proxy on host a (d each way, to the planner) and a router on b and on c dialling it; returns the
+    routers' endpoint (on each host's own loopback)."""
+    from tests.multihost import wait_listening
+
+    a = hosts["a"].address
+    proxy_port, router_port = 7450 + i, 7460 + i
+    hosts.popen(
+        "a",
+        [
+            sys.executable,
+            str(ROOT / "bench" / "delay_proxy.py"),
+            "--listen",
+            f"{a}:{proxy_port}",
+            "--target",
+            a_addr.removeprefix("tcp/"),
+            "--delay-ms",
+            str(delay_ms),
+        ],
+        work / f"proxy-{i}.log",
+    )
+    assert wait_listening(hosts, "a", proxy_port), (work / f"proxy-{i}.log").read_text()[-2000:]
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    for host in ("b", "c"):
+        hosts.popen(
+            host,
+            [sys.executable, "-m", "protocol.router", "--listen", endpoint, "--connect", f"tcp/{a}:{proxy_port}"],
+            work / f"router-{host}-{i}.log",
+        )
+        assert wait_listening(hosts, host, router_port)
+    return endpoint
+
+
+def delay_name(delay_ms: float) -> str:
+    return f"{delay_ms:g} ms each way on the router links"
 
 
 def main(args: Args) -> None:
@@ -158,6 +209,12 @@ def main(args: Args) -> None:
         "query: b through b's router to a (the layout)": [],
     }
     shares: dict[str, list[float]] = {"group: one host (b, loopback)": [], "group: across hosts (b and c, veth)": []}
+    if args.skip_direct:
+        rows, shares = {}, {}
+    for d in args.delays_ms:
+        rows[f"query: b through b's router to a, {delay_name(d)}"] = []
+        shares[f"group: across hosts, planner on, {delay_name(d)}"] = []
+    plans: dict[str, list[dict]] = {f"group: across hosts, planner on, {delay_name(d)}": [] for d in args.delays_ms}
     with Hosts(3) as hosts, tempfile.TemporaryDirectory(prefix="hp-mh-bench-") as tmp:
         work = Path(tmp)
         a_addr = f"tcp/{hosts['a'].address}:7447"
@@ -187,7 +244,9 @@ def main(args: Args) -> None:
             work / "router-b.log",
         )
         assert wait_listening(hosts, "b", 7447)
-        probes = [("a", a_addr), ("b", a_addr), ("b", "tcp/127.0.0.1:7447")]
+        probes = [] if args.skip_direct else [("a", a_addr), ("b", a_addr), ("b", "tcp/127.0.0.1:7447")]
+        delayed = [delayed_links(hosts, work, d, i, a_addr) for i, d in enumerate(args.delays_ms)]
+        probes += [("b", endpoint) for endpoint in delayed]
         for r in range(args.rounds):
             for (host, endpoint), name in zip(probes, rows):
                 out = hosts.run(
@@ -200,7 +259,7 @@ def main(args: Args) -> None:
                         endpoint,
                         "--queries",
                         str(args.queries),
-                        *(["--warm"] if r == 0 and host == "a" else []),
+                        *(["--warm"] if r == 0 and (host, endpoint) == probes[0] else []),
                     ],
                     timeout_s=600,
                 )
@@ -208,11 +267,21 @@ def main(args: Args) -> None:
                     raise RuntimeError(out.stderr[-2000:])
                 rows[name] += json.loads(out.stdout.strip().splitlines()[-1])["ms"]
             if not args.skip_group:
-                for across, name in (
-                    (False, "group: one host (b, loopback)"),
-                    (True, "group: across hosts (b and c, veth)"),
-                ):
-                    shares[name] += group_run(hosts, work, across, args, seq=len(shares[name]) + 10 * across)
+                if not args.skip_direct:
+                    for across, name in (
+                        (False, "group: one host (b, loopback)"),
+                        (True, "group: across hosts (b and c, veth)"),
+                    ):
+                        last = group_run(hosts, work, across, args, seq=100 * r + 10 * across)
+                        shares[name] += [m["sync_share"] for m in last]
+                for i, (d, endpoint) in enumerate(zip(args.delays_ms, delayed)):
+                    name = f"group: across hosts, planner on, {delay_name(d)}"
+                    last = group_run(hosts, work, True, args, seq=100 * r + 20 + i, connect=endpoint)
+                    shares[name] += [m["sync_share"] for m in last]
+                    plans[name] += [
+                        {"plan_share": m["plan_share"], "queries": m["planner_queries"], "episodes": m["episodes"]}
+                        for m in last
+                    ]
     print("| measurement | n | median | p90 |\n|---|---|---|---|")
     for name, ms in rows.items():
         ms = sorted(ms)
@@ -223,13 +292,30 @@ def main(args: Args) -> None:
                 f"| {name}: sync share per member | {len(values)} | {statistics.median(values):.3f} | "
                 f"{min(values):.3f}-{max(values):.3f} (range) |"
             )
+    for name, members in plans.items():
+        if members:
+            ok = sum(m["queries"].get("ok", 0) for m in members)
+            asked = sum(sum(v for k, v in m["queries"].items() if k in OUTCOMES) for m in members)
+            share = statistics.median(m["plan_share"] for m in members)
+            print(
+                f"| {name}: plan share (median per member), plans / queries | {len(members)} | {share:.2f} | {ok}/{asked} |"
+            )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(
             json.dumps(
-                {"queries_ms": rows, "sync_share": shares, "args": {k: str(v) for k, v in vars(args).items()}}, indent=1
+                {
+                    "queries_ms": rows,
+                    "sync_share": shares,
+                    "plans": plans,
+                    "args": {k: str(v) for k, v in vars(args).items()},
+                },
+                indent=1,
             )
         )
+
+
+OUTCOMES = ("ok", "not_ready", "error", "timeout", "no_reply")  # a query's outcomes (PlannerClient.counters)
 
 
 if __name__ == "__main__":

@@ -230,6 +230,8 @@ ROUTERS = ("router-b", "router-c")  # each worker host's router: a group identit
 WORKERS = ("b-member", "c-member", "b-lone", "c-lone")  # the worker ids the tests start, one identity each
 CONTROLLER = "controller"  # hp-query asking for the planner's status
 RENDEZVOUS_PORT = 29500  # host b: the training group's store (rank 0)
+TORCHRUN_RENDEZVOUS_PORT = 29400  # host b: `hp-worker rendezvous`, where the members' torchrun meet
+DELAY_PROXY_PORT = 7448  # host a: bench/delay_proxy.py, relaying to the planner's 7447 with a delay
 TASK = "FetchReach-v4"
 TINY_WORKER = [
     "--env",
@@ -273,11 +275,19 @@ class HpSystem:
     that meets on b's address. Each method starts one process and returns it; the argv are the documented
     commands, with the test's tiny settings."""
 
-    def __init__(self, hosts: Hosts, work: Path, group_timeout_s: float = 60, secure: bool = False) -> None:
+    def __init__(
+        self, hosts: Hosts, work: Path, group_timeout_s: float = 60, secure: bool = False, delay_ms: float = 0.0
+    ) -> None:
         self.hosts, self.work, self.group_timeout_s, self.secure = hosts, work, group_timeout_s, secure
         work.mkdir(parents=True, exist_ok=True)
         self.scheme = "tls" if secure else "tcp"
         self.planner_address = f"{self.scheme}/{hosts['a'].address}:{PLANNER_PORT}"
+        # delay_ms > 0: every worker host's router dials a delay proxy on host a instead, which relays to the
+        # planner with that one-way delay each way (the kernel here has no netem: bench/delay_proxy.py).
+        self.delay_ms = delay_ms
+        self.router_upstream = (
+            f"{self.scheme}/{hosts['a'].address}:{DELAY_PROXY_PORT}" if delay_ms > 0 else self.planner_address
+        )
         self.local_router = f"{self.scheme}/127.0.0.1:{ROUTER_PORT}"
         self.rendezvous = f"tcp://{hosts['b'].address}:{RENDEZVOUS_PORT}"
         self.members: dict[str, subprocess.Popen] = {}
@@ -344,8 +354,78 @@ class HpSystem:
             "--listen",
             self.local_router,
             "--connect",
-            self.planner_address,
+            self.router_upstream,
             *self.identity(f"router-{host}", router=True),
+        ]
+
+    def delay_proxy_argv(self) -> list[str]:
+        a = self.hosts["a"].address
+        return [
+            sys.executable,
+            str(ROOT / "bench" / "delay_proxy.py"),
+            "--listen",
+            f"{a}:{DELAY_PROXY_PORT}",
+            "--target",
+            f"{a}:{PLANNER_PORT}",
+            "--delay-ms",
+            str(self.delay_ms),
+        ]
+
+    def rendezvous_argv(self) -> list[str]:
+        """torchrun's meeting point on host b, on b's address (hp-worker rendezvous listens on 0.0.0.0 unless told)."""
+        return [
+            sys.executable,
+            "-m",
+            "agent_worker",
+            "rendezvous",
+            "--host",
+            self.hosts["b"].address,
+            "--port",
+            str(TORCHRUN_RENDEZVOUS_PORT),
+        ]
+
+    def torchrun_argv(self, host: str, seed: int, epochs: int) -> list[str]:
+        """A member on `host` started by torchrun, as docs/multi-host.md runs it: c10d rendezvous at host b's
+        `hp-worker rendezvous`, and --local-addr this host's address (the address rank 0's torchrun gives the
+        others for its store: without it, its host name, which need not resolve to an address they reach)."""
+        return [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nnodes",
+            "2",
+            "--nproc-per-node",
+            "1",
+            "--rdzv-backend",
+            "c10d",
+            "--rdzv-endpoint",
+            f"{self.hosts['b'].address}:{TORCHRUN_RENDEZVOUS_PORT}",
+            "--rdzv-conf",
+            "is_host=false",
+            "--rdzv-id",
+            "hp",
+            "--max-restarts",
+            "3",
+            "--local-addr",
+            self.hosts[host].address,
+            "-m",
+            "agent_worker",
+            *TINY_WORKER,
+            "--epochs",
+            str(epochs),
+            "--seed",
+            str(seed),
+            "--planner",
+            "on",
+            "--connect",
+            self.local_router,
+            *self.identity(f"{host}-member"),
+            "--worker-id",
+            f"{host}-member",
+            "--run-dir",
+            str(self.run_dir(host)),
+            "--group-timeout-s",
+            str(self.group_timeout_s),
         ]
 
     def member_argv(self, host: str, rank: int, epochs: int) -> list[str]:
@@ -388,6 +468,26 @@ class HpSystem:
         self.routers[host] = self.hosts.popen(host, self.router_argv(host), self.log(f"router-{host}"))
         return self.routers[host]
 
+    def start_delay_proxy(self) -> subprocess.Popen:
+        self.delay_proxy = self.hosts.popen("a", self.delay_proxy_argv(), self.log("delay-proxy"))
+        return self.delay_proxy
+
+    def start_rendezvous(self) -> subprocess.Popen:
+        self.rendezvous_service = self.hosts.popen("b", self.rendezvous_argv(), self.log("rendezvous"))
+        return self.rendezvous_service
+
+    def start_torchrun_member(self, host: str, seed: int, epochs: int) -> subprocess.Popen:
+        """torchrun on `host` (its agent; the member is its child). The store is the member's own, not the
+        agent's (TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1): rank 0's then listens on its --local-addr alone."""
+        self.members[host] = self.hosts.popen(
+            host,
+            self.torchrun_argv(host, seed, epochs),
+            self.log(f"member-{host}"),
+            GLOO_SOCKET_IFNAME=IFNAME,
+            TORCH_DISABLE_SHARE_RDZV_TCP_STORE="1",
+        )
+        return self.members[host]
+
     def start_member(self, host: str, rank: int, epochs: int) -> subprocess.Popen:
         # gloo's own connections go out of the host's interface to the switch (GLOO_SOCKET_IFNAME).
         self.members[host] = self.hosts.popen(
@@ -421,16 +521,24 @@ class HpSystem:
         return self.members[f"{host}-lone"]
 
     def start_all(self, epochs: int) -> None:
+        self.start_fabric()
+        self.start_member("b", 0, epochs)
+        self.start_member("c", 1, epochs)
+
+    def start_fabric(self) -> None:
+        """The planner on host a (and the delay proxy, if any), then each worker host's router."""
         self.start_planner()
         if not wait_listening(self.hosts, "a", PLANNER_PORT):
             raise RuntimeError("the planner never listened: " + self.log("planner").read_text()[-2000:])
+        if self.delay_ms > 0:
+            self.start_delay_proxy()
+            if not wait_listening(self.hosts, "a", DELAY_PROXY_PORT):
+                raise RuntimeError("the delay proxy never listened: " + self.log("delay-proxy").read_text()[-2000:])
         for host in ("b", "c"):
             self.start_router(host)
         for host in ("b", "c"):
             if not wait_listening(self.hosts, host, ROUTER_PORT):
                 raise RuntimeError(f"router {host} never listened: " + self.log(f"router-{host}").read_text()[-2000:])
-        self.start_member("b", 0, epochs)
-        self.start_member("c", 1, epochs)
 
     def status(self, via: str = "b", timeout_s: float = 5) -> dict | None:
         """The planner's status, asked from `via` through that host's own router (None: no answer)."""

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -22,6 +23,7 @@ from tests.conftest import wait_for
 from tests.multihost import (
     IFNAME,
     TASK,
+    TORCHRUN_RENDEZVOUS_PORT,
     Hosts,
     HpSystem,
     sweep_stale,
@@ -253,3 +255,65 @@ def test_the_hosts_are_separate_and_a_cut_isolates_one(tmp_path):
     assert listener.poll() is not None
     left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True).stdout
     assert not any(n in left for n in names), left
+
+
+def listening_on_host(system: HpSystem, host: str) -> dict[int, list[str]]:
+    """Every TCP address some process on `host` listens on, by pid (all its processes: `ip netns pids`)."""
+    pids = subprocess.run(["ip", "netns", "pids", system.hosts[host].ns], capture_output=True, text=True).stdout
+    found = {}
+    for pid in map(int, pids.split()):
+        try:
+            found[pid] = _listening_addresses(pid)
+        except OSError:  # it exited meanwhile
+            pass
+    return found
+
+
+def children(pid: int) -> list[int]:
+    return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+@pytest.mark.timeout(600)
+def test_a_group_across_hosts_meets_through_torchruns_rendezvous(system):
+    """The torchrun layout of docs/multi-host.md: `hp-worker rendezvous` on host b's address, torchrun on b and c
+    (--nnodes 2, c10d rendezvous there, --local-addr each host's address), members as sessions of their own
+    host's router. The group forms and trains to one policy, the planner gets every episode, and nothing on b
+    or c listens beyond its host: not torchrun's agents, and not rank 0's store (torch's env:// store would
+    bind every interface; the member opens it on MASTER_ADDR, rank 0's --local-addr)."""
+    hosts = system.hosts
+    system.start_fabric()
+    system.start_rendezvous()
+    assert wait_listening(hosts, "b", TORCHRUN_RENDEZVOUS_PORT), system.log("rendezvous").read_text()[-2000:]
+    for seed, h in enumerate(("b", "c")):
+        system.start_torchrun_member(h, seed, epochs=4)
+    assert wait_for(lambda: len(rows(system, "b")) >= 1 and len(rows(system, "c")) >= 1, timeout_s=300), [
+        system.log(f"member-{h}").read_text()[-3000:] for h in ("b", "c")
+    ]
+
+    listening = {h: listening_on_host(system, h) for h in ("b", "c")}
+    for h, by_pid in listening.items():
+        for address in (a for addresses in by_pid.values() for a in addresses):
+            ip = ipaddress.ip_address(address.rsplit(":", 1)[0].strip("[]"))
+            assert not ip.is_unspecified and str(ip) in (hosts[h].address, "127.0.0.1"), listening
+    assert listening["b"][system.rendezvous_service.pid] == [f"{hosts['b'].address}:{TORCHRUN_RENDEZVOUS_PORT}"]
+    rank = {h: rows(system, h)[0]["group_rank"] for h in ("b", "c")}
+    assert sorted(rank.values()) == [0, 1], rank
+    for h in ("b", "c"):
+        agent = system.members[h].pid
+        assert listening[h][agent] == [], listening  # torchrun's agent: no store of its own
+        (member,) = children(agent)
+        own = listening[h][member]  # gloo's pair on the host's address; rank 0 its store too
+        assert len(own) == (2 if rank[h] == 0 else 1) and all(a.startswith(hosts[h].address + ":") for a in own)
+
+    codes = [system.members[h].wait(timeout=300) for h in ("b", "c")]
+    assert codes == [0, 0], [system.log(f"member-{h}").read_text()[-3000:] for h in ("b", "c")]
+    assert weights(system, "b") == weights(system, "c")
+    last = {h: rows(system, h)[-1] for h in ("b", "c")}
+    assert [r["epoch"] for r in rows(system, "b")] == [0, 1, 2, 3]
+    assert last["b"]["group_size"] == 2 and last["b"]["group_episodes"] == last["b"]["episodes"] + last["c"]["episodes"]
+    assert all(answered(last[h]["planner_queries"]) > 0 for h in ("b", "c"))  # through each host's router
+    published = sum(load_meta(system.run_dir(h) / "checkpoint")["published"] for h in ("b", "c"))
+    assert wait_for(
+        lambda: (s := task_stats(system, "c")) is not None and s["episodes_received"] == published, timeout_s=60
+    ), (task_stats(system, "c"), published)
+    assert task_stats(system, "b")["missing"] == 0
