@@ -228,6 +228,7 @@ def main(args: Args) -> None:
                 "router",
                 "--listen",
                 a_addr,
+                "--insecure",  # a plain listener on host a's address (the harness's own network)
                 "--warmup-episodes",
                 "10",
                 "--min-train-steps",

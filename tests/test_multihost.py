@@ -317,3 +317,28 @@ def test_a_group_across_hosts_meets_through_torchruns_rendezvous(system):
         lambda: (s := task_stats(system, "c")) is not None and s["episodes_received"] == published, timeout_s=60
     ), (task_stats(system, "c"), published)
     assert task_stats(system, "b")["missing"] == 0
+
+
+def established_peers(system: HpSystem, host: str, port: int) -> list[str]:
+    """The remote addresses of the TCP connections established to `port` on `host` (its /proc/net/tcp)."""
+    peers = []
+    for row in system.hosts.run(host, ["cat", "/proc/net/tcp"], timeout_s=10).stdout.splitlines()[1:]:
+        local, remote, state = row.split()[1:4]
+        if state == "01" and int(local.split(":")[1], 16) == port:  # 01: ESTABLISHED
+            peers.append(str(ipaddress.IPv4Address(bytes.fromhex(remote.split(":")[0])[::-1])))
+    return peers
+
+
+@pytest.mark.timeout(300)
+def test_the_router_links_run_through_a_delay_proxy_when_asked(tmp_path):
+    """HpSystem(delay_ms=...): each worker host's router dials bench/delay_proxy.py on host a, which relays to
+    the planner; the planner answers through it, and every connection it has comes from the proxy."""
+    sweep_stale()
+    with Hosts(3) as hosts:
+        system = HpSystem(hosts, tmp_path / "hosts", delay_ms=20)
+        system.start_fabric()
+        for h in ("b", "c"):
+            assert wait_for(lambda h=h: system.status(h) is not None, timeout_s=120), system.log(f"router-{h}")
+        peers = established_peers(system, "a", 7447)
+        assert peers and set(peers) == {hosts["a"].address}, peers  # the proxy's, on a; none from b or c
+        assert "relaying" in system.log("delay-proxy").read_text()
