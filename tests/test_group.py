@@ -606,3 +606,45 @@ def test_a_rendezvous_that_is_not_tcp_host_port_is_a_clear_error():
     for bad in ("127.0.0.1:29500", "tcp://127.0.0.1", "file:///tmp/x"):
         with pytest.raises(GroupMismatch, match="is not tcp://"):
             parse_tcp_rendezvous(bad)
+
+
+TORCHRUN_RANK0 = """
+import json, os, sys
+from agent_worker.group import GroupLost, TorchGroup
+from tests.test_group import _listening_addresses
+try:
+    group = TorchGroup("env://", None, None, timeout_s=20)
+except GroupLost as exc:
+    print(json.dumps({"lost": str(exc)}))
+    sys.exit(0)
+print(json.dumps({"listening": _listening_addresses(os.getpid()), "rank": group.rank, "size": group.size}))
+group.close()
+"""
+
+
+@pytest.mark.timeout(120)
+def test_under_torchrun_rank_0s_store_listens_on_master_addr_alone():
+    """torch's env:// store binds every interface (seen across hosts: `:::<port>`); rank 0's worker (torchrun's
+    store not shared, TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1) opens it on MASTER_ADDR, rank 0's --local-addr. A
+    MASTER_ADDR that is none of this machine's is a clear error naming the flag, not a bind on every address."""
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("TORCHELASTIC_", "GLOO_"))}
+    env.update(RANK="0", WORLD_SIZE="1", MASTER_PORT=str(port), PYTHONPATH=os.environ.get("PYTHONPATH", "."))
+
+    def run(master_addr: str) -> dict:
+        out = subprocess.run(
+            [sys.executable, "-c", TORCHRUN_RANK0],
+            env={**env, "MASTER_ADDR": master_addr},
+            capture_output=True,
+            text=True,
+            timeout=100,
+        )
+        assert out.returncode == 0, out.stderr[-3000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    formed = run("127.0.0.1")
+    assert (formed["rank"], formed["size"]) == (0, 1)
+    assert f"127.0.0.1:{port}" in formed["listening"], formed
+    assert all(ipaddress.ip_address(a.rsplit(":", 1)[0]).is_loopback for a in formed["listening"]), formed
+    refused = run("192.0.2.1")  # TEST-NET-1: no address of this machine
+    assert "cannot listen on 192.0.2.1" in refused["lost"] and "--local-addr" in refused["lost"], refused
