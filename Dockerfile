@@ -29,13 +29,15 @@ COPY presets ./presets
 COPY hindsight_planner ./hindsight_planner
 RUN pip install --no-deps . && hp-worker --help > /dev/null && hp-planner --help > /dev/null
 
-# Non-root. Compose runs each service as a user of its own (docker-compose.yml): the planner (10001) owns /data,
-# the agents (10002) own /runs, so a fresh volume there is writable by its service only; /pki holds one
-# directory per identity, each made and owned by the pki service.
+# Non-root. Compose runs each service as a user of its own (docker-compose.yml): the planner (10001) owns /data;
+# /runs belongs to the hp-agent group (10002), which every agent's user (10100 + i) is in, so a fresh run volume
+# there is writable by the one agent that mounts it; /pki holds one directory per identity, each made and owned
+# by the pki service.
 RUN useradd --create-home hp \
  && useradd --uid 10001 --create-home hp-planner && useradd --uid 10002 --create-home hp-agent \
  && useradd --uid 10004 --create-home hp-rendezvous \
- && mkdir -p /data /runs /pki && chown hp-planner /data && chown hp-agent /runs && chmod 700 /data /runs
+ && mkdir -p /data /runs /pki && chown hp-planner /data && chown hp-agent:hp-agent /runs \
+ && chmod 700 /data && chmod 770 /runs
 USER hp
 VOLUME ["/data", "/runs"]
 CMD ["hp-planner", "--help"]

@@ -472,7 +472,7 @@ def main(argv: list[str] | None = None) -> None:
             RendezvousConfig,
             args=argv[1:],
             prog="hp-worker rendezvous",
-            description="Host the rendezvous of training groups whose members are identical replicas.",
+            description="Host the rendezvous of training groups none of whose members hosts it (compose's agents).",
         )
         serve_rendezvous(rc.host, rc.port)
         return

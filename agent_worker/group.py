@@ -368,8 +368,8 @@ def pick_source(group: LoneGroup, position: tuple[int, int]) -> int:
 
 def serve_rendezvous(host: str, port: int) -> None:
     """Hosts the key-value store torchrun's c10d rendezvous meets at, until SIGTERM/SIGINT: for groups
-    whose members are identical replicas (docker compose --scale agent=N), none of which can be told
-    to host it. Every member's torchrun names it: --rdzv-endpoint host:port --rdzv-conf is_host=false."""
+    none of whose members should host it (compose's agents, each of which may restart at any time). Every
+    member's torchrun names it: --rdzv-endpoint host:port --rdzv-conf is_host=false."""
     import signal
     import threading
 

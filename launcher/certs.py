@@ -26,7 +26,6 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from protocol import keys
 from protocol.zenoh_config import (
-    GROUP_IDENTITY,
     PLANNER_IDENTITY,
     QUERY_IDENTITY,
     FabricSecurity,
@@ -208,7 +207,8 @@ class PkiConfig:
 
     out: Path = Path("/pki")
     """Directory holding ca/ (the CA's certificate and key) and one directory per identity: router/, planner/,
-    agent/, hp-query/ (each: ca.pem, <identity>.pem/.key/.password; router/ also users.txt and router.json5)."""
+    one per worker identity, hp-query/ (each: ca.pem, <identity>.pem/.key/.password; router/ also users.txt and
+    router.json5)."""
     router_hosts: list[str] = field(default_factory=lambda: ["router", "localhost", "127.0.0.1"])
     """DNS names and addresses the router's certificate is valid for (its compose service name among them)."""
     planner_hosts: list[str] = field(default_factory=lambda: ["planner"])
@@ -223,6 +223,9 @@ class PkiConfig:
     """Lifetime of a new identity certificate in days."""
     renew_days: int = 30
     """Issue a certificate again when it has fewer days than this left."""
+    worker_identities: list[str] = field(default_factory=list)
+    """Agent workers, one identity each, named by its worker id (the agent's --worker-id): the router lets each
+    announce, and serve the replay of, that worker id only."""
     owners: list[str] = field(default_factory=list)
     """identity:uid pairs, e.g. planner:10001: that identity's directory and files belong to that user (run as root)."""
     max_payload_bytes: int = 1 << 20
@@ -237,10 +240,13 @@ class FabricRole:
 
 
 def fabric_roles(c: PkiConfig) -> list[FabricRole]:
+    names = [ROUTER_IDENTITY, PLANNER_IDENTITY, *c.worker_identities, QUERY_IDENTITY]
+    if len(set(names)) != len(names):
+        raise ValueError(f"identities must differ: {sorted({n for n in names if names.count(n) > 1})} given twice")
     return [
         FabricRole(ROUTER_IDENTITY, tuple(c.router_hosts), False),
         FabricRole(PLANNER_IDENTITY, tuple(c.planner_hosts), True),
-        FabricRole(GROUP_IDENTITY, (), True),
+        *(FabricRole(name, (), True) for name in c.worker_identities),
         FabricRole(QUERY_IDENTITY, (), True),
     ]
 
@@ -313,7 +319,7 @@ def write_fabric_pki(c: PkiConfig, log=print) -> Path:
             users_file=mount / "users.txt",
             access_control=True,
             planner_identity=PLANNER_IDENTITY,
-            group_identities=[GROUP_IDENTITY],
+            worker_identities=list(c.worker_identities),
             controller_identities=[QUERY_IDENTITY],
         ),
     )

@@ -46,7 +46,7 @@ class FabricSecurity:
     worker_identities: list[str] = field(default_factory=list)
     """Router only: agent workers, each one identity whose name is its worker id (it answers only its own replay key)."""
     group_identities: list[str] = field(default_factory=list)
-    """Router only: identities one whole training group of workers shares (compose's replicas): any worker id."""
+    """Router only: identities that speak for many workers (a worker host's router, docs/multi-host.md): any worker id."""
     controller_identities: list[str] = field(default_factory=list)
     """Router only: controllers (hp-query, hp-run's status watcher): they may ask for subgoals and status only."""
     planner_identity: str | None = None
@@ -227,7 +227,6 @@ def endpoint_is_local(endpoint: str) -> bool:
 
 
 PLANNER_IDENTITY = "planner"  # certificate common name and user name of the planner, as a client of a router
-GROUP_IDENTITY = "agent"  # ... that compose's agent replicas (one training group) share
 QUERY_IDENTITY = "hp-query"  # ... of the hp-query controller
 WATCH_IDENTITY = "hp-run-watch"  # ... of hp-run's status watcher
 
@@ -246,7 +245,7 @@ def hp_access_control(
     - `workers`: an agent worker whose name is its worker id. It puts episodes (on any task), announces its
       own presence (`workers/<id>`), serves its own replay cache (`replay/<id>`), asks for subgoals and
       status. It cannot read any replay, serve another worker's, subscribe to episodes or serve plans.
-    - `groups`: the same for a training group sharing one identity (compose's replicas), for any worker id.
+    - `groups`: the same for any worker id: an identity that speaks for many workers (a worker host's router).
     - `controllers`: asks for subgoals and status, nothing else.
     - `planner`, when the planner is a client of a separate router (zenohd, compose): takes the episodes,
       serves subgoals and status, watches presence, asks workers for their replays.

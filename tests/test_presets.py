@@ -233,7 +233,7 @@ def compose_argv(service: str) -> list[str]:
     argv = [
         re.sub(r"\$\{(\w+):-([^}]*)\}", lambda m: m.group(2), str(a)) for a in compose["services"][service]["command"]
     ]
-    return argv[argv.index("-m") + 2 :] if service == "agent" else argv[1:]
+    return argv[argv.index("-m") + 2 :] if service.startswith("agent") else argv[1:]
 
 
 def compose_env() -> str:
@@ -255,7 +255,7 @@ def test_compose_hp_run_hp_worker_and_hp_planner_agree_with_the_preset_of_compos
     run_planner = {k: v for k, v in settings.plain(run.planner.values()).items() if k in PLANNER_KEYS}
     shaping = [k for k in run_worker if k not in WORKER_OWNED and k not in WORKER_COSMETIC]
     # compose's agent and planner, their HP_* defaults read as the programs read them
-    agent = settings.plain(resolve_worker(compose_argv("agent")).values())
+    agent = settings.plain(resolve_worker(compose_argv("agent-0")).values())
     assert {k: agent[k] for k in shaping} == {k: run_worker[k] for k in shaping}
     compose_planner = resolve_planner(compose_argv("planner"))
     assert effective_planner(compose_planner, env) == run_planner
