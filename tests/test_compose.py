@@ -377,7 +377,10 @@ def test_the_checked_in_file_is_the_generators_for_two_and_the_file_for_three_is
     assert bad.returncode == 2 and "at least 1 agent" in bad.stderr and "Traceback" not in bad.stderr
     path = tmp_path / "docker-compose.agents.yml"
     path.write_text(out.stdout)
-    if shutil.which("docker") is None or subprocess.run(["docker", "compose", "version"], capture_output=True).returncode:
+    if (
+        shutil.which("docker") is None
+        or subprocess.run(["docker", "compose", "version"], capture_output=True).returncode
+    ):
         pytest.skip("no docker compose CLI here to validate the file with (the checks above ran)")
     config = subprocess.run(
         ["docker", "compose", "-f", str(path), "config", "--format", "json"], capture_output=True, text=True, timeout=60

@@ -1,8 +1,11 @@
-"""docker-compose.yml run for real: build the image, `up --scale agent=2` (one training group of 2, on
-the secure fabric the compose file sets up), and check what a user relies on: a client without the
-fabric's certificate cannot connect, the agents get plans, a planner container killed and recreated
-resumes from its volume and loses nothing the workers still hold, an agent container restarted
-resumes its own run directory, every agent finishes with exit code 0 and `down` exits 0.
+"""docker-compose.yml run for real: build the image, `up` (one training group of 2 agents, agent-0 and agent-1,
+on the secure fabric the compose file sets up), and check what a user relies on: each agent sees its own
+identity only (agent-0 cannot read agent-1's key, nor the planner's), a client without the fabric's certificate
+cannot connect, the agents get plans, a planner container killed and recreated resumes from its volume and loses
+nothing the workers still hold (replayed from each agent's own replay key), an agent container restarted
+resumes its own run directory, every agent finishes with exit code 0, and a torn `policy.pt` in one agent's
+volume neither stops the group nor makes its container loop (the worker sets it aside and takes the group's
+state); `down` exits 0.
 
 Needs a Docker engine with compose v2. Where ../shared/tools/docker-here.sh exists (these project machines),
 the test asks it for an engine and for the images the compose file names (the router's at the version the
@@ -42,6 +45,7 @@ DOCKER_HERE = next((p for p in DOCKER_HERE_CANDIDATES if p.exists()), DOCKER_HER
 WHEEL_INDEX_PORT = 8765  # fixed: the build argument is part of the layer cache's key
 TASK = "FetchReach-v4"
 EPOCHS = 6  # enough for both restarts to land mid-run (the agent restart lands at epoch 1-2)
+AGENTS = ("agent-0", "agent-1")  # the compose file's training group
 
 
 def environment_outcome(ci: str | None, helper_present: bool) -> str:
@@ -146,7 +150,6 @@ class Stack:
             "HP_ENV": TASK,
             "HP_EPOCHS": str(EPOCHS),
             "HP_CYCLES": "5",
-            "HP_GROUP_SIZE": "2",
             "HP_GROUP_ID": "live",
             "HP_WARMUP_EPISODES": "10",
             "HP_MIN_TRAIN_STEPS": "20",
@@ -157,14 +160,14 @@ class Stack:
     def __call__(self, *args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
         return _run([*self.base, *args], timeout, env=self.env, check=check)
 
-    def container(self, service: str, index: int = 1) -> str:
-        return f"{self.project}-{service}-{index}"
+    def container(self, service: str) -> str:
+        return f"{self.project}-{service}-1"
 
     def inspect(self, container: str, fmt: str) -> str:
         return _run(["docker", "inspect", "-f", fmt, container], 30).stdout.strip()
 
-    def logs(self, service: str) -> str:
-        return self("logs", "--no-color", service, check=False).stdout
+    def logs(self, *services: str) -> str:
+        return self("logs", "--no-color", *services, check=False).stdout
 
 
 def _wait(pred, timeout_s: float, what: str, stack: Stack, interval_s: float = 2.0):
@@ -174,7 +177,7 @@ def _wait(pred, timeout_s: float, what: str, stack: Stack, interval_s: float = 2
         if value:
             return value
         time.sleep(interval_s)
-    tails = {s: stack.logs(s)[-2500:] for s in ("planner", "agent")}
+    tails = {s: stack.logs(s)[-2500:] for s in ("planner", *AGENTS)}
     raise AssertionError(
         f"timed out after {timeout_s:.0f} s waiting for {what}\n"
         + "\n".join(f"--- {s} ---\n{t}" for s, t in tails.items())
@@ -189,7 +192,7 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
         stack("build", timeout=1800)  # once more: a download that failed half-way is not a defect of ours
     try:
         # `up -d` returns once the planner answers status and the rendezvous accepts: the healthchecks.
-        stack("up", "-d", "--scale", "agent=2", timeout=600)
+        stack("up", "-d", timeout=600)
         published = stack("port", "router", "7447").stdout.strip()
         assert published == f"127.0.0.1:{stack.port}", published  # loopback only unless HP_ROUTER_BIND says so
 
@@ -208,12 +211,22 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
                 password_file=pki / "hp-query.password",
             ),
         )
-        # Each service sees its own identity only, as its own user: an agent cannot read the planner's key.
-        agent = stack.container("agent", 1)
-        assert _run(["docker", "exec", agent, "id", "-u"], 30).stdout.strip() == "10002"
-        assert _run(["docker", "exec", agent, "ls", "/pki"], 30).stdout.split() == ["agent"]
-        for secret in ("/pki/planner/planner.key", "/pki/router/router.key", "/pki/ca/ca.key"):
-            assert _run(["docker", "exec", agent, "cat", secret], 30, check=False).returncode != 0, secret
+        # Each service sees its own identity only, as its own user: an agent cannot read another agent's key,
+        # nor the planner's; it reads its own.
+        for i, name in enumerate(AGENTS):
+            agent, other = stack.container(name), AGENTS[1 - i]
+            assert _run(["docker", "exec", agent, "id", "-u"], 30).stdout.strip() == str(10100 + i)
+            assert _run(["docker", "exec", agent, "ls", "/pki"], 30).stdout.split() == [name]
+            own = _run(["docker", "exec", agent, "cat", f"/pki/{name}/{name}.key"], 30)
+            assert "PRIVATE KEY" in own.stdout
+            for secret in (
+                f"/pki/{other}/{other}.key",
+                f"/pki/{other}/{other}.password",
+                "/pki/planner/planner.key",
+                "/pki/router/router.key",
+                "/pki/ca/ca.key",
+            ):
+                assert _run(["docker", "exec", agent, "cat", secret], 30, check=False).returncode != 0, (name, secret)
         assert _run(["docker", "exec", stack.container("planner"), "ls", "/pki"], 30).stdout.split() == ["planner"]
         with pytest.raises(zenoh.ZError):  # and nothing else gets in
             zenoh.open(make_zenoh_config(ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{stack.port}"])))
@@ -231,6 +244,7 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
             )
             assert t["ready"] and t["groups"]["live"]["size"] == 2, t
             assert sorted(t["groups"]["live"]["members"].values()) == [0, 1]
+            assert set(t["groups"]["live"]["members"]) == set(AGENTS), t  # each announces its own identity
 
             # The planner killed and recreated: it restores its volume's checkpoint, and the workers replay
             # what it had not saved.
@@ -248,29 +262,62 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
             )
 
             # One agent container restarted mid-run: the group re-forms and both resume their own runs.
-            resumed_before = stack.logs("agent").count("resumed from")
-            if stack.inspect(stack.container("agent", 2), "{{.State.Running}}") != "true":
-                pytest.fail("agent 2 finished before it could be restarted: raise EPOCHS")
-            _run(["docker", "restart", stack.container("agent", 2)], 300)
+            resumed_before = stack.logs(*AGENTS).count("resumed from")
+            if stack.inspect(stack.container("agent-1"), "{{.State.Running}}") != "true":
+                pytest.fail("agent-1 finished before it could be restarted: raise EPOCHS")
+            _run(["docker", "restart", stack.container("agent-1")], 300)
 
         # Every agent finishes its epochs and exits 0 (restart: on-failure leaves it down).
         def exited() -> bool:
-            return all(stack.inspect(stack.container("agent", i), "{{.State.Status}}") == "exited" for i in (1, 2))
+            return all(stack.inspect(stack.container(a), "{{.State.Status}}") == "exited" for a in AGENTS)
 
         _wait(exited, 1200, "both agents to finish", stack, interval_s=5)
-        for i in (1, 2):
-            assert stack.inspect(stack.container("agent", i), "{{.State.ExitCode}}") == "0", stack.logs("agent")[-3000:]
-        assert stack.logs("agent").count("resumed from") >= resumed_before + 2, stack.logs("agent")[-3000:]
+        for a in AGENTS:
+            assert stack.inspect(stack.container(a), "{{.State.ExitCode}}") == "0", stack.logs(*AGENTS)[-3000:]
+        assert stack.logs(*AGENTS).count("resumed from") >= resumed_before + 2, stack.logs(*AGENTS)[-3000:]
 
-        # Each replica kept one run directory, with every epoch in its metrics exactly once.
-        for i in (1, 2):
-            out = tmp_path / f"agent-{i}"
-            _run(["docker", "cp", f"{stack.container('agent', i)}:/runs/runs", str(out)], 120)
-            hostname = stack.inspect(stack.container("agent", i), "{{.Config.Hostname}}")
-            mine = [d for d in out.iterdir() if d.name.endswith(f"-{hostname}-l0")]
-            assert len(mine) == 1, sorted(d.name for d in out.iterdir())
-            epochs = [json.loads(line)["epoch"] for line in (mine[0] / "metrics.jsonl").read_text().splitlines()]
+        # Each agent kept one run directory (named by its worker id), with every epoch in its metrics exactly once.
+        epochs_before = {}
+        for a in AGENTS:
+            out = tmp_path / a
+            _run(["docker", "cp", f"{stack.container(a)}:/runs/runs", str(out)], 120)
+            assert [d.name for d in out.iterdir()] == [f"{TASK}-on-{a}"]
+            epochs = [
+                json.loads(line)["epoch"]
+                for line in (out / f"{TASK}-on-{a}" / "metrics.jsonl").read_text().splitlines()
+            ]
             assert sorted(epochs) == list(range(min(epochs), min(epochs) + EPOCHS)), epochs
+            epochs_before[a] = sorted(epochs)
+
+        # A torn policy.pt in agent-1's volume, and the group asked for one epoch more: agent-1 sets its checkpoint
+        # aside and takes the group's state from agent-0 (under torchrun an exit 4 would only be retried, by torchrun
+        # and then by `restart: on-failure`); both finish the epoch and exit 0, and neither container restarted.
+        policy = f"runs/{TASK}-on-agent-1/checkpoint/policy.pt"
+        tear = f"import os; p = {policy!r}; n = os.path.getsize(p); os.truncate(p, n // 3); print(n)"
+        stack("run", "--rm", "--no-deps", "agent-1", "python", "-c", tear, timeout=120)
+        stack.env["HP_EPOCHS"] = str(EPOCHS + 1)
+        # A group that finished closed its rendezvous (torchrun's shutdown); the same group id meets again only in
+        # a fresh rendezvous store (docs/deploying.md).
+        stack("restart", "rendezvous", timeout=120)
+        stack("up", "-d", "--no-deps", *AGENTS, timeout=300)  # a changed command: both containers made anew
+        _wait(exited, 900, "both agents to finish the added epoch", stack, interval_s=5)
+        logs = stack.logs("agent-1")
+        for a in AGENTS:
+            state = stack.inspect(stack.container(a), "{{.State.ExitCode}} {{.RestartCount}}")
+            assert state == "0 0", (a, state, stack.logs(a)[-3000:])
+        assert f"the checkpoint cannot be used: /runs/{policy}" in logs or f"cannot be used: {policy}" in logs, logs[
+            -3000:
+        ]
+        assert "takes the group's state from the member furthest along" in logs, logs[-3000:]
+        aside = stack(
+            "run", "--rm", "--no-deps", "agent-1", "ls", f"runs/{TASK}-on-agent-1", timeout=120
+        ).stdout.split()
+        assert any(name.startswith("checkpoint.corrupt-") for name in aside), aside
+        for a in AGENTS:  # one epoch more each: agent-1 went on from agent-0's state, not from scratch
+            out = tmp_path / f"{a}-after"
+            _run(["docker", "cp", f"{stack.container(a)}:/runs/runs/{TASK}-on-{a}/metrics.jsonl", str(out)], 120)
+            epochs = sorted(json.loads(line)["epoch"] for line in out.read_text().splitlines())
+            assert epochs == [*epochs_before[a], epochs_before[a][-1] + 1], (a, epochs)
         down = stack("down", check=False, timeout=300)
         assert down.returncode == 0, down.stderr
     finally:
