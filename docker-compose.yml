@@ -14,7 +14,9 @@
 #   docker compose -f docker-compose.agents.yml up --build
 #
 # A lost or restarted agent stops the others, which wait (torchrun re-rendezvous) until it is back
-# (restart: on-failure), then all resume from their checkpoints.
+# (restart: on-failure), then all resume from their checkpoints. A group that ended (it finished its epochs,
+# or a member gave up after its restarts) has closed its rendezvous: an agent started into it again exits 0
+# with a message (`hp-worker torchrun`), not a restart loop; `docker compose restart rendezvous` opens it again.
 #
 # Every setting is an environment variable with a default (HP_ENV=FetchPickAndPlace-v4
 # docker compose up ...), and each one maps onto a flag of hp-planner / hp-worker / torchrun. The HP_*
@@ -50,7 +52,8 @@ x-hp-agent: &hp-agent
       condition: service_healthy
   stop_signal: SIGTERM
   stop_grace_period: 60s
-  # Not unless-stopped: an agent that finished its epochs exits 0 and stays down.
+  # Not unless-stopped: an agent that finished its epochs, or found its group's rendezvous closed (hp-worker
+  # torchrun: torchrun, which says so and exits 0 there), exits 0 and stays down.
   restart: on-failure
 
 services:
@@ -185,6 +188,7 @@ services:
   agent-0:
     <<: *hp-agent
     command:
+      - hp-worker
       - torchrun
       - --nnodes=2
       - --nproc-per-node=1
@@ -231,6 +235,7 @@ services:
   agent-1:
     <<: *hp-agent
     command:
+      - hp-worker
       - torchrun
       - --nnodes=2
       - --nproc-per-node=1

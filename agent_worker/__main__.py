@@ -393,7 +393,8 @@ class RendezvousConfig:
 DESCRIPTION = (
     "Train a DDPG+HER agent worker. Settings: built-in default < the env's preset (presets/*.toml) < "
     "--config FILE < flags (docs/presets.md). `hp-worker eval --help` evaluates a checkpoint; "
-    "`hp-worker rendezvous --help` hosts the meeting point of a training group's torchrun."
+    "`hp-worker rendezvous --help` hosts the meeting point of a training group's torchrun; `hp-worker torchrun "
+    "ARGS` is torchrun ARGS, ending with exit code 0 and a message at a closed rendezvous (compose's agents)."
 )
 
 # Settings that may differ when a run dir is resumed: how it is shown, logged, connected and how long it runs.
@@ -476,6 +477,10 @@ def main(argv: list[str] | None = None) -> None:
         )
         serve_rendezvous(rc.host, rc.port)
         return
+    if argv[:1] == ["torchrun"]:
+        from agent_worker.group import run_torchrun
+
+        sys.exit(run_torchrun(argv[1:]))
     if argv[:1] == ["eval"]:
         if any(a.split("=")[0] == "--planner-checkpoint" for a in argv):
             # The worker never loads planner code (the layering: agent_worker and planner_service share only

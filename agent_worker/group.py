@@ -25,6 +25,7 @@ import json
 import logging
 import os
 import socket
+import sys
 import time
 from collections.abc import Iterable
 from datetime import timedelta
@@ -389,6 +390,36 @@ def serve_rendezvous(host: str, port: int) -> None:
     log.info("rendezvous store listening on %s:%d", host, port)
     done.wait()
     del store
+
+
+def run_torchrun(args: list[str]) -> int:
+    """torchrun with `args` (its own flags, then the program), as compose's agents run it; returns the exit code.
+
+    torchrun closes its rendezvous when it ends, whether the group finished or it gave up after --max-restarts
+    (its members' exits); the rendezvous store (compose's `rendezvous` service) keeps it closed, and a torchrun
+    that comes to a closed rendezvous exits at once. Under `restart: on-failure` that exit was a crash loop
+    (a container restarted every few seconds, forever): here it is a clear message and exit code 0, so the
+    container stays down. A transient loss (a member killed, a container restarted) is not affected: torchrun
+    does not close the rendezvous when a signal stops it, and its members rejoin."""
+    from torch.distributed.elastic.rendezvous.api import RendezvousClosedError
+    from torch.distributed.run import main as torchrun_main
+    from torch.distributed.run import parse_args as torchrun_args
+
+    parsed = torchrun_args(args)  # exits 2 with torchrun's usage on a bad flag
+    try:
+        torchrun_main(args)
+    except RendezvousClosedError:
+        print(
+            f"hp-worker torchrun: the rendezvous of training group {parsed.rdzv_id!r} at {parsed.rdzv_endpoint} is "
+            f"closed: a member's torchrun has ended there (the group finished its epochs, or a member gave up after "
+            f"its restarts: each member's log says why). Nothing to join, so this member exits 0 instead of being "
+            f"restarted into it again. To run the group again, start a fresh rendezvous (docker compose restart "
+            f"rendezvous) or use another group id (HP_GROUP_ID), then start the members.",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 0
+    return 0
 
 
 def default_rendezvous_env() -> bool:

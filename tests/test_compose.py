@@ -85,10 +85,10 @@ def test_the_pki_service_makes_every_file_the_others_name_and_a_router_config_ze
 def agent_argv(service: str = "agent-0", compose: dict = COMPOSE) -> tuple[list[str], list[str]]:
     """An agent's torchrun flags, and the hp-worker argv torchrun runs (`-m agent_worker ...`)."""
     argv = [interpolate(a) for a in compose["services"][service]["command"]]
-    assert argv[0] == "torchrun"
+    assert argv[:2] == ["hp-worker", "torchrun"]  # torchrun, ending with exit 0 at a closed rendezvous
     cut = argv.index("-m")
     assert argv[cut + 1] == "agent_worker"
-    return argv[1:cut], ["hp-worker", *argv[cut + 2 :]]
+    return argv[2:cut], ["hp-worker", *argv[cut + 2 :]]
 
 
 def test_agents_form_one_training_group_through_torchrun_and_the_rendezvous_service():

@@ -318,6 +318,21 @@ def test_compose_stack_trains_one_group_with_plans_and_survives_restarts(engine,
             _run(["docker", "cp", f"{stack.container(a)}:/runs/runs/{TASK}-on-{a}/metrics.jsonl", str(out)], 120)
             epochs = sorted(json.loads(line)["epoch"] for line in out.read_text().splitlines())
             assert epochs == [*epochs_before[a], epochs_before[a][-1] + 1], (a, epochs)
+            epochs_before[a] = epochs
+
+        # The group ended and closed its rendezvous: started into it again (no fresh rendezvous), each agent says so
+        # and exits 0, and stays down (plain torchrun failed there at once, and `restart: on-failure` looped on it).
+        stack.env["HP_EPOCHS"] = str(EPOCHS + 2)
+        stack("up", "-d", "--no-deps", *AGENTS, timeout=300)
+        _wait(exited, 300, "both agents to find the closed rendezvous", stack, interval_s=5)
+        for a in AGENTS:
+            state = stack.inspect(stack.container(a), "{{.State.ExitCode}} {{.RestartCount}}")
+            logs = stack.logs(a)
+            assert state == "0 0", (a, state, logs[-3000:])
+            assert "the rendezvous of training group 'live' at rendezvous:29400 is closed" in logs, logs[-3000:]
+            out = tmp_path / f"{a}-closed"
+            _run(["docker", "cp", f"{stack.container(a)}:/runs/runs/{TASK}-on-{a}/metrics.jsonl", str(out)], 120)
+            assert sorted(json.loads(line)["epoch"] for line in out.read_text().splitlines()) == epochs_before[a]
         down = stack("down", check=False, timeout=300)
         assert down.returncode == 0, down.stderr
     finally:

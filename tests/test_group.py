@@ -449,6 +449,53 @@ def test_torchrun_agents_meet_at_the_rendezvous_service_and_restart_a_killed_mem
 
 
 @pytest.mark.timeout(300)
+def test_a_member_that_comes_to_a_closed_rendezvous_exits_0_with_why_instead_of_looping(tmp_path, processes):
+    """compose's agents run `hp-worker torchrun`. A torchrun that ends (its group finished, or it gave up) closes
+    its rendezvous, and the rendezvous service keeps it closed: plain torchrun then fails at once every time it
+    is started again, which under `restart: on-failure` was a container restarted forever (seen on a live stack:
+    10 restarts in 100 s). hp-worker torchrun says why and exits 0, so the container stays down."""
+    port = free_port()
+    processes.append(
+        subprocess.Popen(
+            [sys.executable, "-m", "agent_worker", "rendezvous", "--host", "127.0.0.1", "--port", str(port)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    )
+    flags = [
+        "--nnodes=1",
+        "--nproc-per-node=1",
+        "--rdzv-backend=c10d",
+        f"--rdzv-endpoint=127.0.0.1:{port}",
+        "--rdzv-conf=is_host=false",
+        "--rdzv-id=closed-test",
+        "--max-restarts=0",
+        "--no-python",
+        "true",  # the program: a member that finishes at once
+    ]
+    ours = [sys.executable, "-m", "agent_worker", "torchrun", *flags]
+    env = {**os.environ, "TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1"}
+    assert wait_for(lambda: not port_free(port), timeout_s=60)
+    first = subprocess.run(ours, capture_output=True, text=True, timeout=120, env=env)
+    assert first.returncode == 0 and "closed" not in first.stderr, first.stderr[-2000:]
+    plain = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", *flags], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert plain.returncode != 0 and "RendezvousClosedError" in plain.stderr, plain.stderr[-2000:]
+    again = subprocess.run(ours, capture_output=True, text=True, timeout=120, env=env)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "the rendezvous of training group 'closed-test'" in again.stderr and "is closed" in again.stderr
+    assert "docker compose restart rendezvous" in again.stderr and "Traceback" not in again.stderr
+
+
+def port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) != 0
+
+
+@pytest.mark.timeout(300)
 def test_hp_run_restarts_a_dead_independent_worker_alone(tmp_path):
     out_path = tmp_path / "hp-run.out"
     run = tmp_path / "run"
