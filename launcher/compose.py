@@ -18,7 +18,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
+try:
+    import yaml  # PyYAML: in the dev extra (pyproject.toml); the services themselves never need it
+except ImportError:  # pragma: no cover - a checkout without the dev extra
+    yaml = None
 
 MODEL_AGENT = "agent-0"  # the service of docker-compose.yml every agent is made from
 AGENT_SERVICE = re.compile(r"agent-\d+")
@@ -127,6 +130,9 @@ def main() -> None:
     import tyro
 
     config = tyro.cli(ComposeConfig, prog="python -m launcher.compose")
+    if yaml is None:
+        print("launcher.compose: reading docker-compose.yml needs PyYAML: pip install pyyaml", file=sys.stderr)
+        sys.exit(2)
     try:
         compose = agents_compose(yaml.safe_load(config.template.read_text()), config.agents)
     except (OSError, ValueError, KeyError) as e:

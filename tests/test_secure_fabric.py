@@ -387,7 +387,9 @@ def test_key_files_are_created_private_not_chmod_ed_afterwards(tmp_path, monkeyp
     try:
         monkeypatch.setattr(os, "chmod", lambda *a, **k: None)
         pki = make_run_pki(tmp_path / "run", clients=("w0",))
-        write_fabric_pki(PkiConfig(out=tmp_path / "fabric"), log=lambda msg: None)
+        write_fabric_pki(
+            PkiConfig(out=tmp_path / "fabric", worker_identities=["agent-0", "agent-1"]), log=lambda msg: None
+        )
     finally:
         os.umask(old)
     secrets_made = [
@@ -398,7 +400,7 @@ def test_key_files_are_created_private_not_chmod_ed_afterwards(tmp_path, monkeyp
         *(tmp_path / "fabric").glob("*/users.txt"),
         *(tmp_path / "fabric").glob("*/router.json5"),
     ]
-    assert len(secrets_made) == 1 + 2 * 2 + 5 + 4 + 1 + 1
+    assert len(secrets_made) == 1 + 2 * 2 + 6 + 5 + 1 + 1  # fabric: the CA's key, 5 identities' keys and passwords
     assert {oct(p.stat().st_mode & 0o777) for p in secrets_made} == {"0o600"}, {
         p.name: oct(p.stat().st_mode & 0o777) for p in secrets_made
     }
@@ -472,15 +474,17 @@ def test_the_fabric_pki_renews_certificates_near_their_end_from_the_kept_ca(tmp_
     def certs() -> dict[str, bytes]:
         return {p.name: p.read_bytes() for p in out.glob("*/*.pem") if p.name != "ca.pem"}
 
-    write_fabric_pki(PkiConfig(out=out, cert_days=90), log=lambda msg: None)
+    agents = ["agent-0", "agent-1"]
+    write_fabric_pki(PkiConfig(out=out, cert_days=90, worker_identities=agents), log=lambda msg: None)
     first, passwords = certs(), {p.name: p.read_bytes() for p in out.glob("*/*.password")}
-    assert sorted(first) == ["agent.pem", "hp-query.pem", "planner.pem", "router.pem"]
-    write_fabric_pki(PkiConfig(out=out, cert_days=90), log=lambda msg: None)
+    assert sorted(first) == ["agent-0.pem", "agent-1.pem", "hp-query.pem", "planner.pem", "router.pem"]
+    write_fabric_pki(PkiConfig(out=out, cert_days=90, worker_identities=agents), log=lambda msg: None)
     assert certs() == first  # 90 days left: kept
     said = []
-    write_fabric_pki(PkiConfig(out=out, cert_days=90, renew_days=100), log=said.append)  # under 100 days left: renewed
+    # under 100 days left: renewed
+    write_fabric_pki(PkiConfig(out=out, cert_days=90, renew_days=100, worker_identities=agents), log=said.append)
     renewed = certs()
-    assert all(renewed[n] != first[n] for n in first) and len(said) == 4, said
+    assert all(renewed[n] != first[n] for n in first) and len(said) == 5, said
     assert {p.name: p.read_bytes() for p in out.glob("*/*.password")} == passwords  # passwords kept
     ca = x509.load_pem_x509_certificate((out / "ca" / "ca.pem").read_bytes())
     for pem in renewed.values():
@@ -489,6 +493,6 @@ def test_the_fabric_pki_renews_certificates_near_their_end_from_the_kept_ca(tmp_
         assert cert.not_valid_after_utc <= ca.not_valid_after_utc
     # a brought CA without its key: nothing can be renewed, and it says which certificate needed it
     (out / "ca" / "ca.key").unlink()
-    (out / "agent" / "agent.pem").unlink()
-    with pytest.raises(FileNotFoundError, match="agent.pem must be issued again"):
-        write_fabric_pki(PkiConfig(out=out), log=lambda msg: None)
+    (out / "agent-1" / "agent-1.pem").unlink()
+    with pytest.raises(FileNotFoundError, match="agent-1.pem must be issued again"):
+        write_fabric_pki(PkiConfig(out=out, worker_identities=agents), log=lambda msg: None)
