@@ -41,10 +41,10 @@ from protocol.keys import as_name
 log = logging.getLogger("hp.worker")
 
 
-# Why the learner's --precision auto keeps fp32 even on a CPU with native bf16 (None: auto picks bf16 there). bf16
-# becomes the default only once FetchPush HER groups learn within noise of fp32 (docs/results.md, section 9): that
-# check is unfinished, and behind on one seed of two where it stopped. --precision bf16 asks for it.
-AUTO_KEEPS_FP32: str | None = "bf16's FetchPush learning check against fp32 is unfinished (docs/results.md, section 9)"
+# Why the learner's --precision auto would keep fp32 even on a CPU with native bf16; None: auto picks bf16 there.
+# None since FetchPush HER groups of 2 learned within noise of fp32 in bf16 on 3 seeds (docs/results.md, "The
+# learner in bf16 on an AVX512-BF16 CPU"); a learner whose bf16 step measured no faster (the planner's) says why.
+AUTO_KEEPS_FP32: str | None = None
 
 
 def resolve_learner(config: WorkerConfig, device_index: int | None = None) -> Compute:

@@ -268,12 +268,17 @@ def test_the_planner_service_gives_each_task_the_resolved_precision_and_device(m
     assert s.precision == "bf16"
 
 
-def test_the_workers_auto_keeps_fp32_on_a_bf16_cpu_until_bf16s_learning_check_is_done(monkeypatch):
+def test_the_workers_auto_picks_bf16_on_a_bf16_cpu_and_fp32_elsewhere(monkeypatch):
     from agent_worker import loop
 
+    # docs/results.md, "The learner in bf16 on an AVX512-BF16 CPU": FetchPush groups learned within noise of fp32.
     cpu_reports(monkeypatch, avx512_bf16=True)
-    assert loop.AUTO_KEEPS_FP32  # docs/results.md, section 9: set to None once FetchPush shows bf16 within noise
-    assert loop.resolve_learner(WorkerConfig()).precision == "fp32"
-    assert loop.resolve_learner(WorkerConfig(precision="bf16")).precision == "bf16"
-    monkeypatch.setattr(loop, "AUTO_KEEPS_FP32", None)
     assert loop.resolve_learner(WorkerConfig()).precision == "bf16"
+    assert loop.resolve_learner(WorkerConfig(precision="fp32")).precision == "fp32"
+    cpu_reports(monkeypatch, avx512_bf16=False)
+    assert loop.resolve_learner(WorkerConfig()).precision == "fp32"
+    # The hook a learner whose bf16 step is no faster uses: auto then keeps fp32 and says why.
+    monkeypatch.setattr(loop, "AUTO_KEEPS_FP32", "measured no faster")
+    cpu_reports(monkeypatch, avx512_bf16=True)
+    compute = loop.resolve_learner(WorkerConfig())
+    assert compute.precision == "fp32" and "measured no faster" in compute.reason
