@@ -150,6 +150,9 @@ class TrainerProcess:
                 self.priority,
             ]
             proc = subprocess.Popen(cmd, pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+        # The child sets its own priority too, but only once it runs (a fresh interpreter: after its imports): set
+        # here, it holds from the moment the child exists, so no training step ever runs at normal priority.
+        set_priority(self.priority, proc.pid)
         theirs.close()
         with self._send_lock:
             self._proc, self._conn, self.pid = proc, Connection(mine.detach()), proc.pid
@@ -303,16 +306,17 @@ class TrainerProcess:
                 self._conn = None
 
 
-def set_priority(priority: str) -> None:
-    """`idle`: the calling process runs only on CPU time nothing else wants (Linux SCHED_IDLE), so training never
-    delays the service's queries and ingest, nor the workers on the same machine, and takes every idle core.
-    `normal`: it competes like any process."""
+def set_priority(priority: str, pid: int = 0) -> None:
+    """`idle`: the process (`pid`; 0: the calling one) runs only on CPU time nothing else wants (Linux SCHED_IDLE),
+    so training never delays the service's queries and ingest, nor the workers on the same machine, and takes every
+    idle core. `normal`: it competes like any process."""
     if priority == "idle":
         try:
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            os.sched_setscheduler(pid, os.SCHED_IDLE, os.sched_param(0))
         except (AttributeError, OSError) as e:  # not Linux: the lowest nice level does the same, less strictly
-            log.warning("SCHED_IDLE unavailable (%s); running the trainer at nice 19", e)
-            os.nice(19)
+            if pid == 0:
+                log.warning("SCHED_IDLE unavailable (%s); running the trainer at nice 19", e)
+                os.nice(19)
 
 
 def _warm_up_torch() -> None:
