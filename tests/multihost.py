@@ -410,6 +410,12 @@ class HpSystem:
             self.hosts[host].address,
             "-m",
             "agent_worker",
+            *self.member_worker_args(host, seed, epochs),
+        ]
+
+    def member_worker_args(self, host: str, seed: int, epochs: int) -> list[str]:
+        """hp-worker's flags for the group member on `host`, however it is started (a fixed rank, torchrun)."""
+        return [
             *TINY_WORKER,
             "--epochs",
             str(epochs),
@@ -433,28 +439,13 @@ class HpSystem:
             sys.executable,
             "-m",
             "agent_worker",
-            *TINY_WORKER,
-            "--epochs",
-            str(epochs),
-            "--seed",
-            str(rank),
-            "--planner",
-            "on",
-            "--connect",
-            self.local_router,
-            *self.identity(f"{host}-member"),
-            "--worker-id",
-            f"{host}-member",
-            "--run-dir",
-            str(self.run_dir(host)),
+            *self.member_worker_args(host, rank, epochs),
             "--group-size",
             "2",
             "--group-rank",
             str(rank),
             "--group-rendezvous",
             self.rendezvous,
-            "--group-timeout-s",
-            str(self.group_timeout_s),
         ]
 
     def run_dir(self, host: str) -> Path:
